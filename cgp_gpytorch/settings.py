@@ -1,0 +1,93 @@
+"""Global numerical settings as context managers, in the style of :mod:`gpytorch.settings`.
+
+Example::
+
+    with cg.settings.ode_tolerance(rtol=1e-3, atol=1e-3):
+        pred = model.predict(x)
+"""
+
+from __future__ import annotations
+
+import threading
+from contextlib import contextmanager
+
+__all__ = ["cholesky_jitter", "ode_tolerance", "trace_estimator", "max_jitter_tries"]
+
+_state = threading.local()
+
+
+def _get(name: str, default):
+    return getattr(_state, name, default)
+
+
+class _Setting:
+    """A value with a default that a ``with`` block overrides for the current thread."""
+
+    name: str = ""
+    default = None
+
+    @classmethod
+    def value(cls):
+        return _get(cls.name, cls.default)
+
+    def __init__(self, value):
+        self._value = value
+        self._saved = None
+
+    def __enter__(self):
+        self._saved = _get(self.name, self.default)
+        setattr(_state, self.name, self._value)
+        return self
+
+    def __exit__(self, *exc):
+        setattr(_state, self.name, self._saved)
+        return False
+
+
+class cholesky_jitter(_Setting):
+    """Jitter added to the diagonal of inducing-point covariances before a Cholesky factorisation.
+
+    ``None`` (the default) means 1e-6 in float32 and 1e-8 in float64.
+    """
+
+    name = "cholesky_jitter"
+    default = None
+
+    @classmethod
+    def for_dtype(cls, dtype) -> float:
+        import torch
+
+        val = cls.value()
+        if val is not None:
+            return float(val)
+        return 1e-8 if dtype == torch.float64 else 1e-6
+
+
+class max_jitter_tries(_Setting):
+    """How many times a failed Cholesky is retried with ten times more jitter (default 4)."""
+
+    name = "max_jitter_tries"
+    default = 4
+
+
+class trace_estimator(_Setting):
+    """Override the trace estimator of every flow: ``"exact"`` or ``"hutchinson"`` (default: the flow's own)."""
+
+    name = "trace_estimator"
+    default = None
+
+
+@contextmanager
+def ode_tolerance(rtol: float | None = None, atol: float | None = None):
+    """Override the ODE solver tolerances of every flow inside the block."""
+    saved = (_get("ode_rtol", None), _get("ode_atol", None))
+    _state.ode_rtol, _state.ode_atol = rtol, atol
+    try:
+        yield
+    finally:
+        _state.ode_rtol, _state.ode_atol = saved
+
+
+def current_ode_tolerance() -> tuple[float | None, float | None]:
+    """The (rtol, atol) set by :func:`ode_tolerance`, or ``(None, None)``."""
+    return _get("ode_rtol", None), _get("ode_atol", None)
