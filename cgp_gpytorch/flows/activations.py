@@ -1,0 +1,124 @@
+"""Activation functions that know their own derivative.
+
+The dynamics net propagates Jacobian columns forward through its layers (forward-mode
+differentiation written out by hand, see
+:meth:`~cgp_gpytorch.flows.ConditionalDynamics.forward_with_tangents`). For that every activation
+:math:`\\sigma` must give its value and its elementwise derivative :math:`\\sigma'` in one call.
+Activations named by a string, and instances of the matching ``torch.nn`` classes, become an
+:class:`Activation`, which does. Any other ``nn.Module`` is used as it is; the dynamics then fall
+back to :func:`torch.func.jvp` for the derivative.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["Activation", "get_activation", "ACTIVATION_NAMES"]
+
+#: The activation names accepted by :func:`get_activation` (``"swish"`` is ``"silu"``).
+ACTIVATION_NAMES: tuple[str, ...] = ("silu", "swish", "tanh", "softplus", "relu", "elu")
+
+
+class Activation(nn.Module):
+    """An elementwise activation :math:`\\sigma` that also returns :math:`\\sigma'`.
+
+    .. math::
+
+        \\mathrm{silu}(x) = x\\,s(x),\\quad \\mathrm{silu}'(x) = s(x)\\,(1 + x\\,(1 - s(x))),
+        \\qquad s = \\mathrm{sigmoid}.
+
+    :param name: one of :data:`ACTIVATION_NAMES`.
+    :param beta: softplus sharpness (``softplus`` only).
+    :param threshold: softplus linear-regime threshold (``softplus`` only).
+    :param alpha: ELU negative saturation (``elu`` only).
+    """
+
+    def __init__(
+        self, name: str, *, beta: float = 1.0, threshold: float = 20.0, alpha: float = 1.0
+    ):
+        super().__init__()
+        name = name.lower()
+        if name == "swish":
+            name = "silu"
+        if name not in ACTIVATION_NAMES:
+            raise ValueError(
+                f"activation={name!r} is not a known activation; expected one of "
+                f"{', '.join(repr(n) for n in ACTIVATION_NAMES)} or an nn.Module."
+            )
+        self.name = name
+        self.beta, self.threshold, self.alpha = float(beta), float(threshold), float(alpha)
+
+    def value_and_derivative(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """:math:`(\\sigma(x), \\sigma'(x))`, both shaped like ``x``."""
+        name = self.name
+        if name == "silu":
+            s = torch.sigmoid(x)
+            return x * s, s * (1.0 + x * (1.0 - s))
+        if name == "tanh":
+            y = torch.tanh(x)
+            return y, 1.0 - y * y
+        if name == "relu":
+            return F.relu(x), (x > 0).to(x.dtype)
+        if name == "softplus":
+            y = F.softplus(x, beta=self.beta, threshold=self.threshold)
+            bx = self.beta * x
+            return y, torch.where(bx > self.threshold, torch.ones_like(x), torch.sigmoid(bx))
+        # elu: alpha * (exp(x) - 1) for x <= 0, so the derivative there is y + alpha
+        y = F.elu(x, alpha=self.alpha)
+        return y, torch.where(x > 0, torch.ones_like(x), y + self.alpha)
+
+    def forward(self, x: Tensor) -> Tensor:
+        name = self.name
+        if name == "silu":
+            return F.silu(x)
+        if name == "tanh":
+            return torch.tanh(x)
+        if name == "relu":
+            return F.relu(x)
+        if name == "softplus":
+            return F.softplus(x, beta=self.beta, threshold=self.threshold)
+        return F.elu(x, alpha=self.alpha)
+
+    def extra_repr(self) -> str:
+        return self.name
+
+
+def get_activation(activation: str | nn.Module, argname: str = "activation") -> nn.Module:
+    """Turn an activation name or module into a module.
+
+    :param activation: ``"silu"`` (alias ``"swish"``), ``"tanh"``, ``"softplus"``, ``"relu"``,
+        ``"elu"`` or an ``nn.Module``. ``nn.SiLU``, ``nn.Tanh``, ``nn.Softplus``, ``nn.ReLU`` and
+        ``nn.ELU`` instances become an :class:`Activation` (same function, analytic derivative);
+        other modules are returned unchanged.
+    :param argname: the argument name used in error messages.
+    :raises ValueError: for an unknown name.
+    :raises TypeError: for anything that is neither a string nor an ``nn.Module``.
+    """
+    if isinstance(activation, Activation):
+        return activation
+    if isinstance(activation, str):
+        if activation.lower() not in ACTIVATION_NAMES:
+            raise ValueError(
+                f"{argname}={activation!r} is not a known activation; expected one of "
+                f"{', '.join(repr(n) for n in ACTIVATION_NAMES)} or an nn.Module."
+            )
+        return Activation(activation)
+    if isinstance(activation, nn.Module):
+        kind = type(activation)
+        if kind is nn.SiLU:
+            return Activation("silu")
+        if kind is nn.Tanh:
+            return Activation("tanh")
+        if kind is nn.ReLU:
+            return Activation("relu")
+        if kind is nn.Softplus:
+            return Activation("softplus", beta=activation.beta, threshold=activation.threshold)
+        if kind is nn.ELU:
+            return Activation("elu", alpha=activation.alpha)
+        return activation
+    raise TypeError(
+        f"{argname} must be an activation name ({', '.join(ACTIVATION_NAMES)}) or an nn.Module, "
+        f"got {type(activation).__name__}."
+    )

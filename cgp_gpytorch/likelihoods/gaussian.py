@@ -1,0 +1,100 @@
+"""Gaussian observation likelihoods that turn a latent GP predictive into a policy distribution."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from gpytorch.constraints import GreaterThan
+from gpytorch.distributions import MultivariateNormal
+from gpytorch.likelihoods import Likelihood
+from gpytorch.likelihoods.noise_models import HomoskedasticNoise
+
+from ..distributions import GaussianMixture, MixtureOfGPs
+from ..transforms import Standardizer
+
+__all__ = ["PolicyGaussianLikelihood", "ComponentGaussianLikelihood"]
+
+
+class PolicyGaussianLikelihood(Likelihood):
+    r"""Homoskedastic Gaussian noise :math:`\mathbf y = \mathbf f + \boldsymbol\epsilon`,
+    :math:`\boldsymbol\epsilon\sim\mathcal N(0, \sigma^2\mathbf I)`, in standardised units.
+
+    Calling it on a latent predictive (``model(x)``) returns the predictive policy in the user's
+    units, a :class:`~cgp_gpytorch.distributions.GaussianMixture` with batch ``[n]`` and event ``[D]``.
+
+    :param output_transform: the model's output standardiser.
+    :param noise_std: initial noise standard deviation (standardised units).
+    :param num_noises: 1 for one noise shared by all outputs, D for one per output.
+    """
+
+    def __init__(self, output_transform: Standardizer, noise_std: float = 0.1, num_noises: int = 1,
+                 noise_floor: float = 1e-6):
+        super().__init__()
+        self.output_transform = output_transform
+        self.noise_covar = HomoskedasticNoise(
+            noise_constraint=GreaterThan(noise_floor), batch_shape=torch.Size([num_noises])
+        )
+        dtype = output_transform.mean.dtype
+        self.noise_covar.to(dtype)
+        self.noise = torch.full((num_noises, 1), noise_std**2, dtype=dtype)
+
+    @property
+    def noise(self) -> torch.Tensor:
+        """Noise variance σ², shape ``[num_noises]`` (standardised units)."""
+        return self.noise_covar.noise.reshape(-1)
+
+    @noise.setter
+    def noise(self, value) -> None:
+        value = torch.as_tensor(value, dtype=self.output_transform.mean.dtype)
+        self.noise_covar.initialize(noise=value.reshape(self.noise_covar.noise.shape))
+
+    def forward(self, function_samples: torch.Tensor, **kwargs):
+        return torch.distributions.Normal(function_samples, self.noise.sqrt().unsqueeze(-1))
+
+    def log_marginal_normaliser(self) -> torch.Tensor:
+        """:math:`\\tfrac12\\log 2\\pi\\sigma^2` per noise."""
+        return 0.5 * torch.log(2 * math.pi * self.noise)
+
+    def predictive(self, weights: torch.Tensor, means: torch.Tensor, variances: torch.Tensor
+                   ) -> GaussianMixture:
+        """Add the noise to standardised component moments ``[n, M, D]`` and map to user units."""
+        noise = self.noise if self.noise.numel() == 1 else self.noise.reshape(1, 1, -1)
+        std = GaussianMixture(weights, means, variances + noise)
+        return std.affine(self.output_transform.mean, self.output_transform.scale)
+
+    def __call__(self, latent, *args, x=None, **kwargs) -> GaussianMixture:
+        """Predictive policy from ``model(x)``: a GP posterior (batch ``[D]``) or a :class:`MixtureOfGPs`."""
+        if isinstance(latent, MixtureOfGPs):
+            weights = latent.weights
+            means = latent.mean.permute(2, 1, 0)
+            variances = latent.variance.permute(2, 1, 0)
+        elif isinstance(latent, MultivariateNormal):
+            means = latent.mean.mT.unsqueeze(1)  # [n, 1, D]
+            variances = latent.variance.mT.unsqueeze(1)
+            weights = torch.ones(1, dtype=means.dtype, device=means.device)
+        else:
+            raise TypeError(
+                f"expected the output of model(x) (a MultivariateNormal or MixtureOfGPs), got {type(latent).__name__}"
+            )
+        return self.predictive(weights, means, variances)
+
+
+class ComponentGaussianLikelihood(PolicyGaussianLikelihood):
+    r"""The OMGP likelihood :math:`p(\mathbf y_n\mid\{\mathbf f^{(m)}\},\mathbf z_n)
+    = \prod_m\mathcal N(\mathbf y_n\mid\mathbf f^{(m)}_n,\sigma^2\mathbf I)^{z_{nm}}`: one noise σ² shared
+    by all components and outputs (the paper's σ).
+    """
+
+    def expected_log_prob(self, target: torch.Tensor, function_dist: MultivariateNormal,
+                          *args, **kwargs) -> torch.Tensor:
+        r""":math:`\mathbb E_{q(f^{(m)}_n)}\log\mathcal N(\mathbf y_n\mid\mathbf f^{(m)}_n,\sigma^2\mathbf I)`,
+        summed over outputs: ``[N, M]`` for ``target`` ``[N, D]`` and q(f) with batch ``[D, M]``.
+
+        The responsibility-weighted sum of this is the data term of the OMGP bound.
+        """
+        mean, var = function_dist.mean, function_dist.variance  # [D, M, N]
+        y = target.mT.unsqueeze(1)  # [D, 1, N]
+        noise = self.noise
+        ell = -0.5 * torch.log(2 * math.pi * noise) - 0.5 * ((y - mean).square() + var) / noise
+        return ell.sum(0).mT

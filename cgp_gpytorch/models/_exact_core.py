@@ -1,0 +1,57 @@
+"""Exact GP regression on given targets: the piece shared by ``ExactGPPolicy`` and ``NGGP``."""
+
+from __future__ import annotations
+
+import torch
+from gpytorch import Module
+from gpytorch.distributions import MultivariateNormal
+from linear_operator.operators import DiagLinearOperator
+
+from .. import settings
+from .._linalg import psd_cholesky
+from ..mlls import exact_log_marginal
+from ._kernels import default_kernel
+
+__all__ = ["ExactGPCore"]
+
+
+class ExactGPCore(Module):
+    r"""D independent zero-mean GPs (one kernel each, batch ``[D]``) for targets ``[N, D]``.
+
+    :meth:`log_marginal` is :math:`\sum_d\log\mathcal N(\mathbf t_d\mid 0,\mathbf K_d+\sigma_d^2\mathbf I)`;
+    :meth:`posterior` is the exact predictive of the noise-free f at new inputs (marginal variances).
+    The noise lives in the likelihood and is passed in.
+    """
+
+    def __init__(self, num_inputs: int, num_outputs: int, *, lengthscale: float, outputscale: float,
+                 dtype: torch.dtype):
+        super().__init__()
+        self.covar_module = default_kernel(num_inputs, torch.Size([num_outputs]),
+                                           lengthscale=lengthscale, outputscale=outputscale, dtype=dtype)
+
+    def _jitter(self, dtype) -> float:
+        return settings.cholesky_jitter.for_dtype(dtype)
+
+    def log_marginal(self, x: torch.Tensor, targets: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """``x`` ``[N, Dx]``, ``targets`` ``[N, D]``, ``noise`` ``[D]`` or ``[1]`` → a scalar."""
+        d = targets.shape[-1]
+        k = self.covar_module(x.expand(d, *x.shape)).to_dense()
+        return exact_log_marginal(k, targets.mT, noise, jitter=self._jitter(x.dtype))
+
+    def posterior(self, train_x: torch.Tensor, targets: torch.Tensor, noise: torch.Tensor,
+                  x: torch.Tensor) -> MultivariateNormal:
+        """q(f(x)) given the training pairs: batch ``[D]``, event ``[n]``, diagonal covariance."""
+        d, n = targets.shape[-1], train_x.shape[0]
+        xt = train_x.expand(d, *train_x.shape)
+        xs = x.expand(d, *x.shape)
+        k_tt = self.covar_module(xt).to_dense()
+        k_ts = self.covar_module(xt, xs).to_dense()
+        k_ss = self.covar_module(xs, diag=True)
+        noise = noise.reshape(-1, 1, 1) if noise.numel() > 1 else noise.reshape(1, 1, 1)
+        eye = torch.eye(n, dtype=x.dtype, device=x.device)
+        chol = psd_cholesky(k_tt + noise * eye, jitter=self._jitter(x.dtype), what="K + σ²I")
+        w = torch.linalg.solve_triangular(chol, k_ts, upper=False)  # [D, N, n]
+        alpha = torch.linalg.solve_triangular(chol, targets.mT.unsqueeze(-1), upper=False)
+        mean = (w.mT @ alpha).squeeze(-1)
+        var = (k_ss - w.square().sum(-2)).clamp_min(1e-12)
+        return MultivariateNormal(mean, DiagLinearOperator(var))

@@ -1,0 +1,105 @@
+"""The sparse OMGP on given targets: the piece shared by ``SparseOMGP`` and ``CGPFlow``."""
+
+from __future__ import annotations
+
+import torch
+from gpytorch import Module
+from gpytorch.distributions import MultivariateNormal
+from gpytorch.means import ZeroMean
+from gpytorch.models import ApproximateGP
+
+from ..distributions import MixtureOfGPs
+from ..likelihoods import ComponentGaussianLikelihood
+from ..mlls import SparseOMGPBound
+from ..transforms import Standardizer
+from ..variational import (OMGPVariationalStrategy, initial_inducing_points, principal_order,
+                           sequential_responsibilities)
+from ._kernels import default_kernel
+
+__all__ = ["OMGPComponents", "OMGPBase"]
+
+INITIALISATIONS = ("sequential", "uniform", "random")
+
+
+class OMGPComponents(ApproximateGP):
+    """M sparse GPs (batch ``[M]``, one scaled-RBF kernel each) behind the OMGP strategy."""
+
+    def __init__(self, inducing_points: torch.Tensor, num_modes: int, num_outputs: int,
+                 num_data: int, *, lengthscale: float, outputscale: float,
+                 learn_inducing_locations: bool, learn_mixing_weights: bool, jitter: float | None):
+        strategy = OMGPVariationalStrategy(
+            self, inducing_points, num_modes, num_outputs, num_data,
+            learn_inducing_locations=learn_inducing_locations,
+            learn_mixing_weights=learn_mixing_weights, jitter=jitter,
+        )
+        super().__init__(strategy)
+        batch = torch.Size([num_modes])
+        self.mean_module = ZeroMean(batch_shape=batch)
+        self.covar_module = default_kernel(inducing_points.shape[-1], batch, lengthscale=lengthscale,
+                                           outputscale=outputscale, dtype=inducing_points.dtype)
+
+    def forward(self, x: torch.Tensor) -> MultivariateNormal:
+        return MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+class OMGPBase(Module):
+    """Components, their likelihood and the bound, operating on standardised inputs and on
+    whatever targets the owner gives (the actions for ``SparseOMGP``, the flow's latents for
+    ``CGPFlow``)."""
+
+    def __init__(self, train_inputs: torch.Tensor, num_outputs: int, output_transform: Standardizer,
+                 *, num_modes: int, num_inducing: int, inducing_points: torch.Tensor | None,
+                 lengthscale: float, outputscale: float, noise_std: float,
+                 learn_inducing_locations: bool, learn_mixing_weights: bool, jitter: float | None):
+        super().__init__()
+        if inducing_points is None:
+            inducing_points = initial_inducing_points(train_inputs, num_inducing)
+        self.gp = OMGPComponents(
+            inducing_points, num_modes, num_outputs, train_inputs.shape[0],
+            lengthscale=lengthscale, outputscale=outputscale,
+            learn_inducing_locations=learn_inducing_locations,
+            learn_mixing_weights=learn_mixing_weights, jitter=jitter,
+        )
+        self.likelihood = ComponentGaussianLikelihood(output_transform, noise_std=noise_std)
+        self.mll = SparseOMGPBound(self.likelihood, self.gp)
+
+    @property
+    def strategy(self) -> OMGPVariationalStrategy:
+        return self.gp.variational_strategy
+
+    @property
+    def num_modes(self) -> int:
+        return self.strategy.num_modes
+
+    @torch.no_grad()
+    def initialize(self, x: torch.Tensor, targets: torch.Tensor, method: str = "sequential",
+                   seed: int = 0) -> None:
+        """Set q(Z) deterministically (``"sequential"``), uniformly, or at random; then q(f̄)."""
+        strategy = self.strategy
+        m = strategy.num_modes
+        if method == "sequential" and m > 1:
+            kt = strategy.kernel_terms(x)
+            resp = sequential_responsibilities(kt, targets, self.likelihood.noise,
+                                               principal_order(x), m)
+        elif method == "random" and m > 1:
+            gen = torch.Generator().manual_seed(seed)
+            resp = torch.rand(x.shape[0], m, generator=gen, dtype=x.dtype)
+            resp = (resp / resp.sum(-1, keepdim=True)).to(x.device)
+        else:
+            resp = torch.full((x.shape[0], m), 1.0 / m, dtype=x.dtype, device=x.device)
+        strategy.responsibilities.copy_(resp)
+        if strategy.learn_mixing_weights:
+            strategy.mixing_weights.copy_(resp.mean(0))
+        strategy.update_inducing_distribution(x, targets, self.likelihood.noise)
+
+    def e_step(self, x: torch.Tensor, targets: torch.Tensor, *, max_iters: int = 100,
+               tol: float = 1e-6) -> list[float]:
+        """Closed-form E-step to convergence; returns the bound after each sweep."""
+        return self.strategy.e_step(x, targets, self.likelihood.noise, max_iters=max_iters, tol=tol)
+
+    def bound(self, x: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """The collapsed bound J_base (differentiable in hyperparameters, noise, inducing inputs)."""
+        return self.mll(x, targets)
+
+    def latent(self, x: torch.Tensor) -> MixtureOfGPs:
+        return MixtureOfGPs(self.gp(x), self.strategy.mixing_weights)

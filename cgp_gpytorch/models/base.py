@@ -1,0 +1,144 @@
+"""What every policy model shares: data handling, standardisation, ``predict``, save/load."""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, ClassVar
+
+import torch
+from gpytorch import Module
+
+from .._validation import as_matrix, check_training_data
+from ..transforms import Standardizer
+
+__all__ = ["PolicyModel"]
+
+
+class PolicyModel(Module):
+    """Base class of the policy models (``ExactGPPolicy``, ``SparseOMGP``, ``NGGP``, ``CGPFlow``).
+
+    Subclasses implement :meth:`latent` (standardised inputs → latent predictive), set
+    ``self.likelihood`` (latent predictive → policy distribution in user units) and
+    :meth:`objective` (the training objective on the training set), and declare
+    ``training_procedure`` (``"em"`` or ``"mle"``) and ``fit_defaults`` for :func:`cgp_gpytorch.fit`.
+
+    :param train_x: states ``[N, Dx]``.
+    :param train_y: actions ``[N, D]`` (``[N]`` means D = 1).
+    :param standardize: standardise inputs and outputs inside the model (recommended).
+    :param dtype: floating dtype (default: ``train_x``'s dtype for tensors, float64 otherwise).
+    :param device: device (default: ``train_x``'s).
+    :param seed: seeds every random choice the model makes (network initialisation, noise).
+    """
+
+    training_procedure: ClassVar[str] = "mle"
+    fit_defaults: ClassVar[dict[str, Any]] = {}
+
+    def __init__(self, train_x, train_y, *, standardize: bool = True,
+                 dtype: torch.dtype | None = None, device: torch.device | str | None = None,
+                 seed: int = 0):
+        super().__init__()
+        if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise TypeError(f"`dtype` must be a floating torch.dtype, got {dtype!r}.")
+        if dtype is None and not (isinstance(train_x, torch.Tensor) and train_x.is_floating_point()):
+            dtype = torch.float64
+        x, y = check_training_data(train_x, train_y, dtype=dtype, device=device)
+        if device is not None:
+            x, y = x.to(device), y.to(device)
+        self.register_buffer("train_x", x.clone())
+        self.register_buffer("train_y", y.clone())
+        self.x_transform = Standardizer(x, enabled=standardize)
+        self.y_transform = Standardizer(y, enabled=standardize)
+        self.seed = int(seed)
+        self._init_kwargs: dict[str, Any] = {"standardize": standardize, "seed": seed,
+                                             "dtype": x.dtype}
+
+    # ---------------------------------------------------------------- shapes and data
+    @property
+    def num_data(self) -> int:
+        return self.train_x.shape[0]
+
+    @property
+    def num_inputs(self) -> int:
+        return self.train_x.shape[1]
+
+    @property
+    def num_outputs(self) -> int:
+        return self.train_y.shape[1]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.train_x.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.train_x.device
+
+    @property
+    def train_inputs(self) -> torch.Tensor:
+        """Standardised training inputs ``[N, Dx]``."""
+        return self.x_transform(self.train_x)
+
+    @property
+    def train_targets(self) -> torch.Tensor:
+        """Standardised training targets ``[N, D]``."""
+        return self.y_transform(self.train_y)
+
+    def _remember(self, **kwargs) -> None:
+        """Record constructor arguments so that :func:`cgp_gpytorch.load` can rebuild the model."""
+        self._init_kwargs.update(kwargs)
+
+    def _check_x(self, x) -> torch.Tensor:
+        return as_matrix("x", x, dtype=self.dtype, device=self.device, columns=self.num_inputs)
+
+    # ---------------------------------------------------------------- the public contract
+    def latent(self, x: torch.Tensor):
+        """Latent predictive at standardised inputs ``[n, Dx]`` (subclasses)."""
+        raise NotImplementedError
+
+    def objective(self) -> torch.Tensor:
+        """The training objective (to maximise) on the training set (subclasses)."""
+        raise NotImplementedError
+
+    def __call__(self, x, *args, **kwargs):
+        """The latent GP distribution(s) at states ``x`` ``[n, Dx]`` (user units)."""
+        return self.latent(self.x_transform(self._check_x(x)), *args, **kwargs)
+
+    def predict(self, x, **kwargs) -> torch.distributions.Distribution:
+        """The policy p(a | s = x): a ``torch.distributions.Distribution`` with batch ``[n]`` and
+        event ``[D]``, in the user's units. Equals ``model.likelihood(model(x), x=x)``."""
+        x = self._check_x(x)
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                return self.likelihood(self(x, **kwargs), x=x)
+        finally:
+            self.train(was_training)
+
+    def parameter_groups(self, lr: float) -> list[dict]:
+        """Optimiser parameter groups for the M-step / MLE (subclasses may split learning rates)."""
+        return [{"params": [p for p in self.parameters() if p.requires_grad], "lr": lr}]
+
+    # ---------------------------------------------------------------- persistence
+    def snapshot(self) -> dict[str, torch.Tensor]:
+        """A deep copy of the state (parameters and buffers) to restore with :meth:`restore`."""
+        return {k: v.detach().clone() for k, v in self.state_dict().items()}
+
+    def restore(self, state: dict[str, torch.Tensor]) -> None:
+        self.load_state_dict(state)
+        self._after_state_change()
+
+    def _after_state_change(self) -> None:
+        """Hook: drop caches after parameters were replaced."""
+
+    def save(self, path) -> None:
+        """Write the model (class, constructor arguments, data and state) to ``path``."""
+        from ..serialization import save
+
+        save(self, path)
+
+    def _constructor_kwargs(self) -> dict[str, Any]:
+        return copy.copy(self._init_kwargs)
+
+    def extra_repr(self) -> str:
+        return f"N={self.num_data}, Dx={self.num_inputs}, D={self.num_outputs}"

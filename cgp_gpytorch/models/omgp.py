@@ -1,0 +1,113 @@
+"""The sparse Overlapping Mixture of GPs policy (the paper's OMGP baseline)."""
+
+from __future__ import annotations
+
+import torch
+
+from .._validation import check_positive_float, check_positive_int
+from ..distributions import MixtureOfGPs
+from ._omgp_base import INITIALISATIONS, OMGPBase
+from .base import PolicyModel
+
+__all__ = ["SparseOMGP"]
+
+
+class SparseOMGP(PolicyModel):
+    r"""Sparse OMGP policy: M sparse GPs over the state, each demonstration owned by one of them.
+
+    The predictive is the Gaussian mixture of the paper's Eq. (B.4). Trained by the EM-like loop:
+    the closed-form E-step (q(f̄), q(Z)) and an M-step of Adam on the collapsed bound
+    :math:`J_\mathrm{base}` (kernel hyperparameters, noise, inducing inputs).
+
+    :param train_x: states ``[N, Dx]``.
+    :param train_y: actions ``[N, D]``; the D outputs of one demonstration share its assignment.
+    :param num_modes: M, the number of GPs (>= 1).
+    :param num_inducing: P, inducing inputs per GP (default min(N, 50); at most N).
+    :param inducing_points: explicit initial inducing inputs ``[P, Dx]`` in user units (overrides P).
+    :param lengthscale: initial lengthscale θ of every component (standardised units; paper: 0.5).
+    :param outputscale: initial signal variance.
+    :param noise_std: initial noise σ (standardised units; paper: 0.05).
+    :param learn_inducing_locations: move the inducing inputs in the M-step.
+    :param learn_mixing_weights: set Π to its optimum in the E-step (else uniform).
+    :param init: q(Z) initialisation: ``"sequential"`` (deterministic, default), ``"uniform"``,
+        ``"random"`` (seeded by ``seed``).
+    :param jitter: Cholesky jitter for K_uu (default by dtype).
+    :param kwargs: ``standardize``, ``dtype``, ``device``, ``seed`` (see ``PolicyModel``).
+    """
+
+    training_procedure = "em"
+    fit_defaults = {"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9,
+                    "e_step_max_iters": 100, "e_step_tol": 1e-6}
+
+    def __init__(self, train_x, train_y, num_modes: int = 2, *, num_inducing: int | None = None,
+                 inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
+                 noise_std: float = 0.05, learn_inducing_locations: bool = True,
+                 learn_mixing_weights: bool = True, init: str = "sequential",
+                 jitter: float | None = None, **kwargs):
+        super().__init__(train_x, train_y, **kwargs)
+        base_kwargs = omgp_base_arguments(self, num_modes, num_inducing, inducing_points,
+                                          lengthscale, outputscale, noise_std, init)
+        self._remember(num_modes=num_modes, num_inducing=base_kwargs["num_inducing"],
+                       lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
+                       learn_inducing_locations=learn_inducing_locations,
+                       learn_mixing_weights=learn_mixing_weights, init=init, jitter=jitter)
+        self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform,
+                             learn_inducing_locations=learn_inducing_locations,
+                             learn_mixing_weights=learn_mixing_weights, jitter=jitter, **base_kwargs)
+        self.to(device=self.device, dtype=self.dtype)
+        self.base.initialize(self.train_inputs, self.train_targets, init, seed=self.seed)
+
+    @property
+    def likelihood(self):
+        return self.base.likelihood
+
+    @property
+    def responsibilities(self) -> torch.Tensor:
+        """q(Z): ``[N, M]``, rows sum to one."""
+        return self.base.strategy.responsibilities
+
+    @property
+    def mixing_weights(self) -> torch.Tensor:
+        """Π: ``[M]``."""
+        return self.base.strategy.mixing_weights
+
+    def e_step(self, *, max_iters: int = 100, tol: float = 1e-6) -> list[float]:
+        return self.base.e_step(self.train_inputs, self.train_targets, max_iters=max_iters, tol=tol)
+
+    def objective(self) -> torch.Tensor:
+        return self.base.bound(self.train_inputs, self.train_targets)
+
+    def latent(self, x: torch.Tensor) -> MixtureOfGPs:
+        """q(f^{(m)}(x)) for every component, with Π, at standardised inputs ``[n, Dx]``."""
+        return self.base.latent(x)
+
+    def _after_state_change(self) -> None:
+        self.base.strategy.clear_cache()
+
+
+def omgp_base_arguments(model: PolicyModel, num_modes, num_inducing, inducing_points,
+                        lengthscale, outputscale, noise_std, init) -> dict:
+    """Validate the OMGP-base arguments of a model (shared by SparseOMGP and CGPFlow)."""
+    num_modes = check_positive_int("num_modes", num_modes)
+    if num_modes > model.num_data:
+        raise ValueError(f"`num_modes` ({num_modes}) cannot exceed the number of data points ({model.num_data}).")
+    if init not in INITIALISATIONS:
+        raise ValueError(f"`init` must be one of {INITIALISATIONS}, got {init!r}.")
+    if inducing_points is not None:
+        z = model._check_x(inducing_points)
+        inducing = model.x_transform(z)
+        num_inducing = z.shape[0]
+    else:
+        inducing = None
+        num_inducing = min(model.num_data, 50) if num_inducing is None else num_inducing
+    num_inducing = check_positive_int("num_inducing", num_inducing)
+    if num_inducing > model.num_data:
+        raise ValueError(
+            f"`num_inducing` ({num_inducing}) cannot exceed the number of data points ({model.num_data})."
+        )
+    return {
+        "num_modes": num_modes, "num_inducing": num_inducing, "inducing_points": inducing,
+        "lengthscale": check_positive_float("lengthscale", lengthscale),
+        "outputscale": check_positive_float("outputscale", outputscale),
+        "noise_std": check_positive_float("noise_std", noise_std),
+    }

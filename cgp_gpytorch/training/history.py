@@ -1,0 +1,39 @@
+"""What :func:`cgp_gpytorch.fit` returns: the record of a training run."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+__all__ = ["History"]
+
+
+@dataclass
+class History:
+    """Per-step and per-round records of a training run.
+
+    :ivar objective: the training objective after every optimiser step (the M-step bound for EM
+        models, the log marginal likelihood for MLE models), standardised units.
+    :ivar e_step_bounds: for EM models, the bound after each E-step sweep, one list per round.
+    :ivar round_seconds: wall time of each round (EM) or of each decay period (MLE).
+    :ivar round_objective: the objective at the end of each round.
+    :ivar learning_rates: the learning rate of each round.
+    :ivar extras: model-specific per-round records (e.g. the flows' NFE).
+    :ivar total_seconds: wall time of the whole run.
+    :ivar stopped_early: why training ended before the schedule, if it did.
+    """
+
+    objective: list[float] = field(default_factory=list)
+    e_step_bounds: list[list[float]] = field(default_factory=list)
+    round_seconds: list[float] = field(default_factory=list)
+    round_objective: list[float] = field(default_factory=list)
+    learning_rates: list[float] = field(default_factory=list)
+    extras: dict[str, list] = field(default_factory=dict)
+    total_seconds: float = 0.0
+    best_round: int | None = None
+    stopped_early: str | None = None
+
+    def record_extra(self, name: str, value) -> None:
+        self.extras.setdefault(name, []).append(value)
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,196 @@
+"""The training loops behind :func:`cgp_gpytorch.fit`: the EM-like loop of the paper's
+Algorithm 1 and plain maximum likelihood, both with Adam, learning-rate decay, jitter retries,
+last-good-state recovery, a tqdm progress bar and optional checkpoints."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from .. import settings
+from .._validation import check_positive_float, check_positive_int
+from ..errors import FittingError, NumericalError, SolverError
+from .history import History
+
+__all__ = ["fit"]
+
+_RECOVERABLE = (NumericalError, torch.linalg.LinAlgError)
+
+try:  # GPyTorch raises NotPSDError from linear_operator
+    from linear_operator.utils.errors import NotPSDError
+
+    _RECOVERABLE = (*_RECOVERABLE, NotPSDError)
+except ImportError:  # pragma: no cover
+    pass
+
+
+def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: int | None = None,
+        lr: float | None = None, lr_decay: float | None = None, decay_every: int | None = None,
+        e_step_max_iters: int | None = None, e_step_tol: float | None = None,
+        progress: bool = True, checkpoint: str | None = None, keep_best: bool = True,
+        callback=None) -> History:
+    """Train ``model`` in place with the paper's schedule (its ``fit_defaults``) unless overridden.
+
+    EM models (``SparseOMGP``, ``CGPFlow``) run ``rounds`` rounds of: E-step to convergence, then
+    ``m_steps`` Adam steps on the bound at learning rate ``lr · lr_decay**round``.
+    MLE models (``ExactGPPolicy``, ``NGGP``) run ``steps`` Adam steps, multiplying the learning
+    rate by ``lr_decay`` every ``decay_every`` steps.
+
+    :param progress: show a tqdm progress bar.
+    :param checkpoint: a path; the model is saved there after every round.
+    :param keep_best: end on the state with the best objective seen at the end of a round.
+    :param callback: called as ``callback(model, history)`` after every round.
+    :return: a :class:`~cgp_gpytorch.training.History`.
+    :raises FittingError: (or a subclass) if training cannot continue; the model then holds its
+        last good state.
+    """
+    procedure = getattr(model, "training_procedure", None)
+    if procedure not in ("em", "mle"):
+        raise TypeError(f"`model` must be a cgp_gpytorch policy model, got {type(model).__name__}.")
+    opts: dict[str, Any] = dict(model.fit_defaults)
+    given = {"rounds": rounds, "m_steps": m_steps, "steps": steps, "lr": lr, "lr_decay": lr_decay,
+             "decay_every": decay_every, "e_step_max_iters": e_step_max_iters,
+             "e_step_tol": e_step_tol}
+    unknown = [k for k, v in given.items() if v is not None and k not in opts]
+    if unknown:
+        raise ValueError(f"{type(model).__name__} is trained by {procedure}; it has no {unknown} option(s).")
+    opts.update({k: v for k, v in given.items() if v is not None})
+    for key in ("rounds", "m_steps", "steps", "decay_every", "e_step_max_iters"):
+        if key in opts:
+            opts[key] = check_positive_int(key, opts[key], minimum=0 if key != "decay_every" else 1)
+    opts["lr"] = check_positive_float("lr", opts["lr"])
+    opts["lr_decay"] = check_positive_float("lr_decay", opts["lr_decay"])
+    trainer = _Trainer(model, opts, progress, checkpoint, keep_best, callback)
+    return trainer.run()
+
+
+class _Trainer:
+    def __init__(self, model, opts, progress, checkpoint, keep_best, callback):
+        self.model, self.opts = model, opts
+        self.progress, self.checkpoint = progress, checkpoint
+        self.keep_best, self.callback = keep_best, callback
+        self.history = History()
+        self.best: tuple[float, dict] | None = None
+
+    # ------------------------------------------------------------------ schedule
+    def run(self) -> History:
+        model, opts = self.model, self.opts
+        if model.training_procedure == "em":
+            periods = [(r, opts["m_steps"]) for r in range(opts["rounds"])]
+        else:
+            total, every = opts["steps"], opts["decay_every"]
+            periods = [(r, min(every, total - r * every)) for r in range(math.ceil(total / every))]
+        start = time.perf_counter()
+        model.train()
+        bar = tqdm(total=sum(n for _, n in periods), disable=not self.progress,
+                   desc=f"fit {type(model).__name__}", leave=False)
+        try:
+            for index, num_steps in periods:
+                self._period(index, num_steps, bar)
+        except KeyboardInterrupt:
+            # keep what was trained: _finish() restores the best state before the interrupt propagates
+            self.history.stopped_early = "interrupted"
+            raise
+        finally:
+            bar.close()
+            self._finish()
+            self.history.total_seconds = time.perf_counter() - start
+        return self.history
+
+    def _period(self, index: int, num_steps: int, bar) -> None:
+        model, opts, history = self.model, self.opts, self.history
+        t0 = time.perf_counter()
+        lr = opts["lr"] * opts["lr_decay"] ** index
+        history.learning_rates.append(lr)
+        if model.training_procedure == "em":
+            with torch.no_grad():
+                history.e_step_bounds.append(self._guard(lambda: model.e_step(
+                    max_iters=opts["e_step_max_iters"], tol=opts["e_step_tol"])))
+        optimizer = torch.optim.Adam(model.parameter_groups(lr))
+        last_good = model.snapshot()
+        value = float("nan")
+        for step in range(num_steps):
+            value = self._step(optimizer, last_good, index, step)
+            if step % 10 == 9:
+                last_good = model.snapshot()
+            bar.update(1)
+            bar.set_postfix(objective=f"{value:.4g}", refresh=False)
+        if hasattr(model, "round_extras"):
+            for name, val in model.round_extras().items():
+                history.record_extra(name, val)
+        history.round_seconds.append(time.perf_counter() - t0)
+        history.round_objective.append(value)
+        if self.keep_best and math.isfinite(value) and (self.best is None or value > self.best[0]):
+            self.best = (value, model.snapshot())
+            history.best_round = index
+        if self.checkpoint:
+            model.save(self.checkpoint)
+        if self.callback is not None:
+            self.callback(model, history)
+
+    def _step(self, optimizer, last_good, index, step) -> float:
+        model = self.model
+        tries = settings.max_jitter_tries.value()
+        for attempt in range(tries + 1):
+            optimizer.zero_grad(set_to_none=True)
+            try:
+                objective = model.objective()
+                if not torch.isfinite(objective):
+                    raise NumericalError(
+                        f"the objective became {float(objective)} at round {index}, step {step}. "
+                        "Lower the learning rate (lr=...), use dtype=torch.float64, or raise the initial noise."
+                    )
+                (-objective / model.num_data).backward()
+                if any(p.grad is not None and not torch.isfinite(p.grad).all()
+                       for p in model.parameters()):
+                    raise NumericalError(
+                        f"a gradient became NaN/Inf at round {index}, step {step}. "
+                        "Lower the learning rate (lr=...) or use dtype=torch.float64."
+                    )
+            except _RECOVERABLE as err:
+                model.restore(last_good)
+                if attempt == tries or not _raise_jitter(model):
+                    raise NumericalError(f"{err} (training stopped; the model holds its last good state)") from err
+                continue
+            except SolverError:
+                model.restore(last_good)
+                raise
+            optimizer.step()
+            value = float(objective.detach())
+            self.history.objective.append(value)
+            return value
+        raise FittingError("unreachable")  # pragma: no cover
+
+    def _guard(self, fn):
+        """Run an E-step; on a numerical failure retry with more jitter."""
+        for attempt in range(settings.max_jitter_tries.value() + 1):
+            try:
+                return fn()
+            except _RECOVERABLE as err:
+                if attempt == settings.max_jitter_tries.value() or not _raise_jitter(self.model):
+                    raise NumericalError(f"{err} (during the E-step)") from err
+        return None  # pragma: no cover
+
+    def _finish(self) -> None:
+        model = self.model
+        if self.best is not None:
+            model.restore(self.best[1])
+        if model.training_procedure == "em":
+            with torch.no_grad():
+                model.e_step(max_iters=self.opts["e_step_max_iters"], tol=self.opts["e_step_tol"])
+        model.eval()
+
+
+def _raise_jitter(model) -> bool:
+    """Multiply every OMGP strategy's jitter by 10; False if the model has none to raise."""
+    raised = False
+    for module in model.modules():
+        if hasattr(module, "base_strategy") and hasattr(module, "jitter"):
+            module.jitter *= 10.0
+            module.base_strategy.jitter_val = module.jitter
+            raised = True
+    return raised

@@ -1,0 +1,161 @@
+r"""The closed-form algebra of the sparse OMGP (Titsias-style variational bound), shared by the
+E-step (:mod:`.omgp_strategy`) and the M-step objective (:mod:`cgp_gpytorch.mlls`).
+
+Notation (one component m; the D output dimensions share the kernel and the assignment):
+
+* :math:`\mathbf K_m = \mathbf K^{(m)}_{\bar X\bar X} = \mathbf L_m \mathbf L_m^\top` ``[M, P, P]``,
+  :math:`\tilde{\mathbf A}_m = \mathbf L_m^{-1}\mathbf K^{(m)}_{\bar X X}` ``[M, P, N]``,
+* :math:`\lambda_{mn} = k_m(\mathbf x_n,\mathbf x_n) - \|\tilde{\mathbf a}_{mn}\|^2` ``[M, N]``,
+* :math:`\mathbf B_m = \operatorname{diag}(r_{nm}/\sigma^2)` with responsibilities :math:`r_{nm} = q(z_{nm}=1)`,
+* :math:`\tilde{\mathbf Q}_m = \mathbf I + \tilde{\mathbf A}_m\mathbf B_m\tilde{\mathbf A}_m^\top
+  = \mathbf L_m^{-1}\mathbf Q_m\mathbf L_m^{-\top}` (the paper's :math:`\mathbf Q_L` whitened),
+  :math:`\tilde{\mathbf Q}_m = \mathbf R_m\mathbf R_m^\top`,
+* :math:`\tilde{\mathbf c}_m = \tilde{\mathbf A}_m\mathbf B_m\mathbf Y` ``[M, P, D]``,
+  :math:`\mathbf v_m = \mathbf R_m^{-1}\tilde{\mathbf c}_m`.
+
+The bound is the Jensen bound of the paper's Eq. (11) with the conditional
+:math:`p(\mathbf f\mid\bar{\mathbf f})` integrated exactly (Titsias 2009), so it is a lower bound of
+the exact OMGP marginal likelihood and equals the exact GP marginal likelihood at M = 1, r = 1,
+:math:`\bar X = X`:
+
+.. math::
+    J(q(\bar f), q(Z)) = \sum_{nm} r_{nm}\,\mathbb E_{q(f^{(m)}_n)}\log\mathcal N(\mathbf y_n\mid
+    \mathbf f^{(m)}_n,\sigma^2\mathbf I) - \sum_{m,d}\mathrm{KL}(q(\bar f^{(m)}_d)\,\|\,p(\bar f^{(m)}_d))
+    - \mathrm{KL}(q(Z)\,\|\,p(Z)).
+
+The optimal :math:`q(\bar f^{(m)}_d)` given q(Z) (whitened, :math:`\bar f = \mathbf L\mathbf u`) is
+:math:`\mathcal N(\mathbf u\mid\tilde{\mathbf Q}_m^{-1}\tilde{\mathbf c}_{md},\ \tilde{\mathbf Q}_m^{-1})`,
+which in unwhitened form is the paper's Eq. (B.1) with :math:`\mathbf B = \operatorname{diag}(r/\sigma^2)`.
+Substituting it gives the collapsed bound (the M-step objective)
+
+.. math::
+    J^*(q(Z)) = \sum_m\Big[-D\log|\mathbf R_m| - \tfrac D2\sum_n r_{nm}\log 2\pi\sigma^2
+    - \tfrac12\sum_{nd}\frac{r_{nm}}{\sigma^2}y_{nd}^2 + \tfrac12\|\mathbf v_m\|^2
+    - \tfrac D2\sum_n\frac{r_{nm}}{\sigma^2}\lambda_{mn}\Big] - \mathrm{KL}(q(Z)\,\|\,p(Z)),
+
+which is :math:`\sum_{md}\log\mathcal N(\mathbf y_d\mid 0, \mathbf K_{X\bar X}\mathbf K^{-1}\mathbf K_{\bar XX}
++ \mathbf B_m^{-1}) + \tfrac D2\sum_{nm}\log(2\pi\sigma^2/r_{nm}) - \tfrac D2\sum_{nm}r_{nm}\log 2\pi\sigma^2 - \dots`
+written so that it stays finite as :math:`r_{nm}\to 0`. (The ``+ D/2 Σ log(σ²/r)`` normaliser term
+is the one a public OMGP implementation drops, which makes its bound diverge when σ is learned.)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .._linalg import psd_cholesky
+
+__all__ = ["KernelTerms", "kernel_terms", "kernel_matrices", "posterior_terms", "collapsed_bound",
+           "expected_log_likelihood", "assignment_kl"]
+
+
+@dataclass
+class KernelTerms:
+    """Kernel quantities that depend on hyperparameters and inducing inputs only."""
+
+    chol_uu: torch.Tensor  # [M, P, P]
+    a: torch.Tensor  # [M, P, N]   L^{-1} K_uf
+    lam: torch.Tensor  # [M, N]     diag(K_ff - Q_ff) >= 0
+
+
+def kernel_terms(kernel, inducing_points: torch.Tensor, x: torch.Tensor, jitter: float) -> KernelTerms:
+    """Per-point kernel quantities (for the E-step) of a batch-[M] ``kernel`` at inducing inputs
+    ``[M, P, Dx]`` and data ``[N, Dx]``."""
+    k_uu, k_uf, k_ff_diag = kernel_matrices(kernel, inducing_points, x)
+    chol = psd_cholesky(k_uu, jitter=jitter, what="The inducing-point covariance K_uu")
+    a = torch.linalg.solve_triangular(chol, k_uf, upper=False)
+    lam = (k_ff_diag - a.square().sum(-2)).clamp_min(0.0)
+    return KernelTerms(chol, a, lam)
+
+
+@dataclass
+class PosteriorTerms:
+    """Closed-form optimal q(f̄) given q(Z), in whitened coordinates."""
+
+    chol_q: torch.Tensor  # [M, P, P]  R, with Q̃ = R R^T
+    v: torch.Tensor  # [M, P, D]  R^{-1} c̃
+    b: torch.Tensor  # [M, N]     r_nm / σ²
+
+    @property
+    def whitened_mean(self) -> torch.Tensor:
+        """Optimal whitened mean Q̃^{-1} c̃ ``[M, P, D]``."""
+        return torch.linalg.solve_triangular(self.chol_q.mT, self.v, upper=True)
+
+    def whitened_covariance_cholesky(self) -> torch.Tensor:
+        """Lower Cholesky factor of the optimal whitened covariance Q̃^{-1} ``[M, P, P]``."""
+        cov = torch.cholesky_inverse(self.chol_q)
+        return torch.linalg.cholesky(0.5 * (cov + cov.mT))
+
+
+def posterior_terms(kt: KernelTerms, responsibilities: torch.Tensor, y: torch.Tensor,
+                    noise: torch.Tensor) -> PosteriorTerms:
+    """Optimal q(f̄) given responsibilities ``[N, M]``, targets ``[N, D]`` and noise variance σ²."""
+    b = responsibilities.mT / noise  # [M, N]
+    ab = kt.a * b.unsqueeze(-2)  # [M, P, N]
+    eye = torch.eye(kt.a.shape[-2], dtype=y.dtype, device=y.device)
+    q = eye + ab @ kt.a.mT
+    chol_q = psd_cholesky(q, jitter=0.0, what="The whitened posterior precision I + A B Aᵀ")
+    v = torch.linalg.solve_triangular(chol_q, ab @ y, upper=False)
+    return PosteriorTerms(chol_q, v, b)
+
+
+def assignment_kl(responsibilities: torch.Tensor, mixing_weights: torch.Tensor) -> torch.Tensor:
+    r""":math:`\mathrm{KL}(q(Z)\,\|\,p(Z)) = \sum_{nm} r_{nm}\log(r_{nm}/\Pi_m)`, with 0 log 0 = 0."""
+    r = responsibilities
+    return torch.special.xlogy(r, r).sum() - (r * mixing_weights.clamp_min(1e-300).log()).sum()
+
+
+def kernel_matrices(kernel, inducing_points: torch.Tensor, x: torch.Tensor):
+    """``K_uu`` ``[M, P, P]``, ``K_uf`` ``[M, P, N]`` and ``diag K_ff`` ``[M, N]`` of a batch-[M] kernel."""
+    xb = x.expand(inducing_points.shape[0], *x.shape)
+    return (kernel(inducing_points).to_dense(), kernel(inducing_points, xb).to_dense(),
+            kernel(xb, diag=True))
+
+
+def collapsed_bound(k_uu: torch.Tensor, k_uf: torch.Tensor, k_ff_diag: torch.Tensor,
+                    responsibilities: torch.Tensor, mixing_weights: torch.Tensor, y: torch.Tensor,
+                    noise: torch.Tensor, jitter: float) -> torch.Tensor:
+    r"""The collapsed sparse OMGP bound :math:`J^*` (a scalar); see the module docstring.
+
+    Evaluated through the unwhitened statistics :math:`\mathbf S_m = \mathbf K_{\bar XX}\mathbf B_m
+    \mathbf K_{X\bar X}` ``[M, P, P]`` and :math:`\mathbf c_m = \mathbf K_{\bar XX}\mathbf B_m\mathbf Y`
+    ``[M, P, D]``, which needs no ``[P, N]`` triangular solve (the M-step's hot path):
+    :math:`\log|\tilde{\mathbf Q}| = \log|\mathbf K + \mathbf S| - \log|\mathbf K|`,
+    :math:`\|\mathbf v\|^2 = \mathbf c^\top(\mathbf K + \mathbf S)^{-1}\mathbf c` and
+    :math:`\sum_n B_n\lambda_n = \sum_n B_n k_{nn} - \operatorname{tr}(\mathbf K^{-1}\mathbf S)`.
+    """
+    d = y.shape[-1]
+    r = responsibilities
+    k_uu = k_uu + jitter * torch.eye(k_uu.shape[-1], dtype=k_uu.dtype, device=k_uu.device)
+    chol_uu = psd_cholesky(k_uu, jitter=0.0, what="The inducing-point covariance K_uu")
+    b = r.mT / noise  # [M, N]
+    kb = k_uf * b.unsqueeze(-2)  # [M, P, N]
+    stat = kb @ k_uf.mT  # [M, P, P]
+    chol_q = psd_cholesky(k_uu + stat, jitter=0.0, what="K_uu + K_uf B K_fu")
+    v = torch.linalg.solve_triangular(chol_q, kb @ y, upper=False)  # [M, P, D]
+    log_det = (chol_q.diagonal(dim1=-2, dim2=-1).log().sum()
+               - chol_uu.diagonal(dim1=-2, dim2=-1).log().sum())
+    trace = (b * k_ff_diag).sum() - torch.cholesky_solve(stat, chol_uu).diagonal(
+        dim1=-2, dim2=-1).sum()
+    fit = (b * y.square().sum(-1)).sum() - v.square().sum()
+    normaliser = r.sum() * torch.log(2 * math.pi * noise)
+    return (-d * log_det - 0.5 * d * normaliser - 0.5 * fit - 0.5 * d * trace
+            - assignment_kl(r, mixing_weights)).reshape(())
+
+
+def expected_log_likelihood(kt: KernelTerms, whitened_mean: torch.Tensor,
+                            whitened_chol: torch.Tensor, y: torch.Tensor,
+                            noise: torch.Tensor) -> torch.Tensor:
+    r""":math:`\mathbb E_{q(f^{(m)}_n)}\log\mathcal N(\mathbf y_n\mid\mathbf f^{(m)}_n,\sigma^2\mathbf I)`
+    summed over the D outputs, ``[N, M]``, for a whitened q(f̄) with mean ``[M, P, D]`` and
+    covariance Cholesky factor ``[M, P, P]`` (shared by the D outputs).
+    """
+    d = y.shape[-1]
+    mean = kt.a.mT @ whitened_mean  # [M, N, D]
+    var = (whitened_chol.mT @ kt.a).square().sum(-2) + kt.lam  # [M, N]
+    sq = (y.unsqueeze(0) - mean).square().sum(-1)  # [M, N]
+    ell = -0.5 * d * torch.log(2 * math.pi * noise) - 0.5 * (sq + d * var) / noise
+    return ell.mT

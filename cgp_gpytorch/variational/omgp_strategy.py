@@ -1,0 +1,190 @@
+"""The sparse Overlapping Mixture of GPs as a GPyTorch variational strategy."""
+
+from __future__ import annotations
+
+import torch
+from gpytorch import Module
+from gpytorch.variational import CholeskyVariationalDistribution, VariationalStrategy
+
+from .. import settings
+from .._validation import check_positive_int
+from . import _omgp_math as om
+
+__all__ = ["OMGPVariationalStrategy"]
+
+
+class OMGPVariationalStrategy(Module):
+    r"""M sparse GPs that share their inputs, each data point owned by one of them.
+
+    Wraps a whitened :class:`gpytorch.variational.VariationalStrategy` whose variational
+    distribution is batched over ``[D, M]`` (D outputs, M components; the D outputs of a component
+    share its kernel and its covariance), and adds
+
+    * ``responsibilities`` — q(Z) as an ``[N, M]`` buffer, :math:`r_{nm} = q(z_{nm} = 1)`;
+    * ``mixing_weights`` — the prior :math:`\Pi` as an ``[M]`` buffer (constant over inputs);
+    * the closed-form E-step of the paper's Appendix B (each update is the exact optimum of its
+      factor, so the bound never decreases) and the collapsed bound :math:`J^*` used by the M-step.
+
+    The math is in :mod:`cgp_gpytorch.variational._omgp_math`. Calling the strategy on ``x``
+    ``[n, Dx]`` returns q(f(x)): a :class:`gpytorch.distributions.MultivariateNormal` with batch
+    shape ``[D, M]`` and event shape ``[n]``.
+
+    :param model: the :class:`gpytorch.models.ApproximateGP` holding ``covar_module`` (batch ``[M]``).
+    :param inducing_points: ``[P, Dx]`` (copied to every component) or ``[M, P, Dx]``.
+    :param num_modes: M.
+    :param num_outputs: D.
+    :param num_data: N, the size of q(Z).
+    :param learn_inducing_locations: whether the M-step moves the inducing inputs.
+    :param learn_mixing_weights: whether the E-step sets :math:`\Pi` to its optimum
+        :math:`\Pi_m = \frac1N\sum_n r_{nm}`; otherwise it stays uniform.
+    :param jitter: diagonal jitter for :math:`\mathbf K_{\bar X\bar X}` (default by dtype, see
+        :class:`cgp_gpytorch.settings.cholesky_jitter`).
+    """
+
+    def __init__(self, model, inducing_points: torch.Tensor, num_modes: int, num_outputs: int,
+                 num_data: int, *, learn_inducing_locations: bool = True,
+                 learn_mixing_weights: bool = True, jitter: float | None = None):
+        super().__init__()
+        m = check_positive_int("num_modes", num_modes)
+        d = check_positive_int("num_outputs", num_outputs)
+        n = check_positive_int("num_data", num_data)
+        if inducing_points.dim() == 2:
+            inducing_points = inducing_points.expand(m, *inducing_points.shape)
+        if inducing_points.dim() != 3 or inducing_points.shape[0] != m:
+            raise ValueError(
+                f"`inducing_points` must have shape [P, Dx] or [{m}, P, Dx], got {list(inducing_points.shape)}."
+            )
+        num_inducing = inducing_points.shape[-2]
+        dtype = inducing_points.dtype
+        self.jitter = float(jitter) if jitter is not None else settings.cholesky_jitter.for_dtype(dtype)
+        variational = CholeskyVariationalDistribution(num_inducing, batch_shape=torch.Size([d, m]))
+        self.base_strategy = VariationalStrategy(
+            model, inducing_points.clone(), variational,
+            learn_inducing_locations=learn_inducing_locations, jitter_val=self.jitter,
+        )
+        self.learn_mixing_weights = bool(learn_mixing_weights)
+        self.register_buffer("responsibilities", torch.full((n, m), 1.0 / m, dtype=dtype))
+        self.register_buffer("mixing_weights", torch.full((m,), 1.0 / m, dtype=dtype))
+
+    # ------------------------------------------------------------------ shapes and GPyTorch API
+    @property
+    def model(self):
+        return self.base_strategy.model
+
+    @property
+    def inducing_points(self) -> torch.Tensor:
+        """Inducing inputs :math:`\\bar X` ``[M, P, Dx]``."""
+        return self.base_strategy.inducing_points
+
+    @property
+    def num_modes(self) -> int:
+        return self.mixing_weights.shape[0]
+
+    @property
+    def num_outputs(self) -> int:
+        return self.base_strategy._variational_distribution.variational_mean.shape[0]
+
+    def __call__(self, x: torch.Tensor, prior: bool = False, **kwargs):
+        """q(f(x)) (or the prior with ``prior=True``): batch ``[D, M]``, event ``[n]``."""
+        return self.base_strategy(x, prior=prior, **kwargs)
+
+    def kl_divergence(self) -> torch.Tensor:
+        r""":math:`\mathrm{KL}(q(\bar f^{(m)}_d)\,\|\,p(\bar f^{(m)}_d))`, ``[D, M]``."""
+        return self.base_strategy.kl_divergence()
+
+    def clear_cache(self) -> None:
+        """Forget GPyTorch's cached Cholesky factors (after hyperparameters or q(f̄) changed)."""
+        self.base_strategy._clear_cache()
+
+    # ------------------------------------------------------------------ closed-form pieces
+    def kernel_terms(self, x: torch.Tensor) -> om.KernelTerms:
+        """Kernel quantities at standardised inputs ``x`` ``[N, Dx]``."""
+        return om.kernel_terms(self.model.covar_module, self.inducing_points, x, self.jitter)
+
+    def whitened_inducing_distribution(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Current q(f̄) in whitened form: mean ``[M, P, D]``, covariance Cholesky ``[M, P, P]``."""
+        vd = self.base_strategy._variational_distribution
+        mean = vd.variational_mean.permute(1, 2, 0)
+        chol = vd.chol_variational_covar[0].tril()
+        return mean, chol
+
+    @torch.no_grad()
+    def set_inducing_distribution(self, pt: om.PosteriorTerms) -> None:
+        """Write a whitened q(f̄) (from :func:`_omgp_math.posterior_terms`) into the base strategy."""
+        vd = self.base_strategy._variational_distribution
+        mean = pt.whitened_mean.permute(2, 0, 1)  # [D, M, P]
+        chol = pt.whitened_covariance_cholesky()
+        vd.variational_mean.copy_(mean)
+        vd.chol_variational_covar.copy_(chol.expand_as(vd.chol_variational_covar))
+        self.base_strategy.variational_params_initialized.fill_(1)
+        self.clear_cache()
+
+    def collapsed_bound(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """:math:`J^*` with q(f̄) at its optimum for the current q(Z) (the M-step objective)."""
+        k_uu, k_uf, k_ff_diag = om.kernel_matrices(self.model.covar_module, self.inducing_points, x)
+        return om.collapsed_bound(k_uu, k_uf, k_ff_diag, self.responsibilities,
+                                  self.mixing_weights, y, noise, self.jitter)
+
+    def elbo(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
+             kt: om.KernelTerms | None = None) -> torch.Tensor:
+        """The uncollapsed bound J(q(f̄), q(Z)) at the stored q(f̄) and q(Z)."""
+        kt = kt if kt is not None else self.kernel_terms(x)
+        mean, chol = self.whitened_inducing_distribution()
+        ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
+        kl_f = _whitened_kl(mean, chol)
+        return (self.responsibilities * ell).sum() - kl_f - om.assignment_kl(
+            self.responsibilities, self.mixing_weights)
+
+    # ------------------------------------------------------------------ E-step
+    @torch.no_grad()
+    def update_inducing_distribution(self, x, y, noise, kt: om.KernelTerms | None = None):
+        """q(f̄) ← its exact optimum given q(Z) (paper Eq. B.1). Returns the bound after it."""
+        kt = kt if kt is not None else self.kernel_terms(x)
+        self.set_inducing_distribution(om.posterior_terms(kt, self.responsibilities, y, noise))
+        return self.collapsed_bound(x, y, noise)
+
+    @torch.no_grad()
+    def update_responsibilities(self, x, y, noise, kt: om.KernelTerms | None = None) -> None:
+        r"""q(Z) ← its exact optimum given q(f̄) (paper Eq. B.2):
+        :math:`r_{nm} \propto \Pi_m \exp\mathbb E_{q(f^{(m)}_n)}\log\mathcal N(\mathbf y_n\mid\mathbf f^{(m)}_n,\sigma^2)`;
+        then :math:`\Pi` ← its optimum if ``learn_mixing_weights``.
+        """
+        kt = kt if kt is not None else self.kernel_terms(x)
+        mean, chol = self.whitened_inducing_distribution()
+        ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
+        self.responsibilities.copy_(_softmax_with_prior(ell, self.mixing_weights))
+        if self.learn_mixing_weights:
+            self.mixing_weights.copy_(self.responsibilities.mean(0))
+
+    @torch.no_grad()
+    def e_step(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor, *,
+               max_iters: int = 100, tol: float = 1e-6) -> list[float]:
+        """Alternate the two updates until the bound changes by less than ``tol`` (relative).
+
+        Ends on a q(f̄) update, so q(f̄) is optimal for the final q(Z). Returns the bound after each
+        sweep (non-decreasing up to round-off).
+        """
+        kt = self.kernel_terms(x)
+        bounds = [float(self.update_inducing_distribution(x, y, noise, kt))]
+        for _ in range(max_iters):
+            self.update_responsibilities(x, y, noise, kt)
+            bounds.append(float(self.update_inducing_distribution(x, y, noise, kt)))
+            if abs(bounds[-1] - bounds[-2]) <= tol * (1.0 + abs(bounds[-1])):
+                break
+        return bounds
+
+
+def _softmax_with_prior(ell: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    logits = ell + weights.clamp_min(1e-300).log()
+    return torch.softmax(logits, dim=-1)
+
+
+def _whitened_kl(mean: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    r""":math:`\sum_{m,d}\mathrm{KL}(\mathcal N(\mathbf m_{md}, \mathbf S_m)\,\|\,\mathcal N(0, \mathbf I))`
+    for mean ``[M, P, D]`` and covariance Cholesky ``[M, P, P]``."""
+    d = mean.shape[-1]
+    p = mean.shape[-2]
+    trace = chol.square().sum((-2, -1))
+    log_det = 2 * chol.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1)
+    quad = mean.square().sum((-2, -1))
+    return (0.5 * (d * (trace - p - log_det)) + 0.5 * quad).sum()

@@ -1,0 +1,27 @@
+"""Helpers shared by the flow tests (imported as a plain module; not collected by pytest)."""
+
+from __future__ import annotations
+
+import torch
+
+from cgp_gpytorch.flows import ConditionalODEFlow
+
+torch.set_num_threads(1)
+
+DT = torch.float64
+
+
+def randomize_(module: torch.nn.Module, std: float = 0.5, seed: int = 0) -> torch.nn.Module:
+    """Overwrite every parameter with N(0, std^2) draws (far from the near-identity init)."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen, dtype=p.dtype) * std)
+    return module
+
+
+def random_flow(dim: int, context_dim: int = 1, *, hidden=(16, 16), std=0.5, seed=0, **kw):
+    """A float64 flow whose weights are random N(0, std^2)."""
+    torch.manual_seed(seed)
+    flow = ConditionalODEFlow(dim, context_dim, hidden_dims=hidden, **kw).to(DT)
+    return randomize_(flow, std=std, seed=seed)
