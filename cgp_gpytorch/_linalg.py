@@ -19,7 +19,7 @@ def psd_cholesky(matrix: torch.Tensor, *, jitter: float, what: str = "a covarian
     eye = torch.eye(matrix.shape[-1], dtype=matrix.dtype, device=matrix.device)
     current = jitter
     # a retry starts from a jitter relative to the matrix's scale, so jitter=0 can still be raised
-    floor = 1e-10 * float(matrix.diagonal(dim1=-2, dim2=-1).abs().mean().clamp_min(1e-30))
+    floor = 1e-10 * float(matrix.detach().diagonal(dim1=-2, dim2=-1).abs().mean().clamp_min(1e-30))
     for attempt in range(settings.max_jitter_tries.value() + 1):
         if attempt:
             current = max(current, floor) * 10.0

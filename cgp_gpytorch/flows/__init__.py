@@ -9,7 +9,7 @@
 
 from .activations import ACTIVATION_NAMES, Activation, get_activation
 from .dynamics import ConcatSquashLinear, ConditionalDynamics
-from .odefunc import NOISE_TYPES, TRACE_ESTIMATORS, CNFODEFunc, sample_noise
+from .odefunc import NOISE_TYPES, TRACE_ESTIMATORS, BoundODEFunc, CNFODEFunc, sample_noise
 from .regularization import RNODE, CoreStateNorm
 from .transform import ADAPTIVE_METHODS, FIXED_STEP_METHODS, ConditionalODEFlow
 
@@ -18,6 +18,7 @@ __all__ = [
     "ConditionalDynamics",
     "ConcatSquashLinear",
     "CNFODEFunc",
+    "BoundODEFunc",
     "RNODE",
     "CoreStateNorm",
     "Activation",

@@ -27,6 +27,7 @@ The trace is
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from contextlib import contextmanager
 
 import torch
@@ -34,7 +35,7 @@ from torch import Tensor, nn
 
 from .dynamics import _func_tangents
 
-__all__ = ["CNFODEFunc", "TRACE_ESTIMATORS", "NOISE_TYPES", "sample_noise"]
+__all__ = ["CNFODEFunc", "BoundODEFunc", "TRACE_ESTIMATORS", "NOISE_TYPES", "sample_noise"]
 
 #: Accepted values of ``trace``.
 TRACE_ESTIMATORS = ("exact", "hutchinson")
@@ -57,23 +58,27 @@ def sample_noise(shape: torch.Size | tuple[int, ...], noise: str, like: Tensor) 
 
 
 class CNFODEFunc(nn.Module):
-    """``f(t, (l, s[, r]))`` for torchdiffeq, with trace estimation and NFE counters.
+    """The augmented dynamics ``(t, (l, s[, r])) -> (dl/dt, ds/dt[, dr/dt])``, with NFE counters.
 
     :param dynamics: ``g(t, l, context) -> [N, D]``; if it has ``forward_with_tangents`` (as
-        :class:`ConditionalDynamics` does) that is used for the Jacobian-vector products.
+        :class:`ConditionalDynamics` does) that is used for the Jacobian-vector products, else
+        ``torch.func.vmap(torch.func.jvp)``.
     :param kinetic: integrate :math:`\\lVert g\\rVert^2` as an extra state.
     :param jacobian: integrate :math:`\\lVert\\partial g/\\partial l\\rVert_F^2` as an extra state.
 
     State shapes: ``l`` ``[N, D]``, ``s`` ``[N]``, ``r`` ``[N, R]`` (``R`` = number of enabled
-    regularisers; ``r`` absent when ``R = 0``). The context ``[N, H]``, the trace estimator and the
-    Hutchinson noise ``[N, D]`` are set for one solve with :meth:`solving`.
+    regularisers; ``r`` absent when ``R = 0``); context ``[N, H]``; Hutchinson noise ``[N, D]``.
 
-    **NFE counters.** ``nfe_forward`` counts evaluations of this function made while a solve runs
-    (every stage of every step, rejected steps included, with or without grad). ``nfe_backward``
-    counts evaluations that the backward pass pays for: with backprop through the solver these are
-    the recorded evaluations whose output a gradient reaches (counted by a tensor hook; each costs
-    one backward pass through the net), with the adjoint method the evaluations of the adjoint
-    system (made outside any forward solve). Both count since the last :meth:`reset_nfe`.
+    A solve does not call this module directly: :meth:`solving` returns a function bound to that
+    solve's context, estimator and noise (so a later solve cannot change what an adjoint backward
+    pass of an earlier one evaluates), and that function does the counting.
+
+    **NFE counters.** ``nfe_forward`` counts evaluations made while a solve runs (every stage of
+    every step, rejected steps included, with or without grad). ``nfe_backward`` counts the
+    evaluations the backward pass pays for: with backprop through the solver, the recorded
+    evaluations whose output a gradient reaches (counted by a tensor hook; each costs one backward
+    pass through the net, no re-evaluation); with the adjoint method, the evaluations of the
+    adjoint system. Both count since the last :meth:`reset_nfe`.
     """
 
     def __init__(self, dynamics: nn.Module, kinetic: bool = False, jacobian: bool = False):
@@ -83,14 +88,10 @@ class CNFODEFunc(nn.Module):
         self.jacobian = bool(jacobian)
         self.nfe_forward = 0
         self.nfe_backward = 0
-        self._context: Tensor | None = None
-        self._trace = "exact"
-        self._noise: Tensor | None = None
-        self._in_solve = False
-        self._hook_backward = True
 
     @property
     def num_reg_states(self) -> int:
+        """How many regulariser states the ODE carries (0, 1 or 2)."""
         return int(self.kinetic) + int(self.jacobian)
 
     def reset_nfe(self) -> None:
@@ -98,58 +99,45 @@ class CNFODEFunc(nn.Module):
         self.nfe_forward = 0
         self.nfe_backward = 0
 
-    @contextmanager
-    def solving(
+    def trace_and_jacobian(
         self,
+        t: Tensor,
+        x: Tensor,
         context: Tensor | None,
         trace: str = "exact",
         noise: Tensor | None = None,
-        hook_backward: bool = True,
-    ):
-        """Fix the context, trace estimator and noise for one solve.
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The dynamics, the trace (estimate) and the Jacobian-vector products.
 
-        :param context: ``[N, H]`` or ``None``.
+        :param t: scalar time. :param x: ``[N, D]``. :param context: ``[N, H]`` or None.
         :param trace: ``"exact"`` or ``"hutchinson"``.
-        :param noise: ``[N, D]`` Hutchinson probes (required for ``"hutchinson"``).
-        :param hook_backward: count backward NFE with tensor hooks (backprop through the solver);
-            ``False`` for the adjoint method, whose backward evaluations are counted directly.
+        :param noise: ``[N, D]`` probes for ``"hutchinson"``.
+        :returns: ``g [N, D]``; ``trace [N]`` (:math:`\\operatorname{Tr} J` or
+            :math:`\\varepsilon^\\top J \\varepsilon`); ``u [N, K, D]``, the columns :math:`J e_k`
+            (``K = D``) or :math:`J\\varepsilon` (``K = 1``).
         """
-        if trace not in TRACE_ESTIMATORS:
-            raise ValueError(f"trace must be one of {TRACE_ESTIMATORS}, got {trace!r}.")
-        if trace == "hutchinson" and noise is None:
-            raise ValueError("the Hutchinson estimator needs noise of shape [N, D].")
-        saved = (self._context, self._trace, self._noise, self._in_solve, self._hook_backward)
-        self._context, self._trace, self._noise = context, trace, noise
-        self._in_solve, self._hook_backward = True, hook_backward
-        try:
-            yield self
-        finally:
-            self._in_solve = False
-            # keep context/trace/noise: the adjoint backward pass evaluates the function again
-            self._hook_backward = saved[4]
-
-    def _count_backward(self, grad: Tensor) -> None:
-        self.nfe_backward += 1
-
-    def trace_and_jacobian(self, t: Tensor, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(g [N, D], trace [N], tangents [N, K, D])`` at time ``t`` for the current solve."""
-        if self._trace == "exact":
-            tangents = None
-        else:
-            tangents = self._noise.unsqueeze(-2)
+        tangents = None if trace == "exact" else noise.unsqueeze(-2)
         fwt = getattr(self.dynamics, "forward_with_tangents", None)
         if fwt is not None:
-            g, u = fwt(t, x, self._context, tangents)
+            g, u = fwt(t, x, context, tangents)
         else:
-            g, u = _func_tangents(self.dynamics, t, x, self._context, tangents)
-        if self._trace == "exact":
+            g, u = _func_tangents(self.dynamics, t, x, context, tangents)
+        if trace == "exact":
             tr = u.diagonal(dim1=-2, dim2=-1).sum(-1)
         else:
-            tr = (u[..., 0, :] * self._noise).sum(-1)
+            tr = (u[..., 0, :] * noise).sum(-1)
         return g, tr, u
 
-    def forward(self, t: Tensor, state: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
-        g, tr, u = self.trace_and_jacobian(t, state[0])
+    def forward(
+        self,
+        t: Tensor,
+        state: tuple[Tensor, ...],
+        context: Tensor | None = None,
+        trace: str = "exact",
+        noise: Tensor | None = None,
+    ) -> tuple[Tensor, ...]:
+        """``(g, -trace[, rates])`` for ``state = (l, s[, r])``; not counted (see :meth:`solving`)."""
+        g, tr, u = self.trace_and_jacobian(t, state[0], context, trace, noise)
         out: tuple[Tensor, ...] = (g, -tr)
         if self.kinetic or self.jacobian:
             rates = []
@@ -158,10 +146,65 @@ class CNFODEFunc(nn.Module):
             if self.jacobian:
                 rates.append(u.pow(2).sum((-2, -1)))
             out = out + (torch.stack(rates, dim=-1),)
-        if self._in_solve:
-            self.nfe_forward += 1
-            if self._hook_backward and g.requires_grad:
+        return out
+
+    @contextmanager
+    def solving(
+        self,
+        context: Tensor | None,
+        trace: str = "exact",
+        noise: Tensor | None = None,
+        hook_backward: bool = True,
+    ) -> Iterator[BoundODEFunc]:
+        """A counted function ``f(t, state)`` for one solve (pass it to ``odeint``).
+
+        :param context: ``[N, H]`` or ``None``.
+        :param trace: ``"exact"`` or ``"hutchinson"``.
+        :param noise: ``[N, D]`` Hutchinson probes (required for ``"hutchinson"``), fixed for the
+            whole solve (and its adjoint backward pass).
+        :param hook_backward: count backward NFE with tensor hooks (backprop through the solver);
+            pass ``False`` for the adjoint method, whose backward evaluations call ``f`` again and
+            are counted there.
+
+        Inside the block, calls count as forward NFE; after it (the adjoint backward pass) they
+        count as backward NFE.
+        """
+        if trace not in TRACE_ESTIMATORS:
+            raise ValueError(f"trace must be one of {TRACE_ESTIMATORS}, got {trace!r}.")
+        if trace == "hutchinson" and noise is None:
+            raise ValueError("the Hutchinson estimator needs noise of shape [N, D].")
+        bound = BoundODEFunc(self, context, trace, noise, hook_backward)
+        try:
+            yield bound
+        finally:
+            bound.in_solve = False
+
+
+class BoundODEFunc:
+    """:class:`CNFODEFunc` bound to one solve's context, estimator and noise; counts its calls."""
+
+    def __init__(self, func: CNFODEFunc, context, trace: str, noise, hook_backward: bool):
+        self.func = func
+        self.context = context
+        self.trace = trace
+        self.noise = noise
+        self.hook_backward = hook_backward
+        self.in_solve = True
+
+    def _count_backward(self, grad: Tensor) -> None:
+        self.func.nfe_backward += 1
+
+    def trace_and_jacobian(self, t: Tensor, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`CNFODEFunc.trace_and_jacobian` with this solve's settings (not counted)."""
+        return self.func.trace_and_jacobian(t, x, self.context, self.trace, self.noise)
+
+    def __call__(self, t: Tensor, state: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
+        out = self.func(t, state, self.context, self.trace, self.noise)
+        if self.in_solve:
+            self.func.nfe_forward += 1
+            g = out[0]
+            if self.hook_backward and g.requires_grad:
                 g.register_hook(self._count_backward)
         else:
-            self.nfe_backward += 1
+            self.func.nfe_backward += 1
         return out

@@ -275,13 +275,13 @@ class ConditionalODEFlow(nn.Module):
             raise ValueError(
                 f"method must be an adaptive solver {ADAPTIVE_METHODS}, got {method!r}."
             )
-        y, ld = self.forward(l, context)
-        saved = (self.method, self.step_size)
-        self.method, self.step_size = method, None
+        saved = (self.method, self.step_size, self._last_reg)
         try:
+            y, ld = self.forward(l, context)
+            self.method, self.step_size = method, None
             y_ref, ld_ref = self.forward(l, context, rtol=rtol, atol=atol)
         finally:
-            self.method, self.step_size = saved
+            self.method, self.step_size, self._last_reg = saved
         return {
             "state_error": float((y - y_ref).abs().max()) if y.numel() else 0.0,
             "logdet_error": float((ld - ld_ref).abs().max()) if ld.numel() else 0.0,
@@ -378,13 +378,15 @@ class ConditionalODEFlow(nn.Module):
             options = {"step_size": self.step_size}
             adjoint_options = dict(options)
         try:
-            with func.solving(context, trace=trace, noise=noise, hook_backward=not self.adjoint):
+            with func.solving(
+                context, trace=trace, noise=noise, hook_backward=not self.adjoint
+            ) as f:
                 if self.adjoint and torch.is_grad_enabled():
                     params = tuple(p for p in func.parameters() if p.requires_grad)
                     if context is not None and context.requires_grad:
                         params = params + (context,)
                     sol = odeint_adjoint(
-                        func,
+                        f,
                         state0,
                         t,
                         rtol=rtol,
@@ -396,7 +398,7 @@ class ConditionalODEFlow(nn.Module):
                     )
                 else:
                     sol = odeint(
-                        func, state0, t, rtol=rtol, atol=atol, method=self.method, options=options
+                        f, state0, t, rtol=rtol, atol=atol, method=self.method, options=options
                     )
         except (AssertionError, RuntimeError) as err:
             hint = ""

@@ -134,7 +134,8 @@ def collapsed_bound(k_uu: torch.Tensor, k_uf: torch.Tensor, k_ff_diag: torch.Ten
     b = r.mT / noise  # [M, N]
     kb = k_uf * b.unsqueeze(-2)  # [M, P, N]
     stat = kb @ k_uf.mT  # [M, P, P]
-    chol_q = psd_cholesky(k_uu + stat, jitter=0.0, what="K_uu + K_uf B K_fu")
+    # L Lᵀ rather than k_uu: if the factorisation had to add jitter, Q must see the same jitter
+    chol_q = psd_cholesky(chol_uu @ chol_uu.mT + stat, jitter=0.0, what="K_uu + K_uf B K_fu")
     v = torch.linalg.solve_triangular(chol_q, kb @ y, upper=False)  # [M, P, D]
     log_det = (chol_q.diagonal(dim1=-2, dim2=-1).log().sum()
                - chol_uu.diagonal(dim1=-2, dim2=-1).log().sum())

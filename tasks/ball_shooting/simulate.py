@@ -302,6 +302,11 @@ def simulate_shots(
     return BatchResult(x0, angle, success, hit, paths, steps, trajs)
 
 
+def _first(mask: np.ndarray, missing: int) -> np.ndarray:
+    """Index of the first True per row of ``mask`` ``[a, T]``, ``missing`` where none."""
+    return np.where(mask.any(1), mask.argmax(1), missing)
+
+
 def _simulate_block(stepper, idx, x0, angle, speed, horizon, stop_speed, chunk_steps,
                     success, hit, steps, paths, trajs) -> None:
     model = stepper.model
@@ -345,11 +350,7 @@ def _simulate_block(stepper, idx, x0, angle, speed, horizon, stop_speed, chunk_s
         entries = zone & ~prev
 
         big = nstep + 1
-
-        def first(mask):
-            return np.where(mask.any(1), mask.argmax(1), big)
-
-        t_succ, t_obst, t_stop = first(in_target), first(on_obst), first(stopped)
+        t_succ, t_obst, t_stop = (_first(mk, big) for mk in (in_target, on_obst, stopped))
         t_end = np.minimum(np.minimum(t_succ, t_obst), t_stop)
         finished = t_end < big
         if done_steps + nstep >= total_steps:

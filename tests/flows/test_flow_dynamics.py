@@ -24,7 +24,9 @@ def test_concat_squash_matches_its_formula():
     t = torch.tensor(0.7, dtype=DT)
     z = torch.cat([t.expand(4, 1), c], -1)
     gate = torch.sigmoid(z @ layer.hyper_gate.weight.T + layer.hyper_gate.bias)
-    expected = (x @ layer.linear.weight.T + layer.linear.bias) * gate + z @ layer.hyper_bias.weight.T
+    expected = (
+        x @ layer.linear.weight.T + layer.linear.bias
+    ) * gate + z @ layer.hyper_bias.weight.T
     out = layer(t, x, c)
     assert out.shape == (4, 5)
     torch.testing.assert_close(out, expected)

@@ -32,8 +32,8 @@ def test_exact_trace_equals_autograd_jacobian_trace(dim):
     func = _func(dim)
     x, c = torch.randn(5, dim, dtype=DT), torch.randn(5, 2, dtype=DT)
     t = torch.tensor(0.4, dtype=DT)
-    with func.solving(c, trace="exact"):
-        g, dlogp = func(t, (x, torch.zeros(5, dtype=DT)))
+    with func.solving(c, trace="exact") as f:
+        g, dlogp = f(t, (x, torch.zeros(5, dtype=DT)))
     torch.testing.assert_close(g, func.dynamics(t, x, c))
     torch.testing.assert_close(-dlogp, _ref_trace(func.dynamics, t, x, c))
 
@@ -43,10 +43,10 @@ def test_exact_trace_under_no_grad_and_gradients_through_the_trace():
     x, c = torch.randn(4, 3, dtype=DT), torch.randn(4, 2, dtype=DT)
     t = torch.tensor(0.1, dtype=DT)
     params = list(func.dynamics.parameters())
-    with func.solving(c, trace="exact"):
+    with func.solving(c, trace="exact") as f:
         with torch.no_grad():
-            _, tr_nograd, _ = func.trace_and_jacobian(t, x)
-        _, tr, _ = func.trace_and_jacobian(t, x)
+            _, tr_nograd, _ = f.trace_and_jacobian(t, x)
+        _, tr, _ = f.trace_and_jacobian(t, x)
     assert not tr_nograd.requires_grad
     torch.testing.assert_close(tr_nograd, tr.detach())
     # (the last layer's additive terms do not enter the trace: allow_unused)
@@ -69,12 +69,12 @@ def test_hutchinson_is_unbiased_for_the_exact_trace(noise):
     n_pts, draws = 3, 20_000
     x, c = torch.randn(n_pts, 3, dtype=DT), torch.randn(n_pts, 2, dtype=DT)
     t = torch.tensor(0.6, dtype=DT)
-    with func.solving(c, trace="exact"):
-        _, exact, cols = func.trace_and_jacobian(t, x)
+    with func.solving(c, trace="exact") as f:
+        _, exact, cols = f.trace_and_jacobian(t, x)
     xr, cr = x.repeat(draws, 1), c.repeat(draws, 1)
     eps = sample_noise(xr.shape, noise, xr)
-    with func.solving(cr, trace="hutchinson", noise=eps):
-        _, est, jeps = func.trace_and_jacobian(t, xr)
+    with func.solving(cr, trace="hutchinson", noise=eps) as f:
+        _, est, jeps = f.trace_and_jacobian(t, xr)
     est = est.reshape(draws, n_pts)
     se = est.std(0) / draws**0.5
     assert torch.all((est.mean(0) - exact).abs() < 5 * se + 1e-10)
@@ -91,10 +91,10 @@ def test_rademacher_hutchinson_is_exact_in_one_dimension():
     t = torch.tensor(0.2, dtype=DT)
     eps = sample_noise(x.shape, "rademacher", x)
     assert set(eps.unique().tolist()) <= {-1.0, 1.0}
-    with func.solving(c, trace="hutchinson", noise=eps):
-        _, est, _ = func.trace_and_jacobian(t, x)
-    with func.solving(c, trace="exact"):
-        _, exact, _ = func.trace_and_jacobian(t, x)
+    with func.solving(c, trace="hutchinson", noise=eps) as f:
+        _, est, _ = f.trace_and_jacobian(t, x)
+    with func.solving(c, trace="exact") as f:
+        _, exact, _ = f.trace_and_jacobian(t, x)
     torch.testing.assert_close(est, exact)
 
 
@@ -102,8 +102,8 @@ def test_regulariser_rates_are_kinetic_energy_and_frobenius_norm():
     func = _func(2, kinetic=True, jacobian=True)
     x, c = torch.randn(5, 2, dtype=DT), torch.randn(5, 2, dtype=DT)
     t = torch.tensor(0.3, dtype=DT)
-    with func.solving(c, trace="exact"):
-        g, _, rates = func(t, (x, torch.zeros(5, dtype=DT), torch.zeros(5, 2, dtype=DT)))
+    with func.solving(c, trace="exact") as f:
+        g, _, rates = f(t, (x, torch.zeros(5, dtype=DT), torch.zeros(5, 2, dtype=DT)))
     torch.testing.assert_close(rates[:, 0], g.pow(2).sum(-1))
     for n in range(5):
         jac = torch.autograd.functional.jacobian(lambda z, n=n: func.dynamics(t, z, c[n]), x[n])
@@ -113,10 +113,10 @@ def test_regulariser_rates_are_kinetic_energy_and_frobenius_norm():
 def test_solving_rejects_bad_arguments():
     func = _func(2)
     with pytest.raises(ValueError, match="trace"):
-        with func.solving(None, trace="stochastic"):
+        with func.solving(None, trace="stochastic") as f:
             pass
     with pytest.raises(ValueError, match="noise"):
-        with func.solving(None, trace="hutchinson"):
+        with func.solving(None, trace="hutchinson") as f:
             pass
     with pytest.raises(ValueError, match="noise"):
         sample_noise((2, 2), "uniform", torch.zeros(1))

@@ -1,0 +1,214 @@
+"""Speed of the cCNF (``cgp_gpytorch.flows``): medians over repeats, CPU, one thread.
+
+Run from the repository root::
+
+    python benchmarks/flows_bench.py [--repeats 7] [--train-steps 150]
+
+1. One batched solve of N = 100 points, D = 1, 3x256 SiLU, dopri5 with rtol = atol = 1e-5:
+   time and NFE of the forward solve (the inverse direction, y -> l, with log-det, as in
+   training) and of the backward pass, for a fresh flow and for flows briefly trained on a
+   bimodal conditional target without and with RNODE(kinetic=0.1, jacobian=0.1).
+2. Exact trace at D = 4 (N = 100, 3x256 SiLU): the library's forward-mode JVP (hand-written,
+   all D columns in one pass), ``torch.func.vmap(jvp)``, and an autograd loop over the D
+   output dims; per evaluation (with backward, and under no_grad) and per full solve + backward.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cgp_gpytorch.flows import RNODE, ConditionalODEFlow  # noqa: E402
+from cgp_gpytorch.flows.dynamics import _func_tangents  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bimodal_data(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=gen) * 2 - 1
+    sign = torch.randint(0, 2, (n, 1), generator=gen) * 2 - 1
+    y = sign * (1.0 + 0.5 * x) + 0.1 * torch.randn(n, 1, generator=gen)
+    return x, y
+
+
+def train(flow: ConditionalODEFlow, x, y, steps: int, lr: float = 5e-3) -> None:
+    opt = torch.optim.Adam(flow.parameters(), lr=lr)
+    for _ in range(steps):
+        opt.zero_grad()
+        lat, logdet_inv = flow.inverse(y, x)
+        nll = -(-0.5 * lat.pow(2).sum(-1) + logdet_inv).mean()
+        loss = nll + flow.regularization_loss()
+        loss.backward()
+        opt.step()
+
+
+def solve_stats(flow: ConditionalODEFlow, x, y, repeats: int) -> dict[str, float]:
+    fwd_t, bwd_t, fwd_n, bwd_n = [], [], [], []
+    for _ in range(repeats):
+        flow.zero_grad()
+        flow.reset_nfe()
+        t0 = time.perf_counter()
+        lat, logdet_inv = flow.inverse(y, x)
+        loss = -(-0.5 * lat.pow(2).sum(-1) + logdet_inv).mean() + flow.regularization_loss()
+        t1 = time.perf_counter()
+        loss.backward()
+        t2 = time.perf_counter()
+        fwd_t.append(t1 - t0)
+        bwd_t.append(t2 - t1)
+        fwd_n.append(flow.nfe_forward)
+        bwd_n.append(flow.nfe_backward)
+    med = statistics.median
+    return {
+        "fwd_ms": 1e3 * med(fwd_t),
+        "bwd_ms": 1e3 * med(bwd_t),
+        "nfe_f": med(fwd_n),
+        "nfe_b": med(bwd_n),
+    }
+
+
+def bench_solves(repeats: int, steps: int) -> None:
+    print(
+        f"== 1. N=100, D=1, 3x256 SiLU, dopri5 tol 1e-5 (inverse solve + backward), {repeats} repeats"
+    )
+    x, y = bimodal_data(100)
+    rows = []
+    for label, reg, n_steps in [
+        ("fresh flow (near identity)", None, 0),
+        (f"trained {steps} steps, no RNODE", None, steps),
+        (f"trained {steps} steps, RNODE(0.1, 0.1)", RNODE(0.1, 0.1), steps),
+    ]:
+        torch.manual_seed(0)
+        flow = ConditionalODEFlow(1, 1, regularization=reg)
+        t0 = time.perf_counter()
+        train(flow, x, y, n_steps)
+        train_s = time.perf_counter() - t0
+        stats = solve_stats(flow, x, y, repeats)
+        rows.append((label, stats, train_s))
+        # the same trained flow evaluated without the regulariser states (prediction cost)
+        if reg is not None:
+            with torch.no_grad():
+                flow.reset_nfe()
+                flow.inverse(y, x)
+            stats["nfe_nograd"] = flow.nfe_forward
+    for label, s, train_s in rows:
+        print(
+            f"  {label:38s} fwd {s['fwd_ms']:7.1f} ms (NFE {s['nfe_f']:4.0f})   "
+            f"bwd {s['bwd_ms']:7.1f} ms (NFE {s['nfe_b']:4.0f})   [training took {train_s:5.1f} s]"
+        )
+
+
+def autograd_loop_trace(flow: ConditionalODEFlow):
+    """Replacement of ``odefunc.trace_and_jacobian``: one ``autograd.grad`` per output dim."""
+    func = flow.odefunc
+
+    def trace_and_jacobian(t, x, context, trace="exact", noise=None):
+        create = torch.is_grad_enabled()
+        with torch.enable_grad():
+            xx = x if x.requires_grad else x.detach().requires_grad_(True)
+            g = func.dynamics(t, xx, context)
+            cols = []
+            for i in range(x.shape[-1]):
+                (row,) = torch.autograd.grad(
+                    g[:, i].sum(), xx, create_graph=create, retain_graph=True
+                )
+                cols.append(row)
+        jac_rows = torch.stack(cols, dim=-2)  # [N, D(out), D(in)]
+        if not create:
+            g, jac_rows = g.detach(), jac_rows.detach()
+        tr = jac_rows.diagonal(dim1=-2, dim2=-1).sum(-1)
+        return g, tr, jac_rows.transpose(-1, -2)
+
+    return trace_and_jacobian
+
+
+def vmap_jvp_trace(flow: ConditionalODEFlow):
+    func = flow.odefunc
+
+    def trace_and_jacobian(t, x, context, trace="exact", noise=None):
+        g, u = _func_tangents(func.dynamics, t, x, context, None)
+        return g, u.diagonal(dim1=-2, dim2=-1).sum(-1), u
+
+    return trace_and_jacobian
+
+
+def bench_trace(repeats: int) -> None:
+    print(f"== 2. exact trace, D=4, N=100, 3x256 SiLU, {repeats * 3} repeats per evaluation")
+    torch.manual_seed(0)
+    dim, n = 4, 100
+    x = torch.randn(n, dim)
+    c = torch.randn(n, 1)
+    t = torch.tensor(0.5)
+    results = {}
+    for name in ("forward-mode JVP (library)", "torch.func vmap(jvp)", "autograd loop over dims"):
+        flow = ConditionalODEFlow(dim, 1)
+        torch.manual_seed(1)
+        flow.dynamics.layers[-1].linear.reset_parameters()  # non-trivial dynamics
+        if name.startswith("torch.func"):
+            flow.odefunc.trace_and_jacobian = vmap_jvp_trace(flow)
+        elif name.startswith("autograd"):
+            flow.odefunc.trace_and_jacobian = autograd_loop_trace(flow)
+        func = flow.odefunc
+
+        def eval_grad(func=func, flow=flow):
+            flow.zero_grad()
+            with func.solving(c) as f:
+                g, tr, _ = f.trace_and_jacobian(t, x)
+            (g.sum() + tr.sum()).backward()
+
+        def eval_nograd(func=func):
+            with torch.no_grad(), func.solving(c) as f:
+                f.trace_and_jacobian(t, x)
+
+        def solve(flow=flow):
+            flow.zero_grad()
+            y, logdet = flow(x, c)
+            (y.pow(2).sum() + logdet.sum()).backward()
+
+        eval_grad(), eval_nograd()  # warm-up
+        flow.reset_nfe()
+        solve()
+        nfe = flow.nfe_forward
+        results[name] = (
+            1e3 * median_time(eval_grad, 3 * repeats),
+            1e3 * median_time(eval_nograd, 3 * repeats),
+            1e3 * median_time(solve, repeats),
+            nfe,
+        )
+    base = results["autograd loop over dims"]
+    for name, (eg, en, so, nfe) in results.items():
+        print(
+            f"  {name:28s} eval+bwd {eg:6.2f} ms ({base[0] / eg:4.2f}x)  eval no_grad {en:6.2f} ms "
+            f"({base[1] / en:4.2f}x)  solve+bwd {so:7.1f} ms ({base[2] / so:4.2f}x, NFE {nfe})"
+        )
+    print("  (speed-ups relative to the autograd loop)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--train-steps", type=int, default=150)
+    args = parser.parse_args()
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float32, CPU")
+    bench_solves(args.repeats, args.train_steps)
+    bench_trace(args.repeats)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,172 @@
+"""Oracle checks of the sparse OMGP bound and its closed-form E-step."""
+
+import math
+
+import gpytorch
+import pytest
+import torch
+
+import cgp_gpytorch as cg
+from cgp_gpytorch.variational import _omgp_math as om
+from tests.conftest import crossing_lines
+
+
+class _VanillaExactGP(gpytorch.models.ExactGP):
+    def __init__(self, x, y, likelihood, kernel):
+        super().__init__(x, y, likelihood)
+        self.mean_module = gpytorch.means.ZeroMean()
+        self.covar_module = kernel
+
+    def forward(self, x):
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+def _gpytorch_exact_mll(model: cg.SparseOMGP) -> float:
+    """GPyTorch's own exact marginal log likelihood with the OMGP component's hyperparameters."""
+    x, y = model.train_inputs, model.train_targets[:, 0]
+    omgp_kernel = model.base.gp.covar_module
+    kernel = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel()).double()
+    kernel.outputscale = omgp_kernel.outputscale[0].detach()
+    kernel.base_kernel.lengthscale = omgp_kernel.base_kernel.lengthscale[0].detach()
+    lik = gpytorch.likelihoods.GaussianLikelihood().double()
+    lik.noise = model.likelihood.noise.detach()
+    gp = _VanillaExactGP(x, y, lik, kernel)
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, gp)
+    gp.train()
+    with torch.no_grad():
+        return float(mll(gp(x), y)) * x.shape[0]
+
+
+def _single_component(n, num_inducing):
+    x, y, _ = crossing_lines(n=n, seed=3)
+    y = torch.sin(3 * x) + 0.1 * y  # unimodal
+    return cg.SparseOMGP(x, y, num_modes=1, num_inducing=num_inducing, noise_std=0.2,
+                         lengthscale=0.15, learn_inducing_locations=False)
+
+
+def test_bound_equals_exact_marginal_likelihood_at_one_component():
+    # a well-conditioned K (short lengthscale) so that round-off stays far below the 1e-6 tolerance
+    with cg.settings.cholesky_jitter(1e-10):
+        model = _single_component(n=30, num_inducing=30)
+        assert torch.equal(model.responsibilities, torch.ones(30, 1, dtype=torch.float64))
+        ours = float(model.objective())
+    exact = _gpytorch_exact_mll(model)
+    assert ours == pytest.approx(exact, rel=1e-6)
+
+
+def test_bound_is_below_exact_with_fewer_inducing_points():
+    for p in (3, 8, 15):
+        model = _single_component(n=30, num_inducing=p)
+        assert float(model.objective()) < _gpytorch_exact_mll(model)
+
+
+def _random_state(m=3, d=2, n=40, p=12, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=gen, dtype=torch.float64) * 4 - 2
+    y = torch.randn(n, d, generator=gen, dtype=torch.float64)
+    model = cg.SparseOMGP(x, y, num_modes=m, num_inducing=p, init="random", seed=seed,
+                          noise_std=0.3, learn_mixing_weights=False)
+    resp = torch.softmax(3 * torch.randn(n, m, generator=gen, dtype=torch.float64), -1)
+    model.base.strategy.responsibilities.copy_(resp)
+    model.base.strategy.mixing_weights.copy_(torch.tensor([0.5, 0.3, 0.2][:m], dtype=torch.float64))
+    return model
+
+
+def _gpytorch_elbo(model) -> torch.Tensor:
+    """The uncollapsed bound assembled from GPyTorch's predictive, likelihood and KL."""
+    strategy = model.base.strategy
+    x, y = model.train_inputs, model.train_targets
+    strategy.clear_cache()
+    qf = strategy(x)  # batch [D, M], event [N]
+    ell = model.likelihood.expected_log_prob(y, qf)  # [N, M]
+    r = strategy.responsibilities
+    return (r * ell).sum() - strategy.kl_divergence().sum() - om.assignment_kl(r, strategy.mixing_weights)
+
+
+def test_collapsed_bound_equals_gpytorch_elbo_at_optimal_q_f():
+    model = _random_state()
+    x, y = model.train_inputs, model.train_targets
+    with torch.no_grad():
+        collapsed = float(model.base.strategy.update_inducing_distribution(x, y, model.likelihood.noise))
+        elbo = float(_gpytorch_elbo(model))
+    # GPyTorch adds its jitter to the predictive variance; the agreement is to that level
+    assert collapsed == pytest.approx(elbo, rel=1e-6, abs=1e-4)
+    assert float(model.base.strategy.elbo(x, y, model.likelihood.noise)) == pytest.approx(collapsed, rel=1e-8)
+
+
+def test_q_f_update_is_the_exact_optimum():
+    """Zero gradient of the (concave) ELBO in the variational parameters at the update."""
+    model = _random_state(seed=1)
+    x, y = model.train_inputs, model.train_targets
+    with torch.no_grad():
+        model.base.strategy.update_inducing_distribution(x, y, model.likelihood.noise)
+    vd = model.base.strategy.base_strategy._variational_distribution
+    elbo = _gpytorch_elbo(model)
+    g_mean, g_chol = torch.autograd.grad(elbo, [vd.variational_mean, vd.chol_variational_covar])
+    assert g_mean.abs().max() < 1e-6
+    assert g_chol.tril().abs().max() < 1e-6
+    # and any perturbation lowers it
+    with torch.no_grad():
+        vd.variational_mean.add_(1e-2 * torch.randn_like(vd.variational_mean))
+        assert float(_gpytorch_elbo(model)) < float(elbo)
+
+
+def test_q_z_update_is_the_exact_optimum():
+    model = _random_state(seed=2)
+    strategy = model.base.strategy
+    x, y, noise = model.train_inputs, model.train_targets, model.likelihood.noise
+    with torch.no_grad():
+        strategy.update_inducing_distribution(x, y, noise)
+        strategy.update_responsibilities(x, y, noise)
+    logits = strategy.responsibilities.log().clone().requires_grad_(True)
+    mean, chol = (t.detach() for t in strategy.whitened_inducing_distribution())
+    kt = strategy.kernel_terms(x)
+    with torch.no_grad():
+        ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
+
+    def bound(lg):
+        r = torch.softmax(lg, -1)
+        return (r * ell).sum() - om.assignment_kl(r, strategy.mixing_weights)
+
+    (grad,) = torch.autograd.grad(bound(logits), logits)
+    assert grad.abs().max() < 1e-8
+    assert float(bound(logits + 0.1 * torch.randn_like(logits))) < float(bound(logits))
+
+
+@pytest.mark.parametrize("learn_weights", [True, False])
+def test_e_step_never_decreases_the_bound(learn_weights):
+    x, y, _ = crossing_lines(n=80, seed=5)
+    model = cg.SparseOMGP(x, y, num_modes=3, num_inducing=15, init="random",
+                          learn_mixing_weights=learn_weights)
+    bounds = model.e_step(max_iters=50, tol=0.0)
+    diffs = torch.tensor(bounds).diff()
+    assert len(bounds) > 5
+    # round-off of an ill-conditioned K_uu (15 inducing points on a line) is ~1e-8 relative
+    assert (diffs >= -1e-7 * abs(bounds[-1])).all(), diffs.min()
+    assert bounds[-1] > bounds[0]
+
+
+def test_empty_component_contributes_nothing():
+    """A component that owns no point adds exactly 0 to the bound for any noise level — the
+    normaliser term ½·D·Σ log(σ²/r) is accounted for (without it the bound grows as σ → 0)."""
+    x, y, _ = crossing_lines(n=30, seed=1)
+    one = cg.SparseOMGP(x, y, num_modes=1, num_inducing=10, learn_inducing_locations=False)
+    two = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10, learn_inducing_locations=False,
+                        learn_mixing_weights=False)
+    s2 = two.base.strategy
+    s2.responsibilities.copy_(torch.tensor([[1.0, 0.0]], dtype=torch.float64).expand(30, 2))
+    s2.mixing_weights.copy_(torch.tensor([0.9, 0.1], dtype=torch.float64))
+    two.base.gp.covar_module.outputscale = torch.tensor([1.0, 3.0])
+    for noise in (1e-1, 1e-3, 1e-5):
+        one.likelihood.noise = noise
+        two.likelihood.noise = noise
+        expected = float(one.objective()) + 30 * math.log(0.9)
+        assert float(two.objective()) == pytest.approx(expected, rel=1e-9)
+
+
+def test_learned_noise_stays_finite_and_sensible(lines):
+    x, y, _ = lines
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=20)
+    cg.fit(model, rounds=4, m_steps=150, lr=0.02, progress=False)
+    noise_std = float(model.likelihood.noise.sqrt()) * float(model.y_transform.scale)
+    assert 0.05 < noise_std < 0.2  # true noise 0.1

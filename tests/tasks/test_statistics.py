@@ -1,0 +1,88 @@
+"""Success-rate statistics against direct scipy computations."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from tasks.evaluation import chi2_test, mean_and_spread, wilson_interval
+
+
+@pytest.mark.parametrize("k, n", [(0, 10), (10, 10), (162, 200), (76, 200), (1, 3), (57, 1000)])
+@pytest.mark.parametrize("confidence", [0.9, 0.95, 0.99])
+def test_wilson_matches_scipy(k, n, confidence):
+    ref = stats.binomtest(k, n).proportion_ci(confidence_level=confidence, method="wilson")
+    low, high = wilson_interval(k, n, confidence)
+    assert low == pytest.approx(ref.low, abs=1e-12)
+    assert high == pytest.approx(ref.high, abs=1e-12)
+    assert 0.0 <= low <= k / n <= high <= 1.0
+
+
+def test_wilson_known_value():
+    # 81 / 100 at 95 %: (0.7222, 0.8749) by the closed form
+    low, high = wilson_interval(81, 100)
+    assert low == pytest.approx(0.72228, abs=1e-4) and high == pytest.approx(0.87492, abs=1e-4)
+    assert wilson_interval(81, 100, 0.99)[0] < low  # wider at higher confidence
+
+
+@pytest.mark.parametrize("correction", [True, False])
+@pytest.mark.parametrize("counts", [(162, 200, 113, 200), (162, 200, 76, 200), (5, 20, 15, 30)])
+def test_chi2_matches_scipy(counts, correction):
+    sa, na, sb, nb = counts
+    ref = stats.chi2_contingency([[sa, na - sa], [sb, nb - sb]], correction=correction)
+    chi2, p = chi2_test(sa, na, sb, nb, correction=correction)
+    assert chi2 == pytest.approx(ref.statistic, rel=1e-12)
+    assert p == pytest.approx(ref.pvalue, rel=1e-12)
+    assert p == pytest.approx(stats.chi2.sf(chi2, df=1), rel=1e-9)
+
+
+def test_chi2_default_is_yates_and_uncorrected_is_pearson():
+    sa, na, sb, nb = 162, 200, 113, 200
+    # Pearson's statistic by hand: sum (O - E)^2 / E
+    obs = np.array([[sa, na - sa], [sb, nb - sb]], dtype=float)
+    exp = obs.sum(1, keepdims=True) * obs.sum(0, keepdims=True) / obs.sum()
+    pearson = ((obs - exp) ** 2 / exp).sum()
+    yates = ((np.abs(obs - exp) - 0.5) ** 2 / exp).sum()
+    assert chi2_test(sa, na, sb, nb, correction=False)[0] == pytest.approx(pearson)
+    assert chi2_test(sa, na, sb, nb)[0] == pytest.approx(yates)
+    assert yates < pearson
+
+
+def test_chi2_degenerate_tables():
+    assert chi2_test(50, 50, 30, 30) == (0.0, 1.0)
+    assert chi2_test(0, 50, 0, 30) == (0.0, 1.0)
+
+
+def test_mean_and_spread():
+    v = [0.81, 0.78, 0.85, 0.80]
+    s = mean_and_spread(v)
+    assert s.mean == pytest.approx(np.mean(v))
+    assert s.std == pytest.approx(np.std(v, ddof=1))
+    assert s.sem == pytest.approx(np.std(v, ddof=1) / 2)
+    assert (s.n, s.min, s.max) == (4, 0.78, 0.85)
+    assert mean_and_spread(v, ddof=0).std == pytest.approx(np.std(v))
+    one = mean_and_spread([3.0])
+    assert one.mean == 3.0 and math.isnan(one.std)
+
+
+@pytest.mark.parametrize(
+    "call, name",
+    [
+        (lambda: wilson_interval(-1, 10), "successes"),
+        (lambda: wilson_interval(11, 10), "successes"),
+        (lambda: wilson_interval(2.5, 10), "successes"),
+        (lambda: wilson_interval(1, 0), "n"),
+        (lambda: wilson_interval(1, 10, confidence=1.5), "confidence"),
+        (lambda: chi2_test(1, 10, 20, 10), "success_b"),
+        (lambda: chi2_test(1, 0, 2, 10), "n_a"),
+        (lambda: chi2_test(1, 10, 2, 10, correction="yes"), "correction"),
+        (lambda: mean_and_spread([]), "values"),
+        (lambda: mean_and_spread([1.0, np.nan]), "values"),
+        (lambda: mean_and_spread([[1.0, 2.0]]), "values"),
+        (lambda: mean_and_spread([1.0], ddof=-1), "ddof"),
+    ],
+)
+def test_bad_arguments(call, name):
+    with pytest.raises(ValueError, match=name):
+        call()
