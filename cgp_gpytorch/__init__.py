@@ -9,7 +9,7 @@ Every model keeps one contract::
     model.save("omgp.pt"); cg.load("omgp.pt")
 """
 
-from . import distributions, errors, likelihoods, mlls, settings, variational
+from . import datasets, distributions, errors, likelihoods, mlls, settings, variational
 from .distributions import GaussianMixture, MixtureOfGPs
 from .errors import CGPError, CheckpointError, FittingError, NumericalError, SolverError
 from .models import ExactGPPolicy, PolicyModel, SparseOMGP
@@ -22,6 +22,6 @@ __version__ = "0.1.0"
 __all__ = [
     "CGPError", "CheckpointError", "ExactGPPolicy", "FittingError", "GaussianMixture", "History",
     "MixtureOfGPs", "NumericalError", "OMGPVariationalStrategy", "PolicyModel", "SolverError",
-    "SparseOMGP", "distributions", "errors", "fit", "likelihoods", "load", "mlls", "settings",
+    "SparseOMGP", "datasets", "distributions", "errors", "fit", "likelihoods", "load", "mlls", "settings",
     "variational",
 ]

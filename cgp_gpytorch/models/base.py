@@ -87,8 +87,8 @@ class PolicyModel(Module):
         """Record constructor arguments so that :func:`cgp_gpytorch.load` can rebuild the model."""
         self._init_kwargs.update(kwargs)
 
-    def _check_x(self, x) -> torch.Tensor:
-        return as_matrix("x", x, dtype=self.dtype, device=self.device, columns=self.num_inputs)
+    def _check_x(self, x, name: str = "x") -> torch.Tensor:
+        return as_matrix(name, x, dtype=self.dtype, device=self.device, columns=self.num_inputs)
 
     # ---------------------------------------------------------------- the public contract
     def latent(self, x: torch.Tensor):

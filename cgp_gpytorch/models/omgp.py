@@ -94,7 +94,7 @@ def omgp_base_arguments(model: PolicyModel, num_modes, num_inducing, inducing_po
     if init not in INITIALISATIONS:
         raise ValueError(f"`init` must be one of {INITIALISATIONS}, got {init!r}.")
     if inducing_points is not None:
-        z = model._check_x(inducing_points)
+        z = model._check_x(inducing_points, name="inducing_points")
         inducing = model.x_transform(z)
         num_inducing = z.shape[0]
     else:

@@ -1,0 +1,69 @@
+"""The ``cgp-flows`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+__all__ = ["main"]
+
+
+def _demo(args) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    import cgp_gpytorch as cg
+
+    torch.set_num_threads(1)
+    os.makedirs(args.out, exist_ok=True)
+    x, y, _ = cg.datasets.changing_modality(n=300, seed=args.seed)
+    model = cg.SparseOMGP(x, y, num_modes=4, num_inducing=30, seed=args.seed)
+    start = time.perf_counter()
+    history = cg.fit(model, rounds=args.rounds, progress=not args.quiet)
+    seconds = time.perf_counter() - start
+    grid_x = torch.linspace(0, 4, 200, dtype=torch.float64).unsqueeze(-1)
+    grid_y = torch.linspace(-2.5, 2.5, 200, dtype=torch.float64)
+    pred = model.predict(grid_x)
+    dens = pred.log_prob(grid_y.reshape(-1, 1, 1)).exp()  # [200 y, 200 x]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.pcolormesh(grid_x[:, 0], grid_y, dens.clamp_max(4), shading="auto", cmap="Blues")
+    ax.scatter(x[:, 0], y[:, 0], s=6, c="k", label="training data")
+    ax.set(xlabel="state", ylabel="action", title="SparseOMGP (M = 4): predictive density")
+    ax.legend(loc="upper right")
+    path = os.path.join(args.out, "omgp_demo.png")
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    test_x, test_y, _ = cg.datasets.changing_modality(n=300, seed=args.seed + 1)
+    nll = -float(model.predict(test_x).log_prob(test_y).mean())
+    summary = {"model": "SparseOMGP", "num_modes": 4, "train_seconds": seconds,
+               "test_nll": nll, "final_bound": history.round_objective[-1], "figure": path}
+    with open(os.path.join(args.out, "demo.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cgp-flows", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    demo = sub.add_parser("demo", help="fit the OMGP on a built-in multimodal toy set and plot it")
+    demo.add_argument("--out", default="results/demo", help="output folder")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--rounds", type=int, default=10, help="EM rounds (paper: 10)")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.set_defaults(func=_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
