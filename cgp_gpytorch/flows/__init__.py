@@ -2,7 +2,8 @@
 
 * :class:`ConditionalODEFlow` — the invertible transform ``l -> y`` with its log-determinant;
 * :class:`ConditionalDynamics`, :class:`ConcatSquashLinear` — the dynamics net :math:`g_\\beta`;
-* :class:`CNFODEFunc` — the augmented ODE (trace estimators, NFE counters);
+* :class:`CNFODEFunc` — the augmented ODE (trace estimators, NFE counters), bound to one solve
+  as a :class:`BoundODEFunc`;
 * :class:`RNODE`, :class:`CoreStateNorm` — kinetic / Jacobian regularisation kept out of the
   solver's error control.
 """

@@ -161,6 +161,13 @@ class ConditionalODEFlow(nn.Module):
         )
         self._last_reg: Tensor | None = None
 
+    def __getstate__(self):
+        # the last RNODE integral may carry an autograd graph: never copy or pickle it
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
+        state = dict(state)
+        state["_last_reg"] = None
+        return state
+
     # ------------------------------------------------------------------ counters and settings
     @property
     def dynamics(self) -> nn.Module:
@@ -211,7 +218,9 @@ class ConditionalODEFlow(nn.Module):
         """
         if self._last_reg is None:
             p = next(self.parameters(), None)
-            return torch.zeros((), dtype=p.dtype if p is not None else torch.get_default_dtype())
+            if p is None:
+                return torch.zeros(())
+            return torch.zeros((), dtype=p.dtype, device=p.device)
         return self._last_reg
 
     # ------------------------------------------------------------------ public transforms
@@ -232,7 +241,9 @@ class ConditionalODEFlow(nn.Module):
         :returns: ``y`` ``[B..., D]`` and ``logdet`` ``[B...]`` :math:`= \\log|\\det\\partial y/
             \\partial l|`, with ``B...`` the broadcast leading shape. All points are solved in one
             batched solve.
-        :raises SolverError: the solver failed or produced NaN/Inf.
+        :raises SolverError: the solver failed (any ``AssertionError``/``RuntimeError`` from
+            torchdiffeq or the dynamics, chained as ``__cause__``) or produced NaN/Inf. Failures
+            of an adjoint backward pass surface from ``loss.backward()`` unwrapped.
         """
         return self._transform(l, context, reverse=False, rtol=rtol, atol=atol, name="l")
 

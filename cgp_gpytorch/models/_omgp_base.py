@@ -108,9 +108,19 @@ class OMGPBase(Module):
         """Closed-form E-step to convergence; returns the bound after each sweep."""
         return self.strategy.e_step(x, targets, self.likelihood.noise, max_iters=max_iters, tol=tol)
 
-    def bound(self, x: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-        """The collapsed bound J_base (differentiable in hyperparameters, noise, inducing inputs)."""
-        return self.mll(x, targets)
+    def bound(self, x: torch.Tensor, targets: torch.Tensor,
+              batch: torch.Tensor | None = None) -> torch.Tensor:
+        """J_base, differentiable in hyperparameters, noise and inducing inputs: the collapsed
+        bound, or with ``batch`` the mini-batch estimate of the uncollapsed one at the E-step's q(f̄)."""
+        if batch is None:
+            return self.mll(x, targets)
+        return self.strategy.elbo(x, targets, self.likelihood.noise, batch=batch)
+
+    def hyperparameters(self) -> list[torch.nn.Parameter]:
+        """What the M-step optimises: kernels, noise, inducing inputs — not q(f̄), which the
+        E-step sets in closed form."""
+        variational = {id(p) for p in self.strategy.base_strategy._variational_distribution.parameters()}
+        return [p for p in self.parameters() if p.requires_grad and id(p) not in variational]
 
     def latent(self, x: torch.Tensor) -> MixtureOfGPs:
         return MixtureOfGPs(self.gp(x), self.strategy.mixing_weights)

@@ -31,6 +31,7 @@ class PolicyModel(Module):
     """
 
     training_procedure: ClassVar[str] = "mle"
+    supports_minibatch: ClassVar[bool] = False
     fit_defaults: ClassVar[dict[str, Any]] = {}
 
     def __init__(self, train_x, train_y, *, standardize: bool = True,

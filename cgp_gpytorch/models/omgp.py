@@ -36,6 +36,7 @@ class SparseOMGP(PolicyModel):
     """
 
     training_procedure = "em"
+    supports_minibatch = True
     fit_defaults = {"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9,
                     "e_step_max_iters": 100, "e_step_tol": 1e-6}
 
@@ -74,8 +75,12 @@ class SparseOMGP(PolicyModel):
     def e_step(self, *, max_iters: int = 100, tol: float = 1e-6) -> list[float]:
         return self.base.e_step(self.train_inputs, self.train_targets, max_iters=max_iters, tol=tol)
 
-    def objective(self) -> torch.Tensor:
-        return self.base.bound(self.train_inputs, self.train_targets)
+    def objective(self, batch: torch.Tensor | None = None) -> torch.Tensor:
+        """J_base on the training data (the collapsed bound; see ``OMGPBase.bound`` for ``batch``)."""
+        return self.base.bound(self.train_inputs, self.train_targets, batch=batch)
+
+    def parameter_groups(self, lr: float) -> list[dict]:
+        return [{"params": self.base.hyperparameters(), "lr": lr}]
 
     def latent(self, x: torch.Tensor) -> MixtureOfGPs:
         """q(f^{(m)}(x)) for every component, with Π, at standardised inputs ``[n, Dx]``."""

@@ -31,8 +31,8 @@ except ImportError:  # pragma: no cover
 def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: int | None = None,
         lr: float | None = None, lr_decay: float | None = None, decay_every: int | None = None,
         e_step_max_iters: int | None = None, e_step_tol: float | None = None,
-        progress: bool = True, checkpoint: str | None = None, keep_best: bool = True,
-        callback=None) -> History:
+        batch_size: int | None = None, progress: bool = True, checkpoint: str | None = None,
+        keep_best: bool = True, callback=None, seed: int = 0) -> History:
     """Train ``model`` in place with the paper's schedule (its ``fit_defaults``) unless overridden.
 
     EM models (``SparseOMGP``, ``CGPFlow``) run ``rounds`` rounds of: E-step to convergence, then
@@ -40,10 +40,13 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     MLE models (``ExactGPPolicy``, ``NGGP``) run ``steps`` Adam steps, multiplying the learning
     rate by ``lr_decay`` every ``decay_every`` steps.
 
+    :param batch_size: mini-batch size for the M-step / MLE steps (models with
+        ``supports_minibatch``); ``None`` uses all N points (the paper).
     :param progress: show a tqdm progress bar.
     :param checkpoint: a path; the model is saved there after every round.
     :param keep_best: end on the state with the best objective seen at the end of a round.
     :param callback: called as ``callback(model, history)`` after every round.
+    :param seed: seeds the mini-batch draws.
     :return: a :class:`~cgp_gpytorch.training.History`.
     :raises FittingError: (or a subclass) if training cannot continue; the model then holds its
         last good state.
@@ -62,6 +65,13 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     for key in ("rounds", "m_steps", "steps", "decay_every", "e_step_max_iters"):
         if key in opts:
             opts[key] = check_positive_int(key, opts[key], minimum=0 if key != "decay_every" else 1)
+    if batch_size is not None:
+        batch_size = check_positive_int("batch_size", batch_size)
+        if not getattr(model, "supports_minibatch", False):
+            raise ValueError(f"{type(model).__name__} cannot be trained on mini-batches (`batch_size`).")
+        batch_size = min(batch_size, model.num_data)
+    opts["batch_size"] = batch_size
+    opts["seed"] = seed
     opts["lr"] = check_positive_float("lr", opts["lr"])
     opts["lr_decay"] = check_positive_float("lr_decay", opts["lr_decay"])
     trainer = _Trainer(model, opts, progress, checkpoint, keep_best, callback)
@@ -75,6 +85,7 @@ class _Trainer:
         self.keep_best, self.callback = keep_best, callback
         self.history = History()
         self.best: tuple[float, dict] | None = None
+        self.generator = torch.Generator().manual_seed(opts["seed"])
 
     # ------------------------------------------------------------------ schedule
     def run(self) -> History:
@@ -138,7 +149,7 @@ class _Trainer:
         for attempt in range(tries + 1):
             optimizer.zero_grad(set_to_none=True)
             try:
-                objective = model.objective()
+                objective = self._objective()
                 if not torch.isfinite(objective):
                     raise NumericalError(
                         f"the objective became {float(objective)} at round {index}, step {step}. "
@@ -164,6 +175,13 @@ class _Trainer:
             self.history.objective.append(value)
             return value
         raise FittingError("unreachable")  # pragma: no cover
+
+    def _objective(self) -> torch.Tensor:
+        size = self.opts["batch_size"]
+        if size is None or size >= self.model.num_data:
+            return self.model.objective()
+        batch = torch.randperm(self.model.num_data, generator=self.generator)[:size]
+        return self.model.objective(batch=batch.to(self.model.device))
 
     def _guard(self, fn):
         """Run an E-step; on a numerical failure retry with more jitter."""

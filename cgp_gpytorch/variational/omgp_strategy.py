@@ -126,14 +126,24 @@ class OMGPVariationalStrategy(Module):
                                   self.mixing_weights, y, noise, self.jitter)
 
     def elbo(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
-             kt: om.KernelTerms | None = None) -> torch.Tensor:
-        """The uncollapsed bound J(q(f̄), q(Z)) at the stored q(f̄) and q(Z)."""
-        kt = kt if kt is not None else self.kernel_terms(x)
+             batch: torch.Tensor | None = None) -> torch.Tensor:
+        r"""The uncollapsed bound J(q(f̄), q(Z)) at the stored q(f̄) and q(Z).
+
+        With ``batch`` (indices ``[B]`` into the N points) it is the unbiased mini-batch estimate
+        :math:`\frac NB\sum_{n\in b}\big[\sum_m r_{nm}\,\mathbb E\log\mathcal N - \mathrm{KL}_n(q(z_n)\|p(z_n))\big]
+        - \mathrm{KL}(q(\bar f)\|p(\bar f))` (the collapsed bound couples all points and cannot be
+        mini-batched; this one is a sum over points for a fixed whitened q(f̄)).
+        """
+        r = self.responsibilities
+        scale = 1.0
+        if batch is not None:
+            x, y, r = x[batch], y[batch], r[batch]
+            scale = self.responsibilities.shape[0] / batch.shape[0]
+        kt = self.kernel_terms(x)
         mean, chol = self.whitened_inducing_distribution()
         ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
-        kl_f = _whitened_kl(mean, chol)
-        return (self.responsibilities * ell).sum() - kl_f - om.assignment_kl(
-            self.responsibilities, self.mixing_weights)
+        data = (r * ell).sum() - om.assignment_kl(r, self.mixing_weights)
+        return scale * data - _whitened_kl(mean, chol)
 
     # ------------------------------------------------------------------ E-step
     @torch.no_grad()

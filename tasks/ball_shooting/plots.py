@@ -64,7 +64,7 @@ def plot_policy(
     :returns: the axes.
     """
     if ax is None:
-        _, ax = plt.subplots(figsize=(5, 4))
+        _, ax = plt.subplots(figsize=(5, 4), layout="constrained")
     b = expert_branches() if branches is None else branches
     for i, key in enumerate(b.labels):
         if shade:
@@ -131,7 +131,7 @@ def plot_paths(
     elif results.trajectories is None:
         raise ValueError("results must be simulated with return_trajectory=True")
     if ax is None:
-        _, ax = plt.subplots(figsize=(4.6, 4))
+        _, ax = plt.subplots(figsize=(5.2, 4), layout="constrained")
     draw_arena(ax)
     norm = matplotlib.colors.Normalize(0, 180)
     cm = plt.get_cmap(cmap)
@@ -163,11 +163,9 @@ def main(argv=None) -> None:
     samples = Expert().sample(xs, rng=rng)
     ax = plot_policy(train_states=states, train_actions=actions, sample_states=xs,
                      sample_actions=samples, title="ball-shooting expert")
-    ax.figure.tight_layout()
     ax.figure.savefig(out / "ball_fig_policy.png", dpi=130)
     plt.close(ax.figure)
     ax = plot_paths(xs[:60], samples[:60], title="expert shots")
-    ax.figure.tight_layout()
     ax.figure.savefig(out / "ball_fig_paths.png", dpi=130)
     plt.close(ax.figure)
     print(f"wrote {out / 'ball_fig_policy.png'} and {out / 'ball_fig_paths.png'}")

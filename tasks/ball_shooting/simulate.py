@@ -263,7 +263,8 @@ def simulate_shots(
     angle = np.array(angle, dtype=np.float64)
     lim = ARENA_HALF_CM - BALL_RADIUS_CM
     if np.any(np.abs(x0) > lim):
-        raise ValueError(f"x0 must lie in [-{lim}, {lim}] cm (ball inside the walls), got {x0.max()}")
+        bad = x0[np.argmax(np.abs(x0))]
+        raise ValueError(f"x0 must lie in [-{lim}, {lim}] cm (ball inside the walls), got {bad}")
     if not (np.isfinite(speed) and speed > 0):
         raise ValueError(f"speed must be a positive number of m/s, got {speed!r}")
     if not (np.isfinite(horizon) and horizon > 0):

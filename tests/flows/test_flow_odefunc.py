@@ -113,10 +113,10 @@ def test_regulariser_rates_are_kinetic_energy_and_frobenius_norm():
 def test_solving_rejects_bad_arguments():
     func = _func(2)
     with pytest.raises(ValueError, match="trace"):
-        with func.solving(None, trace="stochastic") as f:
+        with func.solving(None, trace="stochastic"):
             pass
     with pytest.raises(ValueError, match="noise"):
-        with func.solving(None, trace="hutchinson") as f:
+        with func.solving(None, trace="hutchinson"):
             pass
     with pytest.raises(ValueError, match="noise"):
         sample_noise((2, 2), "uniform", torch.zeros(1))

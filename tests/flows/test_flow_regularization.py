@@ -117,3 +117,21 @@ def test_regularisation_gradients_reach_the_dynamics():
     flow(torch.randn(4, 1, dtype=DT), torch.randn(4, 1, dtype=DT))
     flow.regularization_loss().backward()
     assert flow.dynamics.layers[-1].linear.weight.grad.abs().sum() > 0
+
+
+def test_flow_with_a_pending_regulariser_can_be_copied_and_pickled():
+    import copy
+    import io
+
+    flow = random_flow(1, regularization=RNODE())
+    lat, c = torch.randn(3, 1, dtype=DT), torch.randn(3, 1, dtype=DT)
+    y, _ = flow(lat, c)
+    assert flow.regularization_loss().requires_grad  # holds a graph
+    clone = copy.deepcopy(flow)
+    buf = io.BytesIO()
+    torch.save(flow, buf)
+    buf.seek(0)
+    loaded = torch.load(buf, weights_only=False)
+    for other in (clone, loaded):
+        assert other.regularization_loss().detach().item() == 0.0
+        torch.testing.assert_close(other(lat, c)[0], y.detach())

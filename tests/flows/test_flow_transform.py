@@ -192,6 +192,7 @@ def test_adjoint_gradients_equal_backprop_gradients():
         flow = random_flow(2, adjoint=adjoint, **TIGHT)
         c = c0.clone().requires_grad_(True)
         y, logdet = flow.inverse(lat, c)
+        flow(lat, c0 + 1.0)  # a later solve must not change the adjoint pass of the first
         (y.pow(2).sum() + logdet.sum()).backward()
         grads.append([c.grad] + [p.grad for p in flow.parameters()])
     for a, b in zip(*grads, strict=True):

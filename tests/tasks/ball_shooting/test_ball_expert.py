@@ -12,6 +12,15 @@ def expert():
     return Expert()
 
 
+def test_rule_for_the_mode_count_changing_between_grid_points(expert):
+    # between x0 = 8.0 (far-wall L 1.0 deg wide) and 8.5 (no L): the L mode is dropped
+    assert [m.path for m in expert.modes(8.2)] == ["R", "D"]
+    assert [m.path for m in Expert(min_width_deg=0.5).modes(8.0)] == ["R", "D", "L"]
+    # nearest-neighbour look-up instead copies the nearer grid point
+    near = Expert(interpolation="nearest")
+    assert near.modes(4.2) == near.modes(4.0) and near.modes(4.3) == near.modes(4.5)
+
+
 def test_mode_counts_and_labels(expert):
     def labels(x):
         return [m.path for m in expert.modes(x)]
@@ -31,13 +40,16 @@ def test_grid_points_give_the_table_rows(expert):
 
 
 def test_linear_interpolation_of_the_edges(expert):
-    i = 45  # x0 = 7.5 .. 8.0 has the same labels at both ends
-    x = 0.5 * (expert.x_grid[i] + expert.x_grid[i + 1])
+    i = 43  # x0 = 6.5 .. 7.0 has the same labels at both ends
+    w = 0.25
+    x = (1 - w) * expert.x_grid[i] + w * expert.x_grid[i + 1]
     left = {m.path: m for m in expert.grid_modes(i)}
     right = {m.path: m for m in expert.grid_modes(i + 1)}
-    for m in expert.modes(x):
-        assert m.lo == pytest.approx(0.5 * (left[m.path].lo + right[m.path].lo))
-        assert m.hi == pytest.approx(0.5 * (left[m.path].hi + right[m.path].hi))
+    got = expert.modes(x)
+    assert [m.path for m in got] == ["R", "D", "L"]
+    for m in got:
+        assert m.lo == pytest.approx((1 - w) * left[m.path].lo + w * right[m.path].lo)
+        assert m.hi == pytest.approx((1 - w) * left[m.path].hi + w * right[m.path].hi)
 
 
 @pytest.mark.parametrize("interpolation", ["linear", "nearest"])

@@ -94,6 +94,16 @@ def test_single_batch_order_and_backends_agree():
             assert np.array_equal(one.trajectory, other.trajectory)
 
 
+def test_blocks_and_chunks_do_not_change_outcomes():
+    x0 = np.array([0.0, 0.0, 5.0, 10.0, -7.0])
+    ang = np.array([41.3, 90.0, 95.4, 60.0, 36.7])
+    ref = simulate_shots(x0, ang)
+    other = simulate_shots(x0, ang, block_size=2, chunk_steps=37)
+    assert list(ref.success) == list(other.success) and list(ref.path) == list(other.path)
+    assert list(ref.steps) == list(other.steps)
+    assert list(ref.success) == [True, False, True, False, True]
+
+
 def test_broadcasting_and_column_inputs():
     r = simulate_shots(np.array([[0.0], [5.0]]), np.array([[41.3], [95.4]]))
     assert len(r) == 2 and r.success.all()

@@ -1,0 +1,88 @@
+"""Benchmark of the sparse OMGP: fit time at the paper's schedule and prediction time.
+
+    python benchmarks/omgp_bench.py [--repeats 3] [--quick]
+
+Prints medians over repeats (the machines are shared and noisy). Shape: N = 2000, M = 3, P = 50,
+D = 4, Dx = 1, float64, one torch thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+import cgp_gpytorch as cg
+
+
+def make_data(n=2000, d=4, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=gen, dtype=torch.float64) * 4 - 2
+    branch = torch.randint(0, 3, (n,), generator=gen)
+    slopes = torch.linspace(0.5, 1.5, d, dtype=torch.float64)
+    offsets = torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64)[branch]
+    y = (offsets.unsqueeze(-1) + torch.sin(x * slopes) * (branch.unsqueeze(-1) - 1)
+         + 0.05 * torch.randn(n, d, generator=gen, dtype=torch.float64))
+    return x, y
+
+
+def median_time(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), times
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--quick", action="store_true", help="1 EM round instead of 10")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    x, y = make_data()
+    rounds = 1 if args.quick else 10
+    print(f"N={x.shape[0]} M=3 P=50 D={y.shape[1]}, {rounds} rounds x 500 M-steps, repeats={args.repeats}")
+
+    model = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
+    sweep, _ = median_time(lambda: model.base.strategy.e_step(
+        model.train_inputs, model.train_targets, model.likelihood.noise, max_iters=1, tol=0.0), 20)
+    print(f"E-step sweep (q(f)+q(Z)+bound): {1e3 * sweep / 2:.1f} ms")
+
+    def step_time(batch_size):
+        m = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
+        opt = torch.optim.Adam(m.parameter_groups(2e-3))
+        gen = torch.Generator().manual_seed(0)
+
+        def one():
+            opt.zero_grad()
+            batch = None if batch_size is None else torch.randperm(m.num_data, generator=gen)[:batch_size]
+            (-m.objective(batch=batch) / m.num_data).backward()
+            opt.step()
+        one()
+        t, _ = median_time(lambda: [one() for _ in range(20)], 5)
+        return t / 20
+
+    for bs in (None, 256):
+        print(f"M-step Adam step, batch={bs or 'full'}: {1e3 * step_time(bs):.1f} ms")
+
+    for bs in (None, 256):
+        def fit_once():
+            m = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
+            cg.fit(m, rounds=rounds, batch_size=bs, progress=False)
+        med, all_t = median_time(fit_once, args.repeats)
+        print(f"fit ({rounds} rounds), batch={bs or 'full'}: median {med:.1f} s  (runs: {[round(t, 1) for t in all_t]})")
+
+    model = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
+    model.eval()
+    state = torch.tensor([[0.3]], dtype=torch.float64)
+    model.predict(state).sample()
+    med, _ = median_time(lambda: model.predict(state).sample(), 200)
+    print(f"predict(one state).sample(): median {1e3 * med:.2f} ms")
+
+
+if __name__ == "__main__":
+    main()
