@@ -70,7 +70,7 @@ def main():
         print(f"M-step Adam step, batch={bs or 'full'}: {1e3 * step_time(bs):.1f} ms")
 
     for bs in (None, 256):
-        def fit_once():
+        def fit_once(bs=bs):
             m = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
             cg.fit(m, rounds=rounds, batch_size=bs, progress=False)
         med, all_t = median_time(fit_once, args.repeats)

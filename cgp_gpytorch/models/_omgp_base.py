@@ -14,9 +14,13 @@ from ..distributions import MixtureOfGPs
 from ..likelihoods import ComponentGaussianLikelihood
 from ..mlls import SparseOMGPBound
 from ..transforms import Standardizer
+from ..variational import (
+    OMGPVariationalStrategy,
+    initial_inducing_points,
+    principal_order,
+    sequential_responsibilities,
+)
 from ..variational import _omgp_math as om
-from ..variational import (OMGPVariationalStrategy, initial_inducing_points, principal_order,
-                           sequential_responsibilities)
 from ._kernels import default_kernel
 
 __all__ = ["OMGPComponents", "OMGPBase"]
