@@ -3,16 +3,18 @@
 Every model keeps one contract::
 
     import cgp_gpytorch as cg
-    model = cg.SparseOMGP(train_x, train_y, num_modes=2)
+    model = cg.CGPFlow(train_x, train_y, num_modes=2)   # or SparseOMGP, NGGP, ExactGPPolicy
     history = cg.fit(model)
     pred = model.predict(test_x)        # torch Distribution, batch [n], event [D]
     model.save("omgp.pt"); cg.load("omgp.pt")
 """
 
-from . import datasets, distributions, errors, likelihoods, mlls, settings, variational
-from .distributions import GaussianMixture, MixtureOfGPs
+from . import conditions, datasets, distributions, errors, flows, likelihoods, mlls, settings, variational
+from .conditions import FunctionCondition, IdentityCondition, MLPCondition
+from .distributions import FlowMixture, GaussianMixture, MixtureOfGPs
 from .errors import CGPError, CheckpointError, FittingError, NumericalError, SolverError
-from .models import ExactGPPolicy, PolicyModel, SparseOMGP
+from .flows import RNODE, ConditionalODEFlow
+from .models import NGGP, CGPFlow, ExactGPPolicy, PolicyModel, SparseOMGP
 from .serialization import load
 from .training import History, fit
 from .variational import OMGPVariationalStrategy
@@ -20,6 +22,8 @@ from .variational import OMGPVariationalStrategy
 __version__ = "0.1.0"
 
 __all__ = [
+    "CGPFlow", "ConditionalODEFlow", "FlowMixture", "FunctionCondition", "IdentityCondition",
+    "MLPCondition", "NGGP", "RNODE", "conditions", "flows",
     "CGPError", "CheckpointError", "ExactGPPolicy", "FittingError", "GaussianMixture", "History",
     "MixtureOfGPs", "NumericalError", "OMGPVariationalStrategy", "PolicyModel", "SolverError",
     "SparseOMGP", "datasets", "distributions", "errors", "fit", "likelihoods", "load", "mlls", "settings",

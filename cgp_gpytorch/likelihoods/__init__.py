@@ -1,5 +1,7 @@
-"""Likelihoods: Gaussian noise for the GP, the component-wise Gaussian of the OMGP."""
+"""Likelihoods: Gaussian noise for the GP, the component-wise Gaussian of the OMGP, and the
+cCNF likelihood that moves data to latents."""
 
+from .flow import FlowLikelihood
 from .gaussian import ComponentGaussianLikelihood, PolicyGaussianLikelihood
 
-__all__ = ["ComponentGaussianLikelihood", "PolicyGaussianLikelihood"]
+__all__ = ["ComponentGaussianLikelihood", "FlowLikelihood", "PolicyGaussianLikelihood"]

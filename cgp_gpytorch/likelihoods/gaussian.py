@@ -56,15 +56,8 @@ class PolicyGaussianLikelihood(Likelihood):
         """:math:`\\tfrac12\\log 2\\pi\\sigma^2` per noise."""
         return 0.5 * torch.log(2 * math.pi * self.noise)
 
-    def predictive(self, weights: torch.Tensor, means: torch.Tensor, variances: torch.Tensor
-                   ) -> GaussianMixture:
-        """Add the noise to standardised component moments ``[n, M, D]`` and map to user units."""
-        noise = self.noise if self.noise.numel() == 1 else self.noise.reshape(1, 1, -1)
-        std = GaussianMixture(weights, means, variances + noise)
-        return std.affine(self.output_transform.mean, self.output_transform.scale)
-
-    def __call__(self, latent, *args, x=None, **kwargs) -> GaussianMixture:
-        """Predictive policy from ``model(x)``: a GP posterior (batch ``[D]``) or a :class:`MixtureOfGPs`."""
+    def standardized(self, latent) -> GaussianMixture:
+        """The predictive of ``model(x)`` with noise added, in standardised units."""
         if isinstance(latent, MixtureOfGPs):
             weights = latent.weights
             means = latent.mean.permute(2, 1, 0)
@@ -77,7 +70,13 @@ class PolicyGaussianLikelihood(Likelihood):
             raise TypeError(
                 f"expected the output of model(x) (a MultivariateNormal or MixtureOfGPs), got {type(latent).__name__}"
             )
-        return self.predictive(weights, means, variances)
+        noise = self.noise if self.noise.numel() == 1 else self.noise.reshape(1, 1, -1)
+        return GaussianMixture(weights, means, variances + noise)
+
+    def __call__(self, latent, *args, x=None, **kwargs) -> GaussianMixture:
+        """Predictive policy from ``model(x)`` (a GP posterior with batch ``[D]`` or a
+        :class:`MixtureOfGPs`), in user units."""
+        return self.standardized(latent).affine(self.output_transform.mean, self.output_transform.scale)
 
 
 class ComponentGaussianLikelihood(PolicyGaussianLikelihood):

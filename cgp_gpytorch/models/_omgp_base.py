@@ -115,7 +115,8 @@ class OMGPBase(Module):
     def bound(self, x: torch.Tensor, targets: torch.Tensor,
               batch: torch.Tensor | None = None) -> torch.Tensor:
         """J_base, differentiable in hyperparameters, noise and inducing inputs: the collapsed
-        bound, or with ``batch`` the mini-batch estimate of the uncollapsed one at the E-step's q(f̄)."""
+        bound, or with ``batch`` (indices of the rows ``x``, ``targets`` hold) the mini-batch
+        estimate of the uncollapsed one at the E-step's q(f̄)."""
         if batch is None:
             return self.mll(x, targets)
         return self.strategy.elbo(x, targets, self.likelihood.noise, batch=batch)

@@ -77,7 +77,10 @@ class SparseOMGP(PolicyModel):
 
     def objective(self, batch: torch.Tensor | None = None) -> torch.Tensor:
         """J_base on the training data (the collapsed bound; see ``OMGPBase.bound`` for ``batch``)."""
-        return self.base.bound(self.train_inputs, self.train_targets, batch=batch)
+        x, y = self.train_inputs, self.train_targets
+        if batch is not None:
+            x, y = x[batch], y[batch]
+        return self.base.bound(x, y, batch=batch)
 
     def parameter_groups(self, lr: float) -> list[dict]:
         return [{"params": self.base.hyperparameters(), "lr": lr}]
@@ -88,6 +91,9 @@ class SparseOMGP(PolicyModel):
 
     def _after_state_change(self) -> None:
         self.base.strategy.clear_cache()
+
+    def round_extras(self) -> dict:
+        return {"mixing_weights": self.mixing_weights.tolist()}
 
 
 def omgp_base_arguments(model: PolicyModel, num_modes, num_inducing, inducing_points,

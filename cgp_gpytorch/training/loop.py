@@ -200,6 +200,8 @@ class _Trainer:
         if model.training_procedure == "em":
             with torch.no_grad():
                 model.e_step(max_iters=self.opts["e_step_max_iters"], tol=self.opts["e_step_tol"])
+        if hasattr(model, "_end_of_training"):
+            model._end_of_training()
         model.eval()
 
 

@@ -129,15 +129,16 @@ class OMGPVariationalStrategy(Module):
              batch: torch.Tensor | None = None) -> torch.Tensor:
         r"""The uncollapsed bound J(q(f̄), q(Z)) at the stored q(f̄) and q(Z).
 
-        With ``batch`` (indices ``[B]`` into the N points) it is the unbiased mini-batch estimate
-        :math:`\frac NB\sum_{n\in b}\big[\sum_m r_{nm}\,\mathbb E\log\mathcal N - \mathrm{KL}_n(q(z_n)\|p(z_n))\big]
-        - \mathrm{KL}(q(\bar f)\|p(\bar f))` (the collapsed bound couples all points and cannot be
-        mini-batched; this one is a sum over points for a fixed whitened q(f̄)).
+        With ``batch`` (indices ``[B]`` into the N points; ``x`` ``[B, Dx]`` and ``y`` ``[B, D]``
+        are then the batch's rows) it is the unbiased mini-batch estimate
+        :math:`\frac NB\sum_{n\in b}\big[\sum_m r_{nm}\,\mathbb E\log\mathcal N - \mathrm{KL}(q(z_n)\|p(z_n))\big]
+        - \mathrm{KL}(q(\bar f)\|p(\bar f))`. (The collapsed bound couples all points and cannot
+        be mini-batched; this one is a sum over points for a fixed whitened q(f̄).)
         """
         r = self.responsibilities
         scale = 1.0
         if batch is not None:
-            x, y, r = x[batch], y[batch], r[batch]
+            r = r[batch]
             scale = self.responsibilities.shape[0] / batch.shape[0]
         kt = self.kernel_terms(x)
         mean, chol = self.whitened_inducing_distribution()

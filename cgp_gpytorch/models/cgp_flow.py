@@ -1,0 +1,126 @@
+"""Composite Gaussian Process Flows: a sparse OMGP base pushed through the cCNF (the paper's model)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from .._validation import check_positive_float
+from ..distributions import MixtureOfGPs
+from ..likelihoods import FlowLikelihood
+from ._flow_head import FlowHead, flow_arguments
+from ._omgp_base import OMGPBase
+from .base import PolicyModel
+from .omgp import omgp_base_arguments
+
+__all__ = ["CGPFlow"]
+
+
+class CGPFlow(PolicyModel):
+    r"""CGP-Flow policy: latents :math:`\mathbf L = \phi^{-1}(\mathbf Y; h(\mathbf X))` follow a
+    sparse OMGP with M components.
+
+    Trained by the paper's Algorithm 1: an E-step (under ``no_grad``) sets q(f̄) and q(Z) in closed
+    form on the current latents; an M-step runs Adam on
+
+    .. math::
+        J_L = J_\mathrm{base}(\mathbf L, q(Z)) + \sum_n\log\Big|\det\frac{\partial\mathbf l_n}{\partial\mathbf y_n}\Big|
+        \;(-\; N\lambda\,\mathcal R_\text{RNODE})
+
+    (the paper's :math:`J_\mathrm{base} - \sum_n\int\mathrm{Tr}`), with respect to kernel
+    hyperparameters, noise, inducing inputs and flow weights; the base's learning rate is
+    ``base_lr_ratio`` (paper: 10 %) of the flow's. The predictive is the OMGP's Gaussian mixture
+    pushed through the flow (a :class:`~cgp_gpytorch.distributions.FlowMixture`).
+
+    :param num_modes: M (paper, ball-shooting: 2).
+    :param noise_std: initial noise σ (paper: 0.1).
+    :param base_lr_ratio: learning rate of the OMGP base relative to the flow's.
+    :param kwargs: the OMGP options of :class:`~cgp_gpytorch.SparseOMGP` (``num_inducing``,
+        ``lengthscale``, ``init``, ...) and the flow options of :class:`~cgp_gpytorch.NGGP`
+        (``condition``, ``hidden_dims``, ``rtol``, ``rnode``, ...).
+    """
+
+    training_procedure = "em"
+    supports_minibatch = True
+    fit_defaults = {"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9,
+                    "e_step_max_iters": 100, "e_step_tol": 1e-6}
+
+    def __init__(self, train_x, train_y, num_modes: int = 2, *, num_inducing: int | None = None,
+                 inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
+                 noise_std: float = 0.1, learn_inducing_locations: bool = True,
+                 learn_mixing_weights: bool = True, init: str = "sequential",
+                 jitter: float | None = None, base_lr_ratio: float = 0.1, condition=None,
+                 hidden_dims: Sequence[int] = (256, 256, 256), activation="silu",
+                 method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-5,
+                 trace: str = "auto", adjoint: bool = False, rnode=None,
+                 max_num_steps: int = 10_000, step_size: float | None = None,
+                 flow_dtype: torch.dtype = torch.float32, **kwargs):
+        super().__init__(train_x, train_y, **kwargs)
+        base_kwargs = omgp_base_arguments(self, num_modes, num_inducing, inducing_points,
+                                          lengthscale, outputscale, noise_std, init)
+        self.base_lr_ratio = check_positive_float("base_lr_ratio", base_lr_ratio)
+        flow_kwargs = flow_arguments(hidden_dims, activation, method, rtol, atol, trace, adjoint,
+                                     rnode, max_num_steps, step_size)
+        self._remember(num_modes=num_modes, num_inducing=base_kwargs["num_inducing"],
+                       lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
+                       learn_inducing_locations=learn_inducing_locations,
+                       learn_mixing_weights=learn_mixing_weights, init=init, jitter=jitter,
+                       base_lr_ratio=base_lr_ratio, condition=condition, flow_dtype=flow_dtype,
+                       hidden_dims=hidden_dims, activation=activation, method=method, rtol=rtol,
+                       atol=atol, trace=trace, adjoint=adjoint, rnode=rnode,
+                       max_num_steps=max_num_steps, step_size=step_size)
+        torch.manual_seed(self.seed)
+        self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform,
+                             learn_inducing_locations=learn_inducing_locations,
+                             learn_mixing_weights=learn_mixing_weights, jitter=jitter, **base_kwargs)
+        self.base.to(device=self.device, dtype=self.dtype)
+        self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
+                             **flow_kwargs).to(device=self.device)
+        self.likelihood = FlowLikelihood(self.base.likelihood, self.head)
+        with torch.no_grad():
+            latents, _ = self.head.inverse(self.train_targets, self.train_x)
+        self.base.initialize(self.train_inputs, latents, init, seed=self.seed)
+
+    @property
+    def responsibilities(self) -> torch.Tensor:
+        """q(Z): ``[N, M]``."""
+        return self.base.strategy.responsibilities
+
+    @property
+    def mixing_weights(self) -> torch.Tensor:
+        """Π: ``[M]``."""
+        return self.base.strategy.mixing_weights
+
+    @torch.no_grad()
+    def e_step(self, *, max_iters: int = 100, tol: float = 1e-6) -> list[float]:
+        """Closed-form q(f̄), q(Z) on the current latents L = φ⁻¹(Y) (Algorithm 1, lines 3-7).
+        Returns the base bound J_base after each sweep."""
+        latents, _ = self.head.inverse(self.train_targets, self.train_x)
+        return self.base.e_step(self.train_inputs, latents, max_iters=max_iters, tol=tol)
+
+    def objective(self, batch: torch.Tensor | None = None) -> torch.Tensor:
+        """J_L (the M-step objective), on all points or on the rows ``batch`` (scaled by N/B)."""
+        x_std, x, y = self.train_inputs, self.train_x, self.train_targets
+        if batch is not None:
+            x_std, x, y = x_std[batch], x[batch], y[batch]
+        latents, logdet = self.head.inverse(y, x)
+        scale = 1.0 if batch is None else self.num_data / batch.shape[0]
+        value = self.base.bound(x_std, latents, batch=batch) + scale * logdet.sum()
+        return value - self.num_data * self.head.regularization()
+
+    def parameter_groups(self, lr: float) -> list[dict]:
+        return [{"params": list(self.head.parameters()), "lr": lr},
+                {"params": self.base.hyperparameters(), "lr": lr * self.base_lr_ratio}]
+
+    def latent(self, x: torch.Tensor) -> MixtureOfGPs:
+        """The OMGP's q(f^{(m)}(x)) on the latent space, at standardised states ``[n, Dx]``."""
+        return self.base.latent(x)
+
+    def _after_state_change(self) -> None:
+        self.base.strategy.clear_cache()
+
+    def round_extras(self) -> dict:
+        out = self.head.take_nfe()
+        out["mixing_weights"] = self.mixing_weights.tolist()
+        return out

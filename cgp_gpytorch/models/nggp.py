@@ -1,0 +1,96 @@
+"""Non-Gaussian GP (Sendera et al. 2021): an exact unimodal GP base pushed through the cCNF."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from gpytorch.distributions import MultivariateNormal
+
+from .._validation import check_positive_float
+from ..likelihoods import FlowLikelihood, PolicyGaussianLikelihood
+from ._exact_core import ExactGPCore
+from ._flow_head import FlowHead, flow_arguments
+from .base import PolicyModel
+
+__all__ = ["NGGP"]
+
+
+class NGGP(PolicyModel):
+    r"""NGGP policy: latents :math:`\mathbf L = \phi^{-1}(\mathbf Y; h(\mathbf X))` follow an exact GP.
+
+    Trained by Adam on the exact log-likelihood of the data (paper, Eq. 8)
+
+    .. math::
+        \log p(\mathbf Y\mid\mathbf X) = \sum_d\log\mathcal N(\mathbf L_d\mid 0, \mathbf K_d + \sigma_d^2\mathbf I)
+        + \sum_n\log\Big|\det\frac{\partial\mathbf l_n}{\partial\mathbf y_n}\Big|
+        \;(-\; N\lambda\,\mathcal R_\text{RNODE}),
+
+    with the paper's ball-shooting schedule as default (5000 steps, lr 2e-3 × 0.9 every 500).
+    The predictive is the GP predictive at :math:`\mathbf x_*` conditioned on the training latents,
+    pushed through the flow (a :class:`~cgp_gpytorch.distributions.FlowMixture`).
+
+    :param train_x: states ``[N, Dx]``; :param train_y: actions ``[N, D]``.
+    :param lengthscale: initial lengthscale (paper: θ = 0.5); :param outputscale: initial signal variance.
+    :param noise_std: initial noise σ of the latents (standardised units).
+    :param condition: the condition extractor h (default identity; see ``FlowHead``).
+    :param hidden_dims, activation: the dynamics net (paper: 3 × 256, SiLU).
+    :param method, rtol, atol, max_num_steps, step_size: the ODE solver (paper: dopri5, 1e-5).
+    :param trace: ``"auto"`` (exact for D ≤ 4), ``"exact"`` or ``"hutchinson"``.
+    :param adjoint: adjoint backpropagation (slower here; off by default).
+    :param rnode: RNODE regularisation weight λ (float) or an ``RNODE``; ``None`` for none.
+    :param flow_dtype: dtype of the flow network (default float32).
+    """
+
+    training_procedure = "mle"
+    fit_defaults = {"steps": 5000, "lr": 2e-3, "lr_decay": 0.9, "decay_every": 500}
+
+    def __init__(self, train_x, train_y, *, lengthscale: float = 0.5, outputscale: float = 1.0,
+                 noise_std: float = 0.1, condition=None,
+                 hidden_dims: Sequence[int] = (256, 256, 256), activation="silu",
+                 method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-5,
+                 trace: str = "auto", adjoint: bool = False, rnode=None,
+                 max_num_steps: int = 10_000, step_size: float | None = None,
+                 flow_dtype: torch.dtype = torch.float32, **kwargs):
+        super().__init__(train_x, train_y, **kwargs)
+        lengthscale = check_positive_float("lengthscale", lengthscale)
+        outputscale = check_positive_float("outputscale", outputscale)
+        noise_std = check_positive_float("noise_std", noise_std)
+        flow_kwargs = flow_arguments(hidden_dims, activation, method, rtol, atol, trace, adjoint,
+                                     rnode, max_num_steps, step_size)
+        self._remember(lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
+                       condition=condition, flow_dtype=flow_dtype, hidden_dims=hidden_dims,
+                       activation=activation, method=method, rtol=rtol, atol=atol, trace=trace,
+                       adjoint=adjoint, rnode=rnode, max_num_steps=max_num_steps,
+                       step_size=step_size)
+        torch.manual_seed(self.seed)
+        self.gp = ExactGPCore(self.num_inputs, self.num_outputs, lengthscale=lengthscale,
+                              outputscale=outputscale, dtype=self.dtype)
+        self.gaussian = PolicyGaussianLikelihood(self.y_transform, noise_std=noise_std,
+                                                 num_noises=self.num_outputs)
+        self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
+                             **flow_kwargs)
+        self.likelihood = FlowLikelihood(self.gaussian, self.head)
+        self.gp.to(device=self.device, dtype=self.dtype)
+        self.gaussian.to(device=self.device, dtype=self.dtype)
+        self.head.to(device=self.device)
+        self.register_buffer("train_latents", torch.zeros_like(self.train_y))
+        self._end_of_training()
+
+    def objective(self) -> torch.Tensor:
+        latents, logdet = self.head.inverse(self.train_targets, self.train_x)
+        value = self.gp.log_marginal(self.train_inputs, latents, self.gaussian.noise) + logdet.sum()
+        return value - self.num_data * self.head.regularization()
+
+    @torch.no_grad()
+    def _end_of_training(self) -> None:
+        """Cache the training latents L = φ⁻¹(Y) that the GP predictive conditions on."""
+        latents, _ = self.head.inverse(self.train_targets, self.train_x)
+        self.train_latents.copy_(latents)
+
+    def latent(self, x: torch.Tensor) -> MultivariateNormal:
+        """GP predictive of the latents at standardised states, batch ``[D]``, event ``[n]``."""
+        return self.gp.posterior(self.train_inputs, self.train_latents, self.gaussian.noise, x)
+
+    def round_extras(self) -> dict:
+        return self.head.take_nfe()
