@@ -76,6 +76,8 @@ class PolicyGaussianLikelihood(Likelihood):
     def __call__(self, latent, *args, x=None, **kwargs) -> GaussianMixture:
         """Predictive policy from ``model(x)`` (a GP posterior with batch ``[D]`` or a
         :class:`MixtureOfGPs`), in user units."""
+        if kwargs:
+            raise TypeError(f"unexpected argument(s) {sorted(kwargs)} (solver tolerances apply to flow models only)")
         return self.standardized(latent).affine(self.output_transform.mean, self.output_transform.scale)
 
 

@@ -46,8 +46,9 @@ class FlowHead(Module):
                  flow_dtype: torch.dtype = torch.float32, **flow_kwargs):
         super().__init__()
         self.condition = as_condition(condition, train_x.shape[-1])
+        self.condition.to(flow_dtype)  # a learned condition trains with the flow, in its dtype
         with torch.no_grad():
-            features = self.condition(train_x).to(train_x.dtype)
+            features = self._features(train_x).to(train_x.dtype)
         if features.dim() != 2 or features.shape[0] != train_x.shape[0]:
             raise ValueError(f"`condition` must map [N, Dx] states to [N, H] features, got {list(features.shape)}.")
         self.context_transform = Standardizer(features)
@@ -57,9 +58,13 @@ class FlowHead(Module):
     def flow_dtype(self) -> torch.dtype:
         return next(self.flow.parameters()).dtype
 
+    def _features(self, x: torch.Tensor) -> torch.Tensor:
+        param = next(self.condition.parameters(), None)
+        return self.condition(x if param is None else x.to(param.dtype))
+
     def context(self, x: torch.Tensor) -> torch.Tensor:
         """Standardised condition :math:`h(\\mathbf x)` ``[n, H]`` (in the flow's dtype)."""
-        features = self.condition(x).to(self.context_transform.mean.dtype)
+        features = self._features(x).to(self.context_transform.mean.dtype)
         return self.context_transform(features).to(self.flow_dtype)
 
     def inverse(self, y_std: torch.Tensor, x: torch.Tensor, **solver):

@@ -106,13 +106,16 @@ class PolicyModel(Module):
 
     def predict(self, x, **kwargs) -> torch.distributions.Distribution:
         """The policy p(a | s = x): a ``torch.distributions.Distribution`` with batch ``[n]`` and
-        event ``[D]``, in the user's units. Equals ``model.likelihood(model(x), x=x)``."""
+        event ``[D]``, in the user's units. Equals ``model.likelihood(model(x), x=x)``.
+
+        Flow models accept ``rtol=``/``atol=`` to override the solver tolerances of the
+        returned distribution's solves."""
         x = self._check_x(x)
         was_training = self.training
         self.eval()
         try:
             with torch.no_grad():
-                return self.likelihood(self(x, **kwargs), x=x)
+                return self.likelihood(self(x), x=x, **kwargs)
         finally:
             self.train(was_training)
 

@@ -103,12 +103,19 @@ class _Trainer:
             for index, num_steps in periods:
                 self._period(index, num_steps, bar)
         except KeyboardInterrupt:
-            # keep what was trained: _finish() restores the best state before the interrupt propagates
+            # keep what was trained: restore the best state before the interrupt propagates
             self.history.stopped_early = "interrupted"
+            self._finish()
             raise
+        except Exception as err:
+            # a typed error from a step has already put the last good state back in the model
+            self.history.stopped_early = f"{type(err).__name__}: {err}"
+            model.eval()
+            raise
+        else:
+            self._finish()
         finally:
             bar.close()
-            self._finish()
             self.history.total_seconds = time.perf_counter() - start
         return self.history
 

@@ -1,0 +1,149 @@
+"""NGGP and CGP-Flow: Algorithm 1, the flow likelihood, errors and options."""
+
+import pytest
+import torch
+
+import cgp_gpytorch as cg
+from tests.conftest import crossing_lines
+
+SMALL = {"hidden_dims": (16, 16)}
+
+
+@pytest.fixture(scope="module")
+def data():
+    x, y, _ = crossing_lines(n=50, seed=7)
+    return x, y
+
+
+def test_em_bound_increases_over_rounds(data):
+    model = cg.CGPFlow(*data, num_modes=2, num_inducing=12, **SMALL)
+    history = cg.fit(model, rounds=4, m_steps=25, lr=0.01, progress=False)
+    first_e = [b[-1] for b in history.e_step_bounds]
+    assert history.round_objective[-1] > history.round_objective[0]
+    assert first_e[-1] > first_e[0]
+    for bounds in history.e_step_bounds:  # each E-step is monotone on fixed latents
+        assert all(b2 >= b1 - 1e-6 * abs(b1) for b1, b2 in zip(bounds, bounds[1:]))
+
+
+def test_objective_is_base_bound_plus_log_det(data):
+    model = cg.CGPFlow(*data, num_modes=2, num_inducing=12, **SMALL)
+    with torch.no_grad():
+        latents, logdet = model.head.inverse(model.train_targets, model.train_x)
+        expected = model.base.bound(model.train_inputs, latents) + logdet.sum()
+        assert float(model.objective()) == pytest.approx(float(expected), rel=1e-10)
+    nggp = cg.NGGP(*data, **SMALL)
+    with torch.no_grad():
+        latents, logdet = nggp.head.inverse(nggp.train_targets, nggp.train_x)
+        exact = nggp.gp.log_marginal(nggp.train_inputs, latents, nggp.gaussian.noise)
+        assert float(nggp.objective()) == pytest.approx(float(exact + logdet.sum()), rel=1e-10)
+
+
+def test_base_learning_rate_is_a_fraction_of_the_flows(data):
+    model = cg.CGPFlow(*data, num_modes=2, base_lr_ratio=0.1, **SMALL)
+    groups = model.parameter_groups(2e-3)
+    assert [g["lr"] for g in groups] == pytest.approx([2e-3, 2e-4])
+    flow_ids = {id(p) for p in model.head.parameters()}
+    assert all(id(p) in flow_ids for p in groups[0]["params"])
+    variational = {id(p) for p in model.base.strategy.base_strategy._variational_distribution.parameters()}
+    assert not any(id(p) in variational for p in groups[1]["params"])  # q(f̄) is set by the E-step
+
+
+def test_minibatch_m_step_runs_and_improves(data):
+    model = cg.CGPFlow(*data, num_modes=2, num_inducing=12, **SMALL)
+    before = float(model.objective().detach())
+    cg.fit(model, rounds=2, m_steps=30, lr=0.01, batch_size=16, progress=False)
+    assert float(model.objective().detach()) > before
+
+
+def test_prediction_tolerance_override(data):
+    model = cg.CGPFlow(*data, num_modes=2, **SMALL)
+    cg.fit(model, rounds=1, m_steps=20, lr=0.02, progress=False)
+    x = torch.zeros(5, 1, dtype=torch.float64)
+    y = torch.ones(5, 1, dtype=torch.float64)
+    counts = {}
+    for tol in (1e-2, 1e-7):
+        model.head.flow.reset_nfe()
+        model.predict(x, rtol=tol, atol=tol).log_prob(y)
+        counts[tol] = model.head.flow.nfe_forward
+    assert counts[1e-2] < counts[1e-7]
+    with cg.settings.ode_tolerance(rtol=1e-2, atol=1e-2):
+        model.head.flow.reset_nfe()
+        model.predict(x).log_prob(y)
+        assert model.head.flow.nfe_forward == counts[1e-2]
+    with pytest.raises(TypeError, match="flow models only"):
+        cg.SparseOMGP(*data).predict(x, rtol=1e-3)
+
+
+def test_solver_failure_raises_typed_error_and_keeps_last_good_state(data):
+    model = cg.CGPFlow(*data, num_modes=2, **SMALL)
+    cg.fit(model, rounds=1, m_steps=5, progress=False)
+    good = model.snapshot()
+    model.head.flow.max_num_steps = 2
+    with pytest.raises(cg.SolverError, match="max_num_steps"):
+        cg.fit(model, rounds=1, m_steps=5, progress=False)
+    for key, value in good.items():
+        assert torch.equal(model.state_dict()[key], value), key
+
+
+def test_nan_dynamics_raise_solver_error(data, monkeypatch):
+    model = cg.NGGP(*data, **SMALL)
+    dyn = model.head.flow.dynamics
+    real = dyn.forward
+
+    def poisoned(*args, **kwargs):
+        out = real(*args, **kwargs)
+        return out * float("nan") if isinstance(out, torch.Tensor) else tuple(o * float("nan") for o in out)
+
+    monkeypatch.setattr(dyn, "forward", poisoned)
+    monkeypatch.setattr(dyn, "forward_with_tangents", lambda *a, **k: tuple(
+        o * float("nan") for o in type(dyn).forward_with_tangents(dyn, *a, **k)))
+    with pytest.raises(cg.SolverError):
+        cg.fit(model, steps=3, progress=False)
+
+
+@pytest.mark.parametrize("condition", ["mlp", "function"])
+def test_condition_extractors(data, condition):
+    x, y = data
+    if condition == "mlp":
+        cond = cg.MLPCondition(1, 3, hidden=(8,))
+    else:
+        cond = cg.FunctionCondition(lambda s: torch.cat([s, s.square()], -1), out_dim=2)
+    model = cg.CGPFlow(x, y, num_modes=2, condition=cond, **SMALL)
+    assert model.head.flow.context_dim == cond.out_dim
+    cg.fit(model, rounds=1, m_steps=5, progress=False)
+    if condition == "mlp":
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in cond.parameters())
+    assert model.predict(x[:3]).log_prob(y[:3]).shape == (3,)
+
+
+def test_flow_model_bad_arguments(data):
+    x, y = data
+    with pytest.raises(ValueError, match="num_modes"):
+        cg.CGPFlow(x, y, num_modes=0)
+    with pytest.raises(TypeError, match="rnode"):
+        cg.NGGP(x, y, rnode="strong")
+    with pytest.raises(ValueError):
+        cg.NGGP(x, y, rtol=-1.0)
+    with pytest.raises(ValueError, match="activation"):
+        cg.CGPFlow(x, y, activation="sigmoidal")
+    with pytest.raises(ValueError, match="method"):
+        cg.NGGP(x, y, method="rk4")  # fixed step without RNODE
+    with pytest.raises(ValueError, match="condition"):
+        cg.NGGP(x, y, condition=cg.FunctionCondition(lambda s: s.sum(), out_dim=1))
+    with pytest.raises(ValueError, match="batch_size"):
+        cg.fit(cg.NGGP(x, y, **SMALL), batch_size=8)
+
+
+def test_rnode_regularisation_enters_the_objective(data):
+    plain = cg.NGGP(*data, **SMALL, seed=3)
+    reg = cg.NGGP(*data, **SMALL, seed=3, rnode=1.0)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # the same dynamics in both, with enough motion for positive penalties
+        for p in plain.head.flow.dynamics.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=gen, dtype=p.dtype))
+    reg.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        a, b = float(plain.objective()), float(reg.objective())
+        penalty = float(reg.head.regularization())
+    assert penalty > 0
+    assert b == pytest.approx(a - reg.num_data * penalty, rel=1e-6)
