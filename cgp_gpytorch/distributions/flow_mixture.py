@@ -58,7 +58,7 @@ class FlowMixture(Distribution):
         latent = self.base.sample(sample_shape)
         lead = latent.shape[:-2]
         y, _ = self.flow(latent.to(self._flow_dtype()), self._context_like(lead),
-                         rtol=self.rtol, atol=self.atol)
+                         rtol=self.rtol, atol=self.atol, logdet=False)
         return y.to(latent.dtype) * self.scale + self.shift
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:

@@ -14,9 +14,10 @@ independence), and they still sum to one.
 from __future__ import annotations
 
 import torch
+from torch.distributions import Beta, Gamma, kl_divergence
 
 __all__ = ["log_stick_weights", "stick_weights", "expected_stick_weights",
-           "expected_log_stick_weights", "expected_log_beta_prior"]
+           "expected_log_stick_weights", "expected_log_beta_prior", "stick_kl"]
 
 
 def _clamp_unit(v: torch.Tensor) -> torch.Tensor:
@@ -60,3 +61,22 @@ def expected_log_beta_prior(a: torch.Tensor, b: torch.Tensor, mean_alpha: torch.
     = \sum_t\big[\mathbb E\log\alpha + (\mathbb E\alpha - 1)(\psi(b_t) - \psi(a_t+b_t))\big]`."""
     log_1mv = torch.digamma(b) - torch.digamma(a + b)
     return (mean_log_alpha + (mean_alpha - 1) * log_1mv).sum()
+
+
+def stick_kl(a: torch.Tensor, b: torch.Tensor, alpha: torch.Tensor | None = None,
+             q_alpha: Gamma | None = None, p_alpha: Gamma | None = None) -> torch.Tensor:
+    r"""The stick part of the KL:
+    :math:`\mathbb E_{q(\alpha)}\mathrm{KL}(q(\mathbf v)\|p(\mathbf v\mid\alpha)) + \mathrm{KL}(q(\alpha)\|p(\alpha))`
+    for :math:`q(v_t) = \mathrm{Beta}(a_t, b_t)` ``[T-1]`` and either a fixed ``alpha`` or
+    ``q_alpha``/``p_alpha`` (Gamma guide and prior). All terms in closed form.
+    """
+    if q_alpha is None:
+        if a.numel() == 0:
+            return torch.zeros((), dtype=a.dtype, device=a.device)
+        return kl_divergence(Beta(a, b), Beta(torch.ones_like(a), alpha.expand_as(a))).sum()
+    kl_alpha = kl_divergence(q_alpha, p_alpha)
+    if a.numel() == 0:
+        return kl_alpha
+    mean_log_alpha = torch.digamma(q_alpha.concentration) - q_alpha.rate.log()
+    cross = expected_log_beta_prior(a, b, q_alpha.mean, mean_log_alpha)
+    return kl_alpha - cross - Beta(a, b).entropy().sum()

@@ -231,13 +231,16 @@ class ConditionalODEFlow(nn.Module):
         *,
         rtol: float | None = None,
         atol: float | None = None,
-    ) -> tuple[Tensor, Tensor]:
+        logdet: bool = True,
+    ) -> tuple[Tensor, Tensor | None]:
         """Push latents through the flow.
 
         :param l: ``[..., D]``.
         :param context: ``[..., H]``, leading dims broadcastable with those of ``l``.
         :param rtol: per-call relative tolerance (overrides settings and the flow's).
         :param atol: per-call absolute tolerance.
+        :param logdet: ``False`` integrates the state alone (no trace: about half the cost per
+            evaluation, for sampling) and returns ``None`` for the log-determinant.
         :returns: ``y`` ``[B..., D]`` and ``logdet`` ``[B...]`` :math:`= \\log|\\det\\partial y/
             \\partial l|`, with ``B...`` the broadcast leading shape. All points are solved in one
             batched solve.
@@ -245,6 +248,9 @@ class ConditionalODEFlow(nn.Module):
             torchdiffeq or the dynamics, chained as ``__cause__``) or produced NaN/Inf. Failures
             of an adjoint backward pass surface from ``loss.backward()`` unwrapped.
         """
+        if not logdet:
+            xf, cf, batch = self._check_inputs(l, context, "l")
+            return self._solve_state(xf, cf, rtol=rtol, atol=atol).reshape(*batch, self.dim), None
         return self._transform(l, context, reverse=False, rtol=rtol, atol=atol, name="l")
 
     def inverse(
@@ -433,6 +439,31 @@ class ConditionalODEFlow(nn.Module):
             if reverse:  # integrated over a decreasing time span
                 reg = -reg
         return z, logdet, reg
+
+    def _solve_state(self, x: Tensor, context: Tensor | None, *, rtol=None, atol=None) -> Tensor:
+        """Forward solve of the state alone, dl/dt = g (no trace, no regularisers)."""
+        rtol, atol = self.tolerances(rtol, atol)
+        if x.shape[0] == 0:
+            return x.clone()
+        dynamics = self.dynamics
+
+        def func(t, state):
+            self.odefunc.nfe_forward += 1
+            return dynamics(t, state, context)
+
+        t = torch.tensor([0.0, self.t1], dtype=x.dtype, device=x.device)
+        options = ({"max_num_steps": self.max_num_steps} if self.method in ADAPTIVE_METHODS
+                   else {"step_size": self.step_size})
+        try:
+            z = odeint(func, x, t, rtol=rtol, atol=atol, method=self.method, options=options)[-1]
+        except (AssertionError, RuntimeError) as err:
+            raise SolverError(
+                f"The ODE solve of the flow failed (forward, method={self.method!r}, rtol={rtol:g}, "
+                f"atol={atol:g}, max_num_steps={self.max_num_steps}): {err}. {_ADVICE}"
+            ) from err
+        if not torch.isfinite(z).all():
+            raise SolverError(f"The ODE solve of the flow returned NaN or Inf (forward). {_ADVICE}")
+        return z
 
     def extra_repr(self) -> str:
         reg = f", regularization={self.regularization}" if self.regularization is not None else ""

@@ -128,4 +128,4 @@ class OMGPBase(Module):
         return [p for p in self.parameters() if p.requires_grad and id(p) not in variational]
 
     def latent(self, x: torch.Tensor) -> MixtureOfGPs:
-        return MixtureOfGPs(self.gp(x), self.strategy.mixing_weights)
+        return MixtureOfGPs(self.strategy.predictive(x), self.strategy.mixing_weights)

@@ -49,6 +49,7 @@ import torch
 from .._linalg import psd_cholesky
 
 __all__ = ["KernelTerms", "kernel_terms", "kernel_matrices", "posterior_terms", "collapsed_bound",
+           "predictive_moments",
            "expected_log_likelihood", "assignment_kl"]
 
 
@@ -147,16 +148,24 @@ def collapsed_bound(k_uu: torch.Tensor, k_uf: torch.Tensor, k_ff_diag: torch.Ten
             - assignment_kl(r, mixing_weights)).reshape(())
 
 
+def predictive_moments(kt: KernelTerms, whitened_mean: torch.Tensor, whitened_chol: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""Mean ``[M, N, D]`` and variance ``[M, N]`` of :math:`q(f^{(m)}(\mathbf x_n))` for a whitened
+    q(f̄) with mean ``[M, P, D]`` and covariance Cholesky factor ``[M, P, P]``:
+    :math:`\tilde{\mathbf a}_n^\top\mathbf m` and :math:`\lambda_n + \|\mathbf C^\top\tilde{\mathbf a}_n\|^2`."""
+    mean = kt.a.mT @ whitened_mean
+    var = (whitened_chol.mT @ kt.a).square().sum(-2) + kt.lam
+    return mean, var
+
+
 def expected_log_likelihood(kt: KernelTerms, whitened_mean: torch.Tensor,
                             whitened_chol: torch.Tensor, y: torch.Tensor,
                             noise: torch.Tensor) -> torch.Tensor:
     r""":math:`\mathbb E_{q(f^{(m)}_n)}\log\mathcal N(\mathbf y_n\mid\mathbf f^{(m)}_n,\sigma^2\mathbf I)`
-    summed over the D outputs, ``[N, M]``, for a whitened q(f̄) with mean ``[M, P, D]`` and
-    covariance Cholesky factor ``[M, P, P]`` (shared by the D outputs).
+    summed over the D outputs, ``[N, M]``, for a whitened q(f̄) (see :func:`predictive_moments`).
     """
     d = y.shape[-1]
-    mean = kt.a.mT @ whitened_mean  # [M, N, D]
-    var = (whitened_chol.mT @ kt.a).square().sum(-2) + kt.lam  # [M, N]
+    mean, var = predictive_moments(kt, whitened_mean, whitened_chol)
     sq = (y.unsqueeze(0) - mean).square().sum(-1)  # [M, N]
     ell = -0.5 * d * torch.log(2 * math.pi * noise) - 0.5 * (sq + d * var) / noise
     return ell.mT

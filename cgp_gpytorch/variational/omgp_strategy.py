@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 from gpytorch import Module
+from gpytorch.distributions import MultivariateNormal
+from linear_operator.operators import DiagLinearOperator
 from gpytorch.variational import CholeskyVariationalDistribution, VariationalStrategy
 
 from .. import settings
@@ -87,6 +89,16 @@ class OMGPVariationalStrategy(Module):
     def __call__(self, x: torch.Tensor, prior: bool = False, **kwargs):
         """q(f(x)) (or the prior with ``prior=True``): batch ``[D, M]``, event ``[n]``."""
         return self.base_strategy(x, prior=prior, **kwargs)
+
+    def predictive(self, x: torch.Tensor) -> MultivariateNormal:
+        """q(f(x)) computed directly from the closed-form pieces (marginal variances): the same
+        distribution as ``strategy(x)`` without GPyTorch's lazy-tensor overhead (a few ms per call,
+        which dominates predicting one action). Batch ``[D, M]``, event ``[n]``."""
+        kt = self.kernel_terms(x)
+        mean, var = om.predictive_moments(kt, *self.whitened_inducing_distribution())
+        d = mean.shape[-1]
+        return MultivariateNormal(mean.permute(2, 0, 1),
+                                  DiagLinearOperator(var.unsqueeze(0).expand(d, *var.shape)))
 
     def kl_divergence(self) -> torch.Tensor:
         r""":math:`\mathrm{KL}(q(\bar f^{(m)}_d)\,\|\,p(\bar f^{(m)}_d))`, ``[D, M]``."""

@@ -170,3 +170,16 @@ def test_learned_noise_stays_finite_and_sensible(lines):
     cg.fit(model, rounds=4, m_steps=150, lr=0.02, progress=False)
     noise_std = float(model.likelihood.noise.sqrt()) * float(model.y_transform.scale)
     assert 0.05 < noise_std < 0.2  # true noise 0.1
+
+
+def test_direct_predictive_matches_gpytorch_strategy():
+    model = _random_state(seed=4)
+    strategy = model.base.strategy
+    x, y = model.train_inputs, model.train_targets
+    with torch.no_grad():
+        strategy.update_inducing_distribution(x, y, model.likelihood.noise)
+        xs = torch.linspace(-3, 3, 11, dtype=torch.float64).unsqueeze(-1)
+        ours, theirs = strategy.predictive(xs), strategy(xs)
+    assert ours.mean.shape == theirs.mean.shape == (2, 3, 11)
+    assert torch.allclose(ours.mean, theirs.mean, atol=1e-7)
+    assert torch.allclose(ours.variance, theirs.variance, atol=1e-6)  # GPyTorch adds its jitter
