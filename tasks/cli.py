@@ -48,6 +48,20 @@ def _demo(args) -> int:
     return 0
 
 
+def _reproduce(args) -> int:
+    import torch
+
+    torch.set_num_threads(1)
+    if args.task == "ball-shooting":
+        from tasks.ball_shooting.reproduce import reproduce
+    else:  # pragma: no cover - argparse restricts the choices
+        raise SystemExit(f"unknown task {args.task}")
+    out = args.out or f"results/{args.task}"
+    reproduce(args.preset, seeds=args.seeds, out=out, models=args.models, rnode=args.rnode,
+              progress=not args.quiet)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cgp-flows", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -57,6 +71,16 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--rounds", type=int, default=10, help="EM rounds (paper: 10)")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_demo)
+    rep = sub.add_parser("reproduce", help="reproduce a task's table from the paper")
+    rep.add_argument("task", choices=["ball-shooting"])
+    rep.add_argument("--preset", default="quick", choices=["quick", "paper", "tiny"],
+                     help="quick: minutes on a laptop CPU; paper: the paper's settings")
+    rep.add_argument("--seeds", type=int, default=1, help="independent repetitions (mean and spread)")
+    rep.add_argument("--out", default=None, help="output folder (default results/<task>)")
+    rep.add_argument("--models", nargs="+", default=None, help="subset, e.g. --models OMGP CGP-Flow")
+    rep.add_argument("--rnode", type=float, default=None, help="RNODE weight for the flow models")
+    rep.add_argument("--quiet", action="store_true")
+    rep.set_defaults(func=_reproduce)
     return parser
 
 

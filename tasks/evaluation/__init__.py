@@ -1,5 +1,8 @@
-"""Shared evaluation helpers for the simulated tasks (success-rate statistics)."""
+"""Shared evaluation helpers for the simulated tasks: statistics, timing, training from specs."""
 
 from .statistics import Spread, chi2_test, mean_and_spread, wilson_interval
+from .timing import action_latency, median_seconds
+from .training import MODEL_CLASSES, ModelSpec, train_policy
 
-__all__ = ["wilson_interval", "chi2_test", "mean_and_spread", "Spread"]
+__all__ = ["wilson_interval", "chi2_test", "mean_and_spread", "Spread", "action_latency",
+           "median_seconds", "ModelSpec", "train_policy", "MODEL_CLASSES"]

@@ -1,0 +1,87 @@
+"""Quality check: CGP-Flow vs SparseOMGP vs NGGP vs ExactGPPolicy on a 1-D policy whose modality
+changes with the state (4 branches for s < 1, then 3, 2, 1; `cg.datasets.changing_modality`).
+
+    python benchmarks/quality_check.py [--seeds 3] [--n 200] [--steps-scale 1.0]
+
+Reports, per model (median over seeds): held-out NLL per point, and *sample precision* — the
+fraction of actions sampled at held-out states that land within 3 noise-σ of a branch that is
+active at that state (an action between branches, or on an ended branch, is a miss).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+import cgp_gpytorch as cg
+from cgp_gpytorch.datasets import changing_modality, changing_modality_branches
+
+NOISE = 0.05
+
+
+def sample_precision(model, x_test: torch.Tensor, num: int = 20) -> float:
+    torch.manual_seed(0)
+    samples = model.predict(x_test).sample(torch.Size([num]))[..., 0]  # [num, n]
+    branches = changing_modality_branches(x_test[:, 0])
+    hits = torch.zeros_like(samples, dtype=torch.bool)
+    for mean, active in branches:
+        hits |= ((samples - mean).abs() < 3 * NOISE) & active
+    return float(hits.double().mean())
+
+
+def models(scale: float, flow: dict):
+    rounds = max(1, round(10 * scale))
+    return {
+        "ExactGPPolicy": (lambda x, y, s: cg.ExactGPPolicy(x, y, seed=s), {"steps": 500}),
+        "SparseOMGP (M=4)": (lambda x, y, s: cg.SparseOMGP(x, y, num_modes=4, seed=s),
+                             {"rounds": rounds, "lr": 0.01}),
+        "NGGP": (lambda x, y, s: cg.NGGP(x, y, seed=s, **flow),
+                 {"steps": max(1, round(5000 * scale)), "lr": 5e-3}),
+        "CGP-Flow (M=2)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=2, seed=s, **flow),
+                           {"rounds": rounds, "lr": 5e-3}),
+        "CGP-Flow (M=4)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=4, seed=s, **flow),
+                           {"rounds": rounds, "lr": 5e-3}),
+    }
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--n", type=int, default=200)
+    parser.add_argument("--steps-scale", type=float, default=1.0,
+                        help="scales every schedule (1.0 = paper: 10 x 500 EM, 5000 MLE steps)")
+    parser.add_argument("--width", type=int, default=64)
+    parser.add_argument("--rtol", type=float, default=1e-4)
+    parser.add_argument("--only", nargs="*", default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    flow = {"hidden_dims": (args.width,) * 3, "rtol": args.rtol, "atol": args.rtol}
+    results: dict[str, list[tuple[float, float, float]]] = {}
+    for seed in range(args.seeds):
+        x, y, _ = changing_modality(n=args.n, noise=NOISE, seed=seed)
+        xt, yt, _ = changing_modality(n=500, noise=NOISE, seed=1000 + seed)
+        for name, (build, fit_kwargs) in models(args.steps_scale, flow).items():
+            if args.only and name not in args.only:
+                continue
+            start = time.perf_counter()
+            model = build(x, y, seed)
+            if fit_kwargs.get("rounds") and "m_steps" not in fit_kwargs and args.steps_scale < 1:
+                fit_kwargs = {**fit_kwargs, "m_steps": max(1, round(500 * args.steps_scale))}
+            cg.fit(model, progress=False, **fit_kwargs)
+            seconds = time.perf_counter() - start
+            with torch.no_grad():
+                nll = -float(model.predict(xt).log_prob(yt).mean())
+            prec = sample_precision(model, xt)
+            results.setdefault(name, []).append((nll, prec, seconds))
+            print(f"seed {seed} {name:18s} NLL {nll:7.3f}  precision {prec:6.1%}  {seconds:6.1f} s", flush=True)
+    print(f"\n{'model':18s} {'test NLL':>9s} {'precision':>10s} {'train s':>8s}   (medians over {args.seeds} seeds)")
+    for name, vals in results.items():
+        med = [statistics.median(v[i] for v in vals) for i in range(3)]
+        print(f"{name:18s} {med[0]:9.3f} {med[1]:10.1%} {med[2]:8.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,47 @@
+"""A smoke run of the whole ball-shooting pipeline at the tiny preset, and the CLI."""
+
+import json
+import os
+
+import pytest
+
+from tasks.ball_shooting.reproduce import PRESETS, format_table, reproduce
+from tasks.cli import build_parser, main
+
+
+def test_tiny_pipeline_writes_table_json_csv_and_figures(tmp_path):
+    report = reproduce("tiny", seeds=2, out=str(tmp_path), progress=False)
+    names = [s.name for s in PRESETS["tiny"]["models"]]
+    assert list(report["summary"]) == names
+    for name in names:
+        s = report["summary"][name]
+        assert s["executions"] == 2 * PRESETS["tiny"]["executions"]
+        assert 0 <= s["wilson_low"] <= s["rate"] <= s["wilson_high"] <= 1
+        assert s["train_seconds"] > 0 and s["action_ms"] > 0
+        if not name.startswith("CGP-Flow"):
+            assert 0 <= s["p_vs_cgp_flow"] <= 1
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["preset"] == "tiny" and len(saved["runs"]) == 2 * len(names)
+    lines = (tmp_path / "results.csv").read_text().strip().splitlines()
+    assert len(lines) == 1 + 2 * len(names)
+    pngs = sorted(p.name for p in tmp_path.glob("policy_*.png"))
+    assert len(pngs) == len(names)
+    assert all(os.path.getsize(tmp_path / p) > 10_000 for p in pngs)
+    assert "CGP-Flow" in format_table(report["summary"])
+
+
+def test_reproduce_rejects_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="preset"):
+        reproduce("huge", out=str(tmp_path))
+    with pytest.raises(ValueError, match="seeds"):
+        reproduce("tiny", seeds=0, out=str(tmp_path))
+    with pytest.raises(ValueError, match="models"):
+        reproduce("tiny", models=["SVM"], out=str(tmp_path))
+
+
+def test_cli_parses_and_runs_a_subset(tmp_path, capsys):
+    args = build_parser().parse_args(["reproduce", "ball-shooting", "--preset", "paper", "--seeds", "3"])
+    assert args.preset == "paper" and args.seeds == 3
+    assert main(["reproduce", "ball-shooting", "--preset", "tiny", "--models", "OMGP",
+                 "--out", str(tmp_path), "--quiet"]) == 0
+    assert "OMGP" in capsys.readouterr().out
