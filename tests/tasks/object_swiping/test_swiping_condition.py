@@ -62,7 +62,7 @@ def test_zero_for_fallen_convention_and_shapes():
     # an object anywhere on the table counts, however it was disturbed; only (0, 0) means fallen
     s2 = s.clone()
     s2[0:2] = torch.tensor([0.0, -19.5])
-    s2[2:4] = torch.tensor([9.1, 0.0])
+    s2[4:6] = torch.tensor([9.1, 0.0])
     assert torch.equal(h(s2), h(s))
     empty = torch.zeros(10)
     assert torch.equal(h(empty), torch.zeros(5))
