@@ -6,12 +6,12 @@ States are start positions x0 in **cm** (``[n, 1]``), actions launch angles in *
 
 from __future__ import annotations
 
-import json
 import pathlib
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..demonstrations import load_demonstrations, save_demonstrations
 from .expert import Expert
 from .simulate import PATH_LABELS, X_RANGE_CM
 
@@ -80,34 +80,8 @@ def save_dataset(
     :param settings: JSON-serialisable dict of settings (noise, n, table, ...).
     :param paths: optional ``[n]`` path labels.
     """
-    states = np.asarray(states, dtype=np.float64)
-    actions = np.asarray(actions, dtype=np.float64)
-    if states.ndim != 2 or states.shape[1] != 1:
-        raise ValueError(f"states must have shape [n, 1], got {states.shape}")
-    if actions.shape != states.shape:
-        raise ValueError(f"actions must have shape {states.shape} like states, got {actions.shape}")
-    if seed is not None:
-        seed = _check_int("seed", seed, 0)
-    try:
-        settings_json = json.dumps(settings or {}, sort_keys=True)
-    except TypeError as err:
-        raise ValueError(f"settings must be JSON-serialisable: {err}") from None
-    arrays = {
-        "states": states,
-        "actions": actions,
-        "seed": np.array(-1 if seed is None else seed, dtype=np.int64),
-        "settings": np.array(settings_json),
-    }
-    if paths is not None:
-        paths = np.asarray(paths, dtype="<U5")
-        if paths.shape != (states.shape[0],):
-            raise ValueError(f"paths must have shape [{states.shape[0]}], got {paths.shape}")
-        arrays["paths"] = paths
-    path = pathlib.Path(path)
-    if path.suffix != ".npz":
-        raise ValueError(f"path must end in .npz, got {str(path)!r}")
-    np.savez(path, **arrays)
-    return path
+    return save_demonstrations(path, states, actions, state_dim=1, action_dim=1, seed=seed,
+                               settings=settings, extras={"paths": (paths, "<U5")})
 
 
 def load_dataset(path) -> dict:
@@ -116,16 +90,7 @@ def load_dataset(path) -> dict:
     :returns: dict with ``states`` ``[n, 1]``, ``actions`` ``[n, 1]``, ``seed`` (int or None),
         ``settings`` (dict) and, if saved, ``paths`` ``[n]``.
     """
-    with np.load(path, allow_pickle=False) as z:
-        out = {
-            "states": z["states"],
-            "actions": z["actions"],
-            "seed": None if int(z["seed"]) < 0 else int(z["seed"]),
-            "settings": json.loads(str(z["settings"])),
-        }
-        if "paths" in z.files:
-            out["paths"] = z["paths"]
-    return out
+    return load_demonstrations(path, extras=("paths",))
 
 
 @dataclass

@@ -10,11 +10,11 @@ observations ``[n, 10]`` (cm, zeros for objects off the table), actions the expe
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 
 import numpy as np
 
+from ..demonstrations import load_demonstrations, save_demonstrations
 from .env import STEPS_PER_EPISODE, ObjectSwipingEnv
 from .expert import DISTANCE_CM, NOISE_CM, Expert
 
@@ -124,37 +124,10 @@ def save_dataset(
     :param settings: JSON-serialisable dict of settings (e.g. :func:`dataset_settings`).
     :param episode, step, rewards: optional ``[n]`` arrays (see :func:`make_dataset`).
     """
-    states = np.asarray(states, dtype=np.float64)
-    actions = np.asarray(actions, dtype=np.float64)
-    if states.ndim != 2 or states.shape[1] != 10:
-        raise ValueError(f"states must have shape [n, 10], got {states.shape}")
-    n = states.shape[0]
-    if actions.shape != (n, 2):
-        raise ValueError(f"actions must have shape [{n}, 2], got {actions.shape}")
-    if seed is not None:
-        seed = _check_int("seed", seed, 0)
-    try:
-        settings_json = json.dumps(settings or {}, sort_keys=True)
-    except TypeError as err:
-        raise ValueError(f"settings must be JSON-serialisable: {err}") from None
-    arrays = {
-        "states": states,
-        "actions": actions,
-        "seed": np.array(-1 if seed is None else seed, dtype=np.int64),
-        "settings": np.array(settings_json),
-    }
-    for name, value in (("episode", episode), ("step", step), ("rewards", rewards)):
-        if value is None:
-            continue
-        arr = np.asarray(value, dtype=_OPTIONAL[name])
-        if arr.shape != (n,):
-            raise ValueError(f"{name} must have shape [{n}], got {arr.shape}")
-        arrays[name] = arr
-    path = pathlib.Path(path)
-    if path.suffix != ".npz":
-        raise ValueError(f"path must end in .npz, got {str(path)!r}")
-    np.savez(path, **arrays)
-    return path
+    extras = {name: (value, _OPTIONAL[name])
+              for name, value in (("episode", episode), ("step", step), ("rewards", rewards))}
+    return save_demonstrations(path, states, actions, state_dim=10, action_dim=2, seed=seed,
+                               settings=settings, extras=extras)
 
 
 def load_dataset(path) -> dict:
@@ -163,17 +136,7 @@ def load_dataset(path) -> dict:
     :returns: dict with ``states`` ``[n, 10]``, ``actions`` ``[n, 2]``, ``seed`` (int or None),
         ``settings`` (dict) and, if saved, ``episode``, ``step``, ``rewards``.
     """
-    with np.load(path, allow_pickle=False) as z:
-        out = {
-            "states": z["states"],
-            "actions": z["actions"],
-            "seed": None if int(z["seed"]) < 0 else int(z["seed"]),
-            "settings": json.loads(str(z["settings"])),
-        }
-        for name in _OPTIONAL:
-            if name in z.files:
-                out[name] = z[name]
-    return out
+    return load_demonstrations(path, extras=tuple(_OPTIONAL))
 
 
 def main(argv=None) -> None:
