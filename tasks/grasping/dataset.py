@@ -1,0 +1,126 @@
+"""Demonstration data of the grasping task for behaviour cloning.
+
+States ``[n, 2]`` are ``(chair_rot, obstacle_rot)`` in **degrees**, drawn uniformly from
+[-45, 45) x [-180, 180); actions ``[n, 4]`` are the expert's ``(x, y, z)`` in **cm** and yaw in
+**degrees**.  The paper uses n = 2000.  The data set also keeps, per demonstration, the chosen
+leg and the number of modes of its state (for analysis; a policy sees only states and actions).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+
+from .expert import Expert
+from .scene import CHAIR_ROT_RANGE_DEG, OBSTACLE_ROT_RANGE_DEG
+
+__all__ = ["make_dataset", "save_dataset", "load_dataset", "sample_states"]
+
+
+def _check_int(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def sample_states(n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` states ``[n, 2]`` (degrees) uniform on the state box."""
+    n = _check_int("n", n, 1)
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    return np.column_stack([rng.uniform(*CHAIR_ROT_RANGE_DEG, n),
+                            rng.uniform(*OBSTACLE_ROT_RANGE_DEG, n)])
+
+
+def make_dataset(n: int = 2000, seed: int = 0, *, expert: Expert | None = None) -> dict:
+    """Draw ``n`` expert demonstrations.
+
+    Everything comes from one ``numpy.random.default_rng(seed)``, so the data set is a
+    deterministic function of the arguments and the expert's settings.
+
+    :param n: number of demonstrations (>= 1).
+    :param seed: seed of the generator (>= 0).
+    :param expert: an :class:`~tasks.grasping.expert.Expert` (default settings if None).
+    :returns: dict with ``states [n, 2]``, ``actions [n, 4]`` (float64), ``legs [n]``,
+        ``num_modes [n]`` (int64), ``seed`` and ``settings`` (JSON-serialisable dict).
+    """
+    n = _check_int("n", n, 1)
+    seed = _check_int("seed", seed, 0)
+    expert = Expert() if expert is None else expert
+    if not isinstance(expert, Expert):
+        raise ValueError(f"expert must be a tasks.grasping.Expert, got {type(expert).__name__}")
+    rng = np.random.default_rng(seed)
+    states = sample_states(n, rng)
+    actions, legs = expert.sample_with_legs(states, rng=rng)
+    settings = {"n": n, "units": {"states": "deg", "actions": "cm, cm, cm, deg"}}
+    settings.update(expert.settings)
+    return {
+        "states": states,
+        "actions": actions,
+        "legs": legs,
+        "num_modes": expert.num_modes(states),
+        "seed": seed,
+        "settings": settings,
+    }
+
+
+def save_dataset(path, data: dict | None = None, *, states=None, actions=None, legs=None,
+                 num_modes=None, seed: int | None = None, settings: dict | None = None
+                 ) -> pathlib.Path:
+    """Write a data set to ``path`` (``.npz``, no pickles).
+
+    Pass the dict returned by :func:`make_dataset` as ``data``, or the arrays as keywords
+    (``states [n, 2]`` and ``actions [n, 4]`` required; ``legs``, ``num_modes`` ``[n]`` optional;
+    keywords override entries of ``data``).
+    """
+    src = dict(data or {})
+    for key, val in (("states", states), ("actions", actions), ("legs", legs),
+                     ("num_modes", num_modes), ("seed", seed), ("settings", settings)):
+        if val is not None:
+            src[key] = val
+    if src.get("states") is None or src.get("actions") is None:
+        raise ValueError("states and actions are required")
+    st = np.asarray(src["states"], dtype=np.float64)
+    ac = np.asarray(src["actions"], dtype=np.float64)
+    if st.ndim != 2 or st.shape[1] != 2:
+        raise ValueError(f"states must have shape [n, 2], got {st.shape}")
+    if ac.shape != (st.shape[0], 4):
+        raise ValueError(f"actions must have shape [{st.shape[0]}, 4], got {ac.shape}")
+    arrays = {"states": st, "actions": ac}
+    for key in ("legs", "num_modes"):
+        if src.get(key) is not None:
+            v = np.asarray(src[key])
+            if v.shape != (st.shape[0],) or not np.issubdtype(v.dtype, np.integer):
+                raise ValueError(f"{key} must be integers of shape [{st.shape[0]}], got {v.shape}")
+            arrays[key] = v.astype(np.int64)
+    sd = src.get("seed")
+    if sd is not None:
+        sd = _check_int("seed", sd, 0)
+    arrays["seed"] = np.array(-1 if sd is None else sd, dtype=np.int64)
+    try:
+        arrays["settings"] = np.array(json.dumps(src.get("settings") or {}, sort_keys=True))
+    except TypeError as err:
+        raise ValueError(f"settings must be JSON-serialisable: {err}") from None
+    path = pathlib.Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"path must end in .npz, got {str(path)!r}")
+    np.savez(path, **arrays)
+    return path
+
+
+def load_dataset(path) -> dict:
+    """Read a data set written by :func:`save_dataset` (same keys as :func:`make_dataset`;
+    ``seed`` is None when it was not saved, ``legs``/``num_modes`` only when saved)."""
+    with np.load(path, allow_pickle=False) as z:
+        out = {
+            "states": z["states"],
+            "actions": z["actions"],
+            "seed": None if int(z["seed"]) < 0 else int(z["seed"]),
+            "settings": json.loads(str(z["settings"])),
+        }
+        for key in ("legs", "num_modes"):
+            if key in z.files:
+                out[key] = z[key]
+    return out
