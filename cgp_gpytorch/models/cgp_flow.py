@@ -33,7 +33,11 @@ class CGPFlow(PolicyModel):
     ``base_lr_ratio`` (paper: 10 %) of the flow's. The predictive is the OMGP's Gaussian mixture
     pushed through the flow (a :class:`~cgp_gpytorch.distributions.FlowMixture`).
 
-    :param num_modes: M (paper, ball-shooting: 2).
+    :param num_modes: M (paper, ball-shooting: 2), or ``"auto"``: the Dirichlet-process OMGP picks
+        M on the training data. The flow starts at the identity, so the data are the latents of
+        the first E-step; choosing on them (rather than after a flow warm-up) costs one DP fit,
+        does not depend on a warm-up schedule, and can only over-provide modes, which the paper
+        found to cut the flow's NFE rather than hurt.
     :param noise_std: initial noise σ (paper: 0.1).
     :param base_lr_ratio: learning rate of the OMGP base relative to the flow's.
     :param kwargs: the OMGP options of :class:`~cgp_gpytorch.SparseOMGP` (``num_inducing``,
@@ -62,7 +66,7 @@ class CGPFlow(PolicyModel):
         self.base_lr_ratio = check_positive_float("base_lr_ratio", base_lr_ratio)
         flow_kwargs = flow_arguments(hidden_dims, activation, method, rtol, atol, trace, adjoint,
                                      rnode, max_num_steps, step_size)
-        self._remember(num_modes=num_modes, num_inducing=base_kwargs["num_inducing"],
+        self._remember(num_modes=base_kwargs["num_modes"], num_inducing=base_kwargs["num_inducing"],
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
                        learn_mixing_weights=learn_mixing_weights, init=init, jitter=jitter,
@@ -78,6 +82,7 @@ class CGPFlow(PolicyModel):
         self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
                              **flow_kwargs).to(device=self.device)
         self.likelihood = FlowLikelihood(self.base.likelihood, self.head)
+        self.fixed_step_validation = None
         with torch.no_grad():
             latents, _ = self.head.inverse(self.train_targets, self.train_x)
         self.base.initialize(self.train_inputs, latents, init, seed=self.seed)
@@ -119,6 +124,10 @@ class CGPFlow(PolicyModel):
 
     def _after_state_change(self) -> None:
         self.base.strategy.clear_cache()
+
+    def _end_of_training(self) -> None:
+        """A flow trained with a fixed-step solver is checked against dopri5 (see ``FlowHead``)."""
+        self.fixed_step_validation = self.head.validate_fixed_step(self.train_targets, self.train_x)
 
     def round_extras(self) -> dict:
         out = self.head.take_nfe()

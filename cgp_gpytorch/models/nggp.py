@@ -87,6 +87,7 @@ class NGGP(PolicyModel):
         """Cache the training latents L = φ⁻¹(Y) that the GP predictive conditions on."""
         latents, _ = self.head.inverse(self.train_targets, self.train_x)
         self.train_latents.copy_(latents)
+        self.fixed_step_validation = self.head.validate_fixed_step(self.train_targets, self.train_x)
 
     def latent(self, x: torch.Tensor) -> MultivariateNormal:
         """GP predictive of the latents at standardised states, batch ``[D]``, event ``[n]``."""

@@ -21,7 +21,8 @@ class SparseOMGP(PolicyModel):
 
     :param train_x: states ``[N, Dx]``.
     :param train_y: actions ``[N, D]``; the D outputs of one demonstration share its assignment.
-    :param num_modes: M, the number of GPs (>= 1).
+    :param num_modes: M, the number of GPs (>= 1), or ``"auto"`` to let the Dirichlet-process OMGP
+        choose it from the data (see :func:`cgp_gpytorch.dp.choose_num_modes`).
     :param num_inducing: P, inducing inputs per GP (default min(N, 50); at most N).
     :param inducing_points: explicit initial inducing inputs ``[P, Dx]`` in user units (overrides P).
     :param lengthscale: initial lengthscale θ of every component (standardised units; paper: 0.5).
@@ -48,7 +49,7 @@ class SparseOMGP(PolicyModel):
         super().__init__(train_x, train_y, **kwargs)
         base_kwargs = omgp_base_arguments(self, num_modes, num_inducing, inducing_points,
                                           lengthscale, outputscale, noise_std, init)
-        self._remember(num_modes=num_modes, num_inducing=base_kwargs["num_inducing"],
+        self._remember(num_modes=base_kwargs["num_modes"], num_inducing=base_kwargs["num_inducing"],
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
                        learn_mixing_weights=learn_mixing_weights, init=init, jitter=jitter)
@@ -98,7 +99,20 @@ class SparseOMGP(PolicyModel):
 
 def omgp_base_arguments(model: PolicyModel, num_modes, num_inducing, inducing_points,
                         lengthscale, outputscale, noise_std, init) -> dict:
-    """Validate the OMGP-base arguments of a model (shared by SparseOMGP and CGPFlow)."""
+    """Validate the OMGP-base arguments of a model (shared by SparseOMGP and CGPFlow).
+
+    ``num_modes="auto"`` fits the Dirichlet-process OMGP (:func:`cgp_gpytorch.dp.choose_num_modes`)
+    to the training data and uses its effective number of modes; the choice is kept in
+    ``model.num_modes_chosen`` and saved, so loading does not refit.
+    """
+    model.num_modes_chosen = None
+    if isinstance(num_modes, str):
+        if num_modes != "auto":
+            raise ValueError(f"`num_modes` must be a positive integer or 'auto', got {num_modes!r}.")
+        from ..dp import choose_num_modes
+
+        num_modes = choose_num_modes(model.train_x, model.train_y, seed=model.seed)
+        model.num_modes_chosen = num_modes
     num_modes = check_positive_int("num_modes", num_modes)
     if num_modes > model.num_data:
         raise ValueError(f"`num_modes` ({num_modes}) cannot exceed the number of data points ({model.num_data}).")

@@ -147,3 +147,15 @@ def test_rnode_regularisation_enters_the_objective(data):
         penalty = float(reg.head.regularization())
     assert penalty > 0
     assert b == pytest.approx(a - reg.num_data * penalty, rel=1e-6)
+
+
+def test_fixed_step_training_is_validated_against_dopri5(data):
+    model = cg.CGPFlow(*data, num_modes=2, method="rk4", step_size=0.25, rnode=0.1, **SMALL)
+    assert model.head.flow.regularization is not None
+    cg.fit(model, rounds=1, m_steps=5, progress=False)
+    report = model.fixed_step_validation
+    assert set(report) == {"state_error", "logdet_error"}
+    assert report["logdet_error"] >= 0
+    adaptive = cg.CGPFlow(*data, num_modes=2, **SMALL)
+    cg.fit(adaptive, rounds=1, m_steps=2, progress=False)
+    assert adaptive.fixed_step_validation is None
