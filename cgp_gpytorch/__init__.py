@@ -9,9 +9,21 @@ Every model keeps one contract::
     model.save("omgp.pt"); cg.load("omgp.pt")
 """
 
-from . import conditions, datasets, distributions, errors, flows, likelihoods, mlls, settings, variational
+from . import (
+    conditions,
+    datasets,
+    distributions,
+    dp,
+    errors,
+    flows,
+    likelihoods,
+    mlls,
+    settings,
+    variational,
+)
 from .conditions import FunctionCondition, IdentityCondition, MLPCondition
 from .distributions import FlowMixture, GaussianMixture, MixtureOfGPs
+from .dp import DirichletProcessOMGP, choose_num_modes
 from .errors import CGPError, CheckpointError, FittingError, NumericalError, SolverError
 from .flows import RNODE, ConditionalODEFlow
 from .models import NGGP, CGPFlow, ExactGPPolicy, PolicyModel, SparseOMGP
@@ -23,7 +35,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CGPFlow", "ConditionalODEFlow", "FlowMixture", "FunctionCondition", "IdentityCondition",
-    "MLPCondition", "NGGP", "RNODE", "conditions", "flows",
+    "MLPCondition", "NGGP", "RNODE", "conditions", "flows", "DirichletProcessOMGP",
+    "choose_num_modes", "dp",
     "CGPError", "CheckpointError", "ExactGPPolicy", "FittingError", "GaussianMixture", "History",
     "MixtureOfGPs", "NumericalError", "OMGPVariationalStrategy", "PolicyModel", "SolverError",
     "SparseOMGP", "datasets", "distributions", "errors", "fit", "likelihoods", "load", "mlls", "settings",

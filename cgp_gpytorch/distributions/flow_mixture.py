@@ -53,7 +53,7 @@ class FlowMixture(Distribution):
         return ctx.expand(*lead, *ctx.shape[-2:]) if lead else ctx
 
     @torch.no_grad()
-    def sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
+    def sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:  # noqa: B008 (torch style)
         """``[*sample_shape, n, D]`` actions in user units."""
         latent = self.base.sample(sample_shape)
         lead = latent.shape[:-2]

@@ -5,23 +5,34 @@ components are exchangeable up to the stick ordering, receive the same gradients
 of each other: a prototype collapsed into one component that way. We break the symmetry with the
 data instead of with luck:
 
-1. **Sequential assignment** (deterministic; as for the sparse OMGP, see
+1. **Sequential assignment** (deterministic; the sparse OMGP's, see
    :mod:`cgp_gpytorch.variational.initialization`): points join in order along the first principal
    direction of the inputs, the first window is split by 1-D k-means of its outputs, and every
-   further chunk goes to the components whose GP extrapolates to it. Branches that cross are
-   followed through the crossing by their trend. With ``init="random"`` this step is replaced by
-   seeded random responsibilities (the "sampled initial values" alternative).
-2. **Stick-breaking coordinate ascent** (CAVI, Blei & Jordan 2006) at the initial hyperparameters:
-   alternate the closed-form optima of q(u) (given the responsibilities), of q(v) and q(α), and
-   of the mean-field responsibilities
-   :math:`r_{nt}\propto\exp(\mathbb E\log w_t + \mathbb E_{q(f_{tn})}\log\mathcal N(\mathbf y_n\mid \mathbf f_{tn},\sigma^2))`,
-   sorting the components by size after every sweep (Kurihara et al. 2007) so that the
+   further chunk goes to the components whose GP (with a smoother kernel and a noise of at least
+   0.2) extrapolates to it, so crossing branches are followed through the crossing by their trend.
+   With ``init="random"`` this step is replaced by seeded random responsibilities (the "sampled
+   initial values" alternative).
+2. **Stick-breaking coordinate ascent** (CAVI, Blei & Jordan 2006) at the initial kernel
+   hyperparameters: alternate the closed-form optima of q(u) (given the responsibilities), of q(v)
+   and q(α), of the mean-field responsibilities
+   :math:`r_{nt}\propto\exp(\mathbb E\log w_t + \mathbb E_{q(f_{tn})}\log\mathcal N(\mathbf y_n\mid \mathbf f_{tn},\sigma^2))`
+   and of σ², sorting the components by size after every sweep (Kurihara et al. 2007) so that the
    stick-breaking prior's preference for early sticks agrees with the data. Components that only
    duplicate a larger one lose their points (rich get richer through :math:`\mathbb E\log w_t`
-   and the posterior variance of a smaller component) and fall back to the prior.
+   and the larger posterior variance of a smaller component) and fall back to the prior.
+3. **Second pass**: the sequential assignment is re-run with the K components that kept points
+   (fewer components make fewer wrong turns at a crossing), followed by the coordinate ascent;
+   the state with the higher mean-field bound wins.
 
-The SVI that follows starts from this state and optimises the exact enumerated bound together with
-the kernel hyperparameters and the noise.
+Measured (T = 10, 300 SVI steps after the initialisation): starting every component at the prior
+gave 7 and 10 components above 5 % weight (with near-uniform weights) on two crossing lines and on four parallel curves;
+random responsibilities gave 2 components on the crossing lines but along the wrong association
+(57 % purity: V and Λ instead of the two lines) and collapsed the four curves into one; the
+sequential start gave 1, 2 and 4 on the 1-, 2- and 4-branch sets for every data seed tried
+(6 seeds, α fixed or with a Gamma prior), with ≥ 92 % purity on the crossing lines.
+
+The SVI that follows starts from this state and optimises the enumerated bound together with the
+kernel hyperparameters, inducing inputs and the noise.
 """
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from gpytorch import Module
 from gpytorch.distributions import MultivariateNormal
-from linear_operator.operators import DiagLinearOperator
 from gpytorch.variational import CholeskyVariationalDistribution, VariationalStrategy
+from linear_operator.operators import DiagLinearOperator
 
 from .. import settings
 from .._validation import check_positive_int

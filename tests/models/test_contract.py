@@ -15,6 +15,7 @@ FAST_FIT = {
     cg.SparseOMGP: {"rounds": 2, "m_steps": 40, "lr": 0.01},
     cg.NGGP: {"steps": 40, "lr": 0.01},
     cg.CGPFlow: {"rounds": 2, "m_steps": 20, "lr": 0.01},
+    cg.DirichletProcessOMGP: {"steps": 60},
 }
 FLOWS = (cg.NGGP, cg.CGPFlow)
 
@@ -23,6 +24,8 @@ def _make(cls, x, y, **kwargs):
     if cls in (cg.SparseOMGP, cg.CGPFlow):
         kwargs.setdefault("num_modes", 2)
         kwargs.setdefault("num_inducing", 15)
+    if cls is cg.DirichletProcessOMGP:
+        kwargs.setdefault("truncation", 4)
     if cls in FLOWS:
         for k, v in SMALL_FLOW.items():
             kwargs.setdefault(k, v)

@@ -22,7 +22,7 @@ def test_em_bound_increases_over_rounds(data):
     assert history.round_objective[-1] > history.round_objective[0]
     assert first_e[-1] > first_e[0]
     for bounds in history.e_step_bounds:  # each E-step is monotone on fixed latents
-        assert all(b2 >= b1 - 1e-6 * abs(b1) for b1, b2 in zip(bounds, bounds[1:]))
+        assert all(b2 >= b1 - 1e-6 * abs(b1) for b1, b2 in zip(bounds, bounds[1:], strict=False))
 
 
 def test_objective_is_base_bound_plus_log_det(data):
