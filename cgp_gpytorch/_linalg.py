@@ -18,12 +18,12 @@ def psd_cholesky(matrix: torch.Tensor, *, jitter: float, what: str = "a covarian
     """
     eye = torch.eye(matrix.shape[-1], dtype=matrix.dtype, device=matrix.device)
     current = jitter
-    # a retry starts from a jitter relative to the matrix's scale, so jitter=0 can still be raised
-    floor = 1e-10 * float(matrix.detach().diagonal(dim1=-2, dim2=-1).abs().mean().clamp_min(1e-30))
     for attempt in range(settings.max_jitter_tries.value() + 1):
         if attempt:
+            # a retry starts from a jitter relative to the matrix's scale, so jitter=0 can be raised
+            floor = 1e-10 * float(matrix.detach().diagonal(dim1=-2, dim2=-1).abs().mean().clamp_min(1e-30))
             current = max(current, floor) * 10.0
-        chol, info = torch.linalg.cholesky_ex(matrix + current * eye)
+        chol, info = torch.linalg.cholesky_ex(matrix + current * eye if current else matrix)
         if not bool((info > 0).any()) and bool(torch.isfinite(chol).all()):
             return chol
     raise NumericalError(

@@ -24,7 +24,7 @@ class GaussianMixture(MixtureSameFamily):
     """
 
     def __init__(self, weights: torch.Tensor, means: torch.Tensor, variances: torch.Tensor,
-                 validate_args: bool | None = None):
+                 validate_args: bool | None = False):
         if means.dim() != 3 or variances.shape != means.shape:
             raise ValueError(
                 f"`means` and `variances` must both have shape [n, M, D], got "
@@ -36,8 +36,11 @@ class GaussianMixture(MixtureSameFamily):
             raise ValueError(
                 f"`weights` must have shape [n, M] = {list(means.shape[:2])}, got {list(weights.shape)}."
             )
-        components = Independent(Normal(means, variances.clamp_min(1e-300).sqrt()), 1)
-        super().__init__(Categorical(probs=weights), components, validate_args=validate_args)
+        # shapes are checked above; torch's argument validation costs more than predicting one state
+        components = Independent(Normal(means, variances.clamp_min(1e-300).sqrt(), validate_args=validate_args),
+                                 1, validate_args=validate_args)
+        super().__init__(Categorical(probs=weights, validate_args=validate_args), components,
+                         validate_args=validate_args)
 
     @property
     def weights(self) -> torch.Tensor:

@@ -112,12 +112,14 @@ class PolicyModel(Module):
         returned distribution's solves."""
         x = self._check_x(x)
         was_training = self.training
-        self.eval()
+        if was_training:  # a module-tree walk costs ~1 ms: skip it when already in eval mode
+            self.eval()
         try:
             with torch.no_grad():
                 return self.likelihood(self(x), x=x, **kwargs)
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
 
     def parameter_groups(self, lr: float) -> list[dict]:
         """Optimiser parameter groups for the M-step / MLE (subclasses may split learning rates)."""
