@@ -52,13 +52,19 @@ def _reproduce(args) -> int:
     import torch
 
     torch.set_num_threads(1)
-    if args.task == "ball-shooting":
-        from tasks.ball_shooting.reproduce import reproduce
-    else:  # pragma: no cover - argparse restricts the choices
-        raise SystemExit(f"unknown task {args.task}")
-    out = args.out or f"results/{args.task}"
-    reproduce(args.preset, seeds=args.seeds, out=out, models=args.models, rnode=args.rnode,
-              progress=not args.quiet)
+    args.out = args.out or f"results/{args.task}"
+    if args.task == "object-swiping":
+        from tasks.object_swiping.study import run_from_args
+
+        return run_from_args(args)
+    if args.task == "grasping":
+        from tasks.grasping.reproduce import run_from_args as run_grasping
+
+        return run_grasping(args)
+    from tasks.ball_shooting.reproduce import reproduce
+
+    reproduce(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
+              rnode=args.rnode, progress=not args.quiet)
     return 0
 
 
@@ -72,14 +78,30 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_demo)
     rep = sub.add_parser("reproduce", help="reproduce a task's table from the paper")
-    rep.add_argument("task", choices=["ball-shooting"])
+    rep.add_argument("task", choices=["ball-shooting", "object-swiping", "grasping"])
     rep.add_argument("--preset", default="quick", choices=["quick", "paper", "tiny"],
                      help="quick: minutes on a laptop CPU; paper: the paper's settings")
-    rep.add_argument("--seeds", type=int, default=1, help="independent repetitions (mean and spread)")
     rep.add_argument("--out", default=None, help="output folder (default results/<task>)")
-    rep.add_argument("--models", nargs="+", default=None, help="subset, e.g. --models OMGP CGP-Flow")
-    rep.add_argument("--rnode", type=float, default=None, help="RNODE weight for the flow models")
-    rep.add_argument("--quiet", action="store_true")
+    rep.add_argument("--quiet", action="store_true", help="no progress output")
+    shared = rep.add_argument_group("ball-shooting and grasping")
+    shared.add_argument("--seeds", type=int, default=None, help="independent repetitions (mean and spread)")
+    shared.add_argument("--models", nargs="+", default=None, help="subset, e.g. --models OMGP CGP-Flow")
+    shared.add_argument("--rnode", type=float, default=None, help="RNODE weight for the flow models")
+    swipe = rep.add_argument_group("object-swiping study")
+    swipe.add_argument("--trainings", type=int, default=None, help="trainings per cell (default: the preset's)")
+    swipe.add_argument("--workers", type=int, default=None, help="parallel processes (0 = serial)")
+    swipe.add_argument("--ray", default=None, help="address of an existing Ray cluster")
+    swipe.add_argument("--context", default="spawn", choices=["spawn", "forkserver"])
+    swipe.add_argument("--encoding", default="mask", choices=["mask", "one_hot", "index"],
+                       help="the condition h: which objects remain")
+    swipe.add_argument("--modes", type=int, nargs="+", default=None, help="CGP-Flow M values")
+    swipe.add_argument("--tolerances", type=float, nargs="+", default=None)
+    swipe.add_argument("--depths", type=int, nargs="+", default=None)
+    swipe.add_argument("--episodes", type=int, default=None, help="evaluation episodes per training")
+    swipe.add_argument("--no-nggp", action="store_true")
+    swipe.add_argument("--data-seed", type=int, default=0)
+    swipe.add_argument("--seed", type=int, default=0)
+    swipe.add_argument("--no-figures", action="store_true")
     rep.set_defaults(func=_reproduce)
     return parser
 

@@ -1,0 +1,133 @@
+"""Write ``notebooks/05_object_swiping.ipynb`` (``python -m tasks.object_swiping.make_notebook``).
+
+The notebook is generated (nbformat) so that its cells stay reviewable here as code; it runs top to
+bottom under ``CGP_SMOKE=1`` in well under a minute (tests/test_notebooks.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+
+import nbformat
+from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+
+DEFAULT_PATH = pathlib.Path(__file__).resolve().parents[2] / "notebooks" / "05_object_swiping.ipynb"
+
+CELLS = [
+    ("md", """\
+# Object-swiping (paper, section 5.2)
+
+A pusher at the centre of a round table (radius 20 cm) must swipe five discs (radius 3 cm, 15 cm
+from the centre, every 72°) off the table in five steps. A state is the five objects' (x, y) in cm
+— (0, 0) once an object is off the table — and an action is the pusher's target (aₓ, a_y) in
+[−10, 10]² cm: it moves there and back. The expert picks one remaining object at random and moves
+8 cm towards it (plus N(0, 0.2²) noise), so the policy has **as many modes as objects remain**: the
+modality changes abruptly after every successful swipe. Simulated in MuJoCo
+(`tasks/object_swiping`). `CGP_SMOKE=1` shrinks the schedules."""),
+    ("code", """\
+import os
+
+import gymnasium as gym
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+import cgp_gpytorch as cg
+import tasks.object_swiping as osw
+from tasks.object_swiping.plots import plot_actions
+from tasks.object_swiping.study import evaluate_policy, four_objects_state
+
+torch.set_num_threads(1)
+SMOKE = os.environ.get("CGP_SMOKE") == "1" or os.environ.get("CI") == "true\""""),
+    ("md", "## The environment and the expert's modes"),
+    ("code", """\
+env = gym.make(osw.ENV_ID)
+obs, info = env.reset(seed=0)
+expert = osw.Expert(seed=0)
+print("state (cm):", obs.round(2))
+print("expert modes at the start (one per object):\\n", osw.expert_modes(obs).round(2))
+obs, reward, terminated, truncated, info = env.step(expert(obs))
+print("after one expert step: reward", reward, "remaining", info["remaining"])
+four = four_objects_state()
+fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
+plot_actions(None, expert.sample(np.tile(np.array(osw.INITIAL_POSITIONS_CM).reshape(-1), (100, 1))),
+             ax=axes[0], title="100 expert actions, five objects", label="expert actions")
+plot_actions(four, expert.sample(np.tile(four, (100, 1))), ax=axes[1],
+             title="100 expert actions, four objects left", label="expert actions");"""),
+    ("md", """\
+## Demonstrations and a CGP-Flow policy
+
+50 expert episodes give the paper's 250 (state, action) pairs. The condition extractor h is the
+task-designed one: *which objects remain* (`RemainingObjectsCondition`, here as a 5-flag mask — the
+same information as the paper's integer 1…31). The base is a sparse OMGP with M = 4 mixtures, the
+cCNF a 3-layer × 8-unit SiLU network solved by dopri5."""),
+    ("code", """\
+n_episodes = 10 if SMOKE else 50
+states, actions = osw.make_dataset(n_episodes, seed=0)
+x = torch.as_tensor(states)
+y = torch.as_tensor(actions)
+tol = 1e-2 if SMOKE else 1e-3
+model = cg.CGPFlow(x, y, num_modes=4, condition=osw.RemainingObjectsCondition("mask"),
+                   hidden_dims=(8, 8, 8), activation="silu", rtol=tol, atol=tol,
+                   lengthscale=1.0, noise_std=0.1, num_inducing=20 if SMOKE else 50, seed=0)
+schedule = {"rounds": 1, "m_steps": 5} if SMOKE else {"rounds": 4, "m_steps": 75, "lr": 1e-2}
+history = cg.fit(model, progress=False, **schedule)
+print(f"{len(states)} pairs; trained in {history.total_seconds:.1f} s; training NFE forward "
+      f"{sum(history.extras['nfe_forward'])}, backward {sum(history.extras['nfe_backward'])}")"""),
+    ("md", "## Sampled actions at a state with four objects left (cf. the paper's Fig. 10)"),
+    ("code", """\
+torch.manual_seed(0)
+with torch.no_grad():
+    samples = model.predict(torch.as_tensor(four).reshape(1, -1)).sample(torch.Size([100]))[:, 0]
+hits = osw.simulate_swipes(four, np.clip(samples.numpy(), -10, 10)).n_fallen > 0
+print(f"{hits.mean():.0%} of the 100 sampled actions swipe an object off in one step")
+plot_actions(four, samples.numpy(), title="CGP-Flow (M = 4): 100 sampled actions");"""),
+    ("md", "## Rollout score: episodes in the environment with sampled actions"),
+    ("code", """\
+episodes = 5 if SMOKE else 50
+scores = evaluate_policy(model, episodes, seed=1)
+print(f"mean score {scores.mean():.2f} / 5 over {episodes} episodes (expert: 5 nearly always)")
+env = osw.ObjectSwipingEnv(render_mode="rgb_array")
+obs, _ = env.reset()
+torch.manual_seed(2)
+frames = []
+for _ in range(osw.STEPS_PER_EPISODE):
+    with torch.no_grad():
+        a = model.predict(torch.as_tensor(obs, dtype=torch.float64).reshape(1, -1)).sample()[0]
+    obs, r, done, _, info = env.step(a.numpy())
+    frames.append(env.render())
+fig, axes = plt.subplots(1, len(frames), figsize=(3 * len(frames), 3), layout="constrained")
+for k, (ax, f) in enumerate(zip(axes, frames, strict=True)):
+    ax.imshow(f)
+    ax.set_axis_off()
+    ax.set_title(f"step {k + 1}")
+print("this episode's score:", info["score"])"""),
+    ("md", """\
+The whole study — CGP-Flow with M = 2…5 against NGGP, dopri5 tolerances 1e-2…1e-6, 3- and
+5-layer flows, 10 trainings per cell, in parallel processes or on a Ray cluster — is
+`tasks.object_swiping.study.reproduce("paper")` (``"quick"``: minutes on a laptop CPU); it writes
+Figs. 8–10 and Table 2."""),
+]
+
+
+def build() -> nbformat.NotebookNode:
+    nb = new_notebook()
+    nb.cells = [new_markdown_cell(src) if kind == "md" else new_code_cell(src) for kind, src in CELLS]
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    nb.metadata["language_info"] = {"name": "python"}
+    return nb
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(DEFAULT_PATH))
+    args = ap.parse_args(argv)
+    nb = build()
+    nbformat.validate(nb)
+    nbformat.write(nb, args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

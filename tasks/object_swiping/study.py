@@ -1,0 +1,673 @@
+"""Reproduce the paper's object-swiping study (section 5.2: Figs. 8-10, Table 2).
+
+``reproduce("quick" | "paper" | "tiny", out=DIR)``; the CLI: ``cgp-flows reproduce object-swiping``.
+
+**The grid.**  CGP-Flow with M in ``modes`` and NGGP, each with dopri5 at ``rtol = atol`` in
+``tolerances`` and a cCNF of ``depth`` hidden layers x 8 units, Swish (SiLU), for every depth in
+``depths``; ``trainings`` independent trainings per configuration ("cell").  Every training is one
+job of :func:`tasks.evaluation.parallel.run_jobs` (local processes by default, one torch thread
+each, or an existing Ray cluster); a job's result depends only on its own seed, so the runners
+give the same numbers.
+
+**Data.**  The task's :func:`~tasks.object_swiping.make_dataset`: 50 expert episodes = 250
+(state, action) pairs (seed ``data_seed``), shared by every training.
+
+**Condition h.**  The paper's task-designed extractor — which objects remain on the table — as
+:class:`~tasks.object_swiping.condition.RemainingObjectsCondition`.  The default encoding is
+``"mask"`` (five 0/1 flags): it carries exactly the information of the paper's integer 1..31 (the
+two are in bijection), but an 8-unit network reads each object's presence directly instead of
+having to decode five bits out of one scalar (``"index"``), and it needs 5 inputs where
+``"one_hot"`` needs 31, most of them rare in 250 pairs.  ``encoding=`` selects the others.
+
+**Seeds.**  Training ``r`` of every cell uses seed ``seed + r`` (model initialisation and
+training); its evaluation draws actions with ``torch.manual_seed(EVAL_SEED_OFFSET + seed + r)``:
+a paired design — configurations are compared on common random numbers.
+
+**Score.**  Each trained policy is executed for ``episodes`` episodes of the Gymnasium
+environment (five steps from the fixed initial layout), actions *sampled* from the policy (clipped
+to the action box by the environment); a training's score is the mean number of objects swiped
+(0-5).  A cell reports the mean and spread (std, sem) of the scores over its trainings, the
+training NFE (forward and backward, totals over the training and per optimiser step) and the
+training time of model construction + ``cg.fit`` in its worker process, both as wall time
+(``train_seconds``) and as the process's CPU time (``train_cpu_seconds``: the wall time it would
+take on an idle core, since each training uses one thread; it does not count the waiting when
+workers share cores, so Table 2 reports it).
+
+**Schedules.**  Section 5.2 does not state the object-swiping training schedule, so the paper
+preset uses the one of section 5.1.3 (ball-shooting): CGP-Flow 10 EM rounds x 500 Adam M-steps at
+lr 2e-3 decayed by 10 % per round; NGGP 5000 Adam steps at lr 2e-3 decayed by 10 % every 500
+steps (equal numbers of gradient steps).  Initial hyperparameters are the paper's (section 5.2.3):
+θ = 1.0 for every kernel, σ = 0.1 for the CGP-Flows; the number of inducing points (not stated)
+is the library default, min(N, 50) = 50.  The number of evaluation episodes is not stated either:
+100 per training (paper preset).
+
+**Presets.**
+
+* ``paper`` — M = 2..5 and NGGP, tolerances 1e-2..1e-6, depths 3 and 5, 10 trainings: 50
+  configurations, 500 trainings of 5000 gradient steps.  Not run here.  Estimate from measured
+  cells (CPU time of one-thread trainings on the development machine): a gradient step costs
+  about 1.4 ms per NFE (forward + backward) with a 3 x 8 flow; the quick schedule measured 48
+  (tol 1e-2) to 96 (1e-4) NFE per step at depth 3 and 158 at depth 5, tol 1e-6 (M = 3).  A
+  training then takes roughly 6 min (tol 1e-2, depth 3) to 25-30 min (1e-6, depth 5) on one
+  core and the grid about 100-150 core-hours — a lower bound, since NFE per step keeps growing
+  as the flow trains: ~5 days on one core, ~8 h on 16 cores, less on a Ray cluster.
+* ``quick`` — M in {2, 3}, tolerances {1e-2, 1e-4}, depth 3, one training per configuration,
+  4 EM rounds x 75 M-steps at lr 1e-2 (NGGP: 300 steps at lr 1e-2, x 0.9 every 75), 50
+  evaluation episodes: 6 trainings of 20-38 CPU-s each; measured 250-360 s wall (4-6 min) with
+  2 worker processes on the 2-core development machine while other jobs kept its load average
+  at 3-5.
+* ``tiny`` — for the tests: seconds, not a result.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import torch
+
+from ..evaluation import ModelSpec, mean_and_spread, train_policy
+from ..evaluation.parallel import CONTEXTS, ray_handle, run_jobs
+from .condition import ENCODINGS, RemainingObjectsCondition
+from .dataset import dataset_settings, make_dataset, save_dataset
+from .env import STEPS_PER_EPISODE, ObjectSwipingEnv
+from .simulate import INITIAL_POSITIONS_CM
+
+__all__ = [
+    "StudyPreset",
+    "PRESETS",
+    "Cell",
+    "reproduce",
+    "build_cells",
+    "run_cell",
+    "evaluate_policy",
+    "four_objects_state",
+    "summarise",
+    "table2",
+    "format_summary",
+    "format_table2",
+    "plot_study",
+    "check_targets",
+    "run_from_args",
+]
+
+EVAL_SEED_OFFSET = 10_000
+
+
+@dataclass(frozen=True)
+class StudyPreset:
+    """The settings of one study (see the module docstring)."""
+
+    modes: tuple[int, ...]
+    tolerances: tuple[float, ...]
+    depths: tuple[int, ...]
+    trainings: int
+    episodes: int
+    cgp_fit: dict
+    nggp_fit: dict
+    width: int = 8
+    activation: str = "silu"
+    demonstrations: int = 50
+    lengthscale: float = 1.0
+    noise_std: float = 0.1
+    num_inducing: int | None = None
+    include_nggp: bool = True
+    fig_samples: int = 100
+    note: str = ""
+
+
+PRESETS: dict[str, StudyPreset] = {
+    "paper": StudyPreset(
+        modes=(2, 3, 4, 5), tolerances=(1e-2, 1e-3, 1e-4, 1e-5, 1e-6), depths=(3, 5),
+        trainings=10, episodes=100,
+        cgp_fit={"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9},
+        nggp_fit={"steps": 5000, "lr": 2e-3, "lr_decay": 0.9, "decay_every": 500},
+        note="paper section 5.2; schedule of section 5.1.3 (5.2 states none)",
+    ),
+    "quick": StudyPreset(
+        modes=(2, 3), tolerances=(1e-2, 1e-4), depths=(3,), trainings=1, episodes=50,
+        cgp_fit={"rounds": 4, "m_steps": 75, "lr": 1e-2, "lr_decay": 0.9},
+        nggp_fit={"steps": 300, "lr": 1e-2, "lr_decay": 0.9, "decay_every": 75},
+        note="minutes on a 2-core CPU; short schedules, not the paper's numbers",
+    ),
+    "tiny": StudyPreset(
+        modes=(2,), tolerances=(1e-2,), depths=(3,), trainings=1, episodes=2,
+        cgp_fit={"rounds": 1, "m_steps": 2, "lr": 1e-2},
+        nggp_fit={"steps": 2, "lr": 1e-2, "decay_every": 2},
+        demonstrations=4, num_inducing=10, fig_samples=10,
+        note="for the tests: seconds, not a result",
+    ),
+}
+
+
+def four_objects_state() -> np.ndarray:
+    """The state of Fig. 10: the initial layout with object 0 swiped off (``[10]`` cm)."""
+    s = np.array(INITIAL_POSITIONS_CM, dtype=np.float64).reshape(-1)
+    s[0:2] = 0.0
+    return s
+
+
+# ---------------------------------------------------------------------------------------- cells
+@dataclass(frozen=True)
+class Cell:
+    """One training of the grid: everything a worker needs (picklable)."""
+
+    model: str  # "CGP-Flow" or "NGGP"
+    num_modes: int | None  # M; None for NGGP
+    tol: float
+    depth: int
+    training: int
+    seed: int
+    spec: ModelSpec
+    encoding: str
+    states: np.ndarray = field(repr=False)
+    actions: np.ndarray = field(repr=False)
+    episodes: int = 50
+    fig_state: np.ndarray | None = field(default=None, repr=False)
+    fig_samples: int = 0
+
+    @property
+    def key(self) -> tuple:
+        """The configuration this training belongs to: ``(model, M, depth, tol)``."""
+        return (self.model, self.num_modes, self.depth, self.tol)
+
+    @property
+    def label(self) -> str:
+        m = "NGGP" if self.model == "NGGP" else f"CGP-Flow M={self.num_modes}"
+        return f"{m}, depth {self.depth}, tol {self.tol:g}, training {self.training}"
+
+
+def _spec(model: str, num_modes: int | None, tol: float, depth: int, preset: StudyPreset) -> ModelSpec:
+    flow = {"hidden_dims": (preset.width,) * depth, "activation": preset.activation,
+            "rtol": tol, "atol": tol, "lengthscale": preset.lengthscale}
+    if model == "NGGP":
+        return ModelSpec("NGGP", "NGGP", flow, dict(preset.nggp_fit))
+    kwargs = {**flow, "num_modes": num_modes, "noise_std": preset.noise_std}
+    if preset.num_inducing is not None:
+        kwargs["num_inducing"] = preset.num_inducing
+    return ModelSpec(f"CGP-Flow (M={num_modes})", "CGP-Flow", kwargs, dict(preset.cgp_fit))
+
+
+def build_cells(preset: StudyPreset, states, actions, *, encoding: str = "mask", seed: int = 0) -> list[Cell]:
+    """All trainings of ``preset`` (tightest tolerance and deepest flow first: the long jobs
+    start early, which balances the workers)."""
+    states = np.asarray(states, dtype=np.float64)
+    actions = np.asarray(actions, dtype=np.float64)
+    fig_state = four_objects_state() if preset.fig_samples else None
+    configs = [("CGP-Flow", m) for m in preset.modes]
+    if preset.include_nggp:
+        configs.append(("NGGP", None))
+    cells = []
+    for tol in sorted(preset.tolerances):
+        for depth in sorted(preset.depths, reverse=True):
+            for model, m in configs:
+                spec = _spec(model, m, tol, depth, preset)
+                for r in range(preset.trainings):
+                    cells.append(Cell(model, m, float(tol), int(depth), r, seed + r, spec, encoding,
+                                      states, actions, preset.episodes, fig_state, preset.fig_samples))
+    return cells
+
+
+def evaluate_policy(model, episodes: int, seed: int) -> np.ndarray:
+    """Scores ``[episodes]`` (objects swiped, 0-5) of ``episodes`` episodes of the environment
+    with actions sampled from ``model``.
+
+    The episodes run in lock-step, so each step samples the actions of all episodes in one
+    ``model.predict(states).sample()``; the samples come from ``torch.manual_seed(seed)`` (the
+    caller's global RNG state is restored afterwards).
+    """
+    envs = [ObjectSwipingEnv() for _ in range(episodes)]
+    obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
+    info = [None] * episodes
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        for _ in range(STEPS_PER_EPISODE):
+            with torch.no_grad():
+                x = torch.as_tensor(obs, dtype=model.dtype, device=model.device)
+                act = model.predict(x).sample().double().cpu().numpy()
+            act = np.nan_to_num(act, nan=0.0, posinf=10.0, neginf=-10.0)
+            for i, env in enumerate(envs):
+                obs[i], _, _, _, info[i] = env.step(act[i])
+    return np.array([float(i["score"]) for i in info])
+
+
+def run_cell(cell: Cell) -> dict:
+    """Train one policy of the grid, execute it and measure it (the job of the parallel runner).
+
+    :returns: a JSON-ready dict: the configuration, ``score`` (mean over episodes),
+        ``episode_scores``, ``nfe_forward``/``nfe_backward`` (training totals), per-step means,
+        ``train_seconds``, ``steps``, ``error`` (None, or why training failed: then the score and
+        NFE are NaN) and ``fig_actions`` (sampled actions at the Fig. 10 state).
+    """
+    import cgp_gpytorch as cg
+
+    spec = replace(cell.spec, model_kwargs={**cell.spec.model_kwargs,
+                                            "condition": RemainingObjectsCondition(cell.encoding)})
+    row = {"model": cell.model, "num_modes": cell.num_modes, "depth": cell.depth, "tol": cell.tol,
+           "training": cell.training, "seed": cell.seed, "encoding": cell.encoding,
+           "error": None}
+    nan = float("nan")
+    cpu_start = time.process_time()
+    try:
+        model, history, seconds = train_policy(spec, cell.states, cell.actions, seed=cell.seed,
+                                               progress=False)
+    except cg.FittingError as err:
+        row.update(score=nan, score_std=nan, episode_scores=[], nfe_forward=nan, nfe_backward=nan,
+                   nfe_forward_per_step=nan, nfe_backward_per_step=nan, steps=0,
+                   train_seconds=nan, train_cpu_seconds=nan, fit_seconds=nan, eval_seconds=nan,
+                   error=f"{type(err).__name__}: {err}", fig_actions=None)
+        return row
+    steps = max(1, len(history.objective))
+    nfe_f = float(np.sum(history.extras.get("nfe_forward", [0])))
+    nfe_b = float(np.sum(history.extras.get("nfe_backward", [0])))
+    row.update(nfe_forward=nfe_f, nfe_backward=nfe_b, nfe_forward_per_step=nfe_f / steps,
+               nfe_backward_per_step=nfe_b / steps, steps=len(history.objective),
+               train_seconds=float(seconds), train_cpu_seconds=time.process_time() - cpu_start,
+               fit_seconds=float(history.total_seconds),
+               final_objective=(float(history.round_objective[-1]) if history.round_objective
+                                else nan),
+               stopped_early=history.stopped_early)
+    start = time.perf_counter()
+    try:
+        scores = evaluate_policy(model, cell.episodes, EVAL_SEED_OFFSET + cell.seed)
+        fig_actions = None
+        if cell.fig_samples and cell.fig_state is not None:
+            with torch.random.fork_rng(devices=[]), torch.no_grad():
+                torch.manual_seed(2 * EVAL_SEED_OFFSET + cell.seed)
+                x = torch.as_tensor(cell.fig_state, dtype=model.dtype).reshape(1, -1)
+                fig_actions = model.predict(x).sample(torch.Size([cell.fig_samples]))[:, 0]
+                fig_actions = fig_actions.double().cpu().numpy().tolist()
+    except cg.CGPError as err:  # e.g. the solver exceeding its step budget while sampling
+        row.update(score=nan, score_std=nan, episode_scores=[], eval_seconds=nan,
+                   error=f"evaluation: {type(err).__name__}: {err}", fig_actions=None)
+        return row
+    eval_seconds = time.perf_counter() - start
+    row.update(score=float(scores.mean()), score_std=float(scores.std()),
+               episode_scores=scores.tolist(), eval_seconds=eval_seconds, fig_actions=fig_actions)
+    return row
+
+
+# ------------------------------------------------------------------------------------ summaries
+def _config_sort_key(key: tuple) -> tuple:
+    model, m, depth, tol = key
+    return (depth, -tol, model != "NGGP", m or 0)
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """One entry per configuration ``(model, M, depth, tol)``: score mean/std/sem/min/max over the
+    successful trainings, mean training NFE (forward, backward, per step) and training seconds
+    (mean and median), and the number of trainings that failed."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["model"], r["num_modes"], r["depth"], r["tol"]), []).append(r)
+    out = []
+    for key in sorted(groups, key=_config_sort_key):
+        rs = groups[key]
+        ok = [r for r in rs if r["error"] is None]
+        entry = {"model": key[0], "num_modes": key[1], "depth": key[2], "tol": key[3],
+                 "trainings": len(rs), "failed": len(rs) - len(ok)}
+        if ok:
+            sp = mean_and_spread([r["score"] for r in ok])
+            entry.update(score_mean=sp.mean, score_std=sp.std, score_sem=sp.sem,
+                         score_min=sp.min, score_max=sp.max)
+            for name in ("nfe_forward", "nfe_backward", "nfe_forward_per_step",
+                         "nfe_backward_per_step", "train_seconds", "train_cpu_seconds"):
+                entry[name] = float(np.mean([r[name] for r in ok]))
+            entry["train_seconds_median"] = float(np.median([r["train_seconds"] for r in ok]))
+        else:
+            for name in ("score_mean", "score_std", "score_sem", "score_min", "score_max",
+                         "nfe_forward", "nfe_backward", "nfe_forward_per_step",
+                         "nfe_backward_per_step", "train_seconds", "train_cpu_seconds",
+                         "train_seconds_median"):
+                entry[name] = float("nan")
+        out.append(entry)
+    return out
+
+
+def _lookup(summary: list[dict], model: str, m, depth: int, tol: float) -> dict | None:
+    for s in summary:
+        if s["model"] == model and s["num_modes"] == m and s["depth"] == depth and s["tol"] == tol:
+            return s
+    return None
+
+
+def table2(summary: list[dict], column: str = "train_cpu_seconds") -> list[dict]:
+    """The paper's Table 2: mean training seconds, one row per (depth, tolerance), columns
+    ``NGGP`` and ``M=2``... (as far as the grid has them).
+
+    :param column: ``"train_cpu_seconds"`` (default: the CPU time of the one-thread training
+        process, which is its wall time on an idle core and does not count the waiting when
+        workers share cores) or ``"train_seconds"`` (wall time).
+    """
+    modes = sorted({s["num_modes"] for s in summary if s["model"] == "CGP-Flow"})
+    rows = []
+    for depth in sorted({s["depth"] for s in summary}):
+        for tol in sorted({s["tol"] for s in summary}, reverse=True):
+            row = {"depth": depth, "tol": tol}
+            ng = _lookup(summary, "NGGP", None, depth, tol)
+            if ng is not None:
+                row["NGGP"] = ng.get(column, float("nan"))
+            for m in modes:
+                s = _lookup(summary, "CGP-Flow", m, depth, tol)
+                row[f"M={m}"] = s.get(column, float("nan")) if s else float("nan")
+            rows.append(row)
+    return rows
+
+
+def check_targets(summary: list[dict]) -> list[dict]:
+    """The issue's targets per (depth, tol, M >= 3): CGP-Flow scores higher than NGGP and needs
+    fewer training NFE (forward + backward)."""
+    out = []
+    for s in summary:
+        if s["model"] != "CGP-Flow" or s["num_modes"] < 3:
+            continue
+        ng = _lookup(summary, "NGGP", None, s["depth"], s["tol"])
+        if ng is None:
+            continue
+        nfe = s["nfe_forward"] + s["nfe_backward"]
+        nfe_ng = ng["nfe_forward"] + ng["nfe_backward"]
+        out.append({"num_modes": s["num_modes"], "depth": s["depth"], "tol": s["tol"],
+                    "score": s["score_mean"], "score_nggp": ng["score_mean"],
+                    "higher_score": bool(s["score_mean"] > ng["score_mean"]),
+                    "nfe": nfe, "nfe_nggp": nfe_ng, "fewer_nfe": bool(nfe < nfe_ng)})
+    return out
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def format_summary(summary: list[dict]) -> str:
+    """A plain-text table of :func:`summarise`."""
+    head = (f"{'model':10s} {'M':>2s} {'depth':>5s} {'tol':>6s} {'n':>3s} {'score':>6s} {'± std':>6s}"
+            f" {'NFE fwd':>9s} {'NFE bwd':>9s} {'fwd/step':>8s} {'train s':>8s} {'CPU s':>8s} {'failed':>6s}")
+    lines = [head]
+    for s in summary:
+        lines.append(
+            f"{s['model']:10s} {('-' if s['num_modes'] is None else str(s['num_modes'])):>2s} "
+            f"{s['depth']:5d} {s['tol']:6.0e} {s['trainings'] - s['failed']:3d} "
+            f"{_fmt(s['score_mean'], '6.2f')} {_fmt(s['score_std'], '6.2f')} "
+            f"{_fmt(s['nfe_forward'], '9.0f')} {_fmt(s['nfe_backward'], '9.0f')} "
+            f"{_fmt(s['nfe_forward_per_step'], '8.1f')} {_fmt(s['train_seconds'], '8.1f')} "
+            f"{_fmt(s.get('train_cpu_seconds'), '8.1f')} "
+            f"{s['failed']:6d}")
+    return "\n".join(lines)
+
+
+def format_table2(rows: list[dict]) -> str:
+    """Table 2 as text (training seconds)."""
+    if not rows:
+        return ""
+    cols = [c for c in rows[0] if c not in ("depth", "tol")]
+    lines = ["Training CPU s     " + " ".join(f"{c:>8s}" for c in cols)]
+    for r in rows:
+        lines.append(f"depth {r['depth']} tol {r['tol']:5.0e} "
+                     + " ".join(f"{_fmt(r.get(c), '8.1f'):>8s}" for c in cols))
+    return "\n".join(lines)
+
+
+# -------------------------------------------------------------------------------------- figures
+def plot_study(summary: list[dict], rows: list[dict], out: str) -> dict[str, str]:
+    """Figs. 8 and 9 (score and training NFE against M, one line per tolerance, one panel per
+    depth, NGGP as dashed reference lines) and Fig. 10 (sampled actions at the four-objects
+    state).  Returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plots import plot_actions
+
+    depths = sorted({s["depth"] for s in summary}, reverse=True)  # the paper: (a) five, (b) three
+    tols = sorted({s["tol"] for s in summary}, reverse=True)
+    modes = sorted({s["num_modes"] for s in summary if s["model"] == "CGP-Flow"})
+    colours = plt.get_cmap("viridis")(np.linspace(0.0, 0.9, max(1, len(tols))))
+    paths = {}
+    for name, ylabel, value, err, log in (
+        ("fig8_score", "score (objects swiped, 0-5)", lambda s: s["score_mean"],
+         lambda s: s["score_std"], False),
+        ("fig9_nfe", "training NFE (forward + backward)",
+         lambda s: s["nfe_forward"] + s["nfe_backward"], lambda s: float("nan"), True),
+    ):
+        fig, axes = plt.subplots(1, len(depths), figsize=(4.6 * len(depths), 3.8),
+                                 layout="constrained", squeeze=False)
+        for ax, depth in zip(axes[0], depths, strict=True):
+            for colour, tol in zip(colours, tols, strict=False):
+                ss = [_lookup(summary, "CGP-Flow", m, depth, tol) for m in modes]
+                xs = [m for m, s in zip(modes, ss, strict=True) if s is not None]
+                ys = [value(s) for s in ss if s is not None]
+                es = [err(s) for s in ss if s is not None]
+                es = None if not np.all(np.isfinite(es)) else es
+                ax.errorbar(xs, ys, yerr=es, marker="o", color=colour, capsize=3,
+                            label=f"CGP-Flow, tol {tol:g}")
+                ng = _lookup(summary, "NGGP", None, depth, tol)
+                if ng is not None and math.isfinite(value(ng)):
+                    ax.axhline(value(ng), color=colour, ls="--", lw=1.2, label=f"NGGP, tol {tol:g}")
+            ax.set_xticks(modes)
+            ax.set_xlabel("M (GP mixtures of the base)")
+            ax.set_ylabel(ylabel)
+            if log:
+                ax.set_yscale("log")
+            else:
+                ax.set_ylim(0, 5.2)
+            ax.set_title(f"{depth}-layer network ({depth} x 8, SiLU)", fontsize=10)
+            ax.grid(alpha=0.3)
+        axes[0, -1].legend(fontsize=7, loc="best")
+        path = os.path.join(out, f"{name}.png")
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths[name] = path
+
+    # Fig. 10: CGP-Flow (M = 4 where the grid has it, else its largest M) against NGGP, deepest
+    # flow, tolerance nearest 1e-5 (the paper's), first training.
+    ok = [r for r in rows if r.get("fig_actions")]
+    if ok:
+        depth = max(r["depth"] for r in ok)
+        tol = min({r["tol"] for r in ok}, key=lambda t: abs(math.log10(t) + 5))
+        cgp_modes = sorted({r["num_modes"] for r in ok if r["model"] == "CGP-Flow"})
+        m = 4 if 4 in cgp_modes else (cgp_modes[-1] if cgp_modes else None)
+        picks = []
+        for model, mm in (("CGP-Flow", m), ("NGGP", None)):
+            cand = [r for r in ok if r["model"] == model and r["num_modes"] == mm
+                    and r["depth"] == depth and r["tol"] == tol]
+            if cand:
+                picks.append(min(cand, key=lambda r: r["training"]))
+        fig, axes = plt.subplots(1, len(picks), figsize=(5.8 * len(picks), 4.4),
+                                 layout="constrained", squeeze=False)
+        for ax, r in zip(axes[0], picks, strict=True):
+            name = "NGGP" if r["model"] == "NGGP" else f"CGP-Flow (M={r['num_modes']})"
+            acts = np.asarray(r["fig_actions"])
+            plot_actions(four_objects_state(), acts, ax=ax,
+                         title=f"{name}: {len(acts)} sampled actions, four objects left\n"
+                               f"depth {r['depth']}, tol {r['tol']:g}, score {r['score']:.2f}")
+        path = os.path.join(out, "fig10_actions.png")
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths["fig10_actions"] = path
+    return paths
+
+
+# ---------------------------------------------------------------------------------- the study
+def _check_int_tuple(name: str, values, minimum: int) -> tuple[int, ...]:
+    if isinstance(values, (int, np.integer)) and not isinstance(values, bool):
+        values = (values,)
+    try:
+        vals = tuple(values)
+    except TypeError:
+        raise ValueError(f"`{name}` must be a sequence of integers >= {minimum}, got {values!r}.") from None
+    if not vals or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < minimum
+                       for v in vals):
+        raise ValueError(f"`{name}` must be a non-empty sequence of integers >= {minimum}, got {values!r}.")
+    return tuple(sorted({int(v) for v in vals}))
+
+
+def _check_tolerances(values) -> tuple[float, ...]:
+    if isinstance(values, (int, float)) and not isinstance(values, bool):
+        values = (values,)
+    try:
+        vals = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"`tolerances` must be a sequence of numbers in (0, 1), got {values!r}.") from None
+    if not vals or any(not (0.0 < v < 1.0) for v in vals):
+        raise ValueError(f"`tolerances` must be a non-empty sequence of numbers in (0, 1), got {values!r}.")
+    return tuple(sorted(set(vals), reverse=True))
+
+
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
+    return int(value)
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, (np.floating, np.integer)):
+        return _jsonable(obj.item())
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def _write_csv(path: str, rows: list[dict], fields: list[str]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
+
+
+def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
+              trainings: int | None = None, workers: int | None = None, ray=None,
+              context: str = "spawn", encoding: str = "mask", modes=None, tolerances=None,
+              depths=None, episodes: int | None = None, nggp: bool | None = None,
+              data_seed: int = 0, seed: int = 0, progress: bool = True,
+              figures: bool = True) -> dict:
+    """Run the object-swiping study and write its results under ``out``.
+
+    :param preset: ``"quick"``, ``"paper"`` or ``"tiny"`` (see :data:`PRESETS`).
+    :param out: output folder: ``results.json`` (settings, every training, the summary, Table 2,
+        the target checks), ``cells.csv`` (one row per training), ``summary.csv`` (one row per
+        configuration), ``table2.csv``, ``demonstrations.npz`` and ``fig8_score.png``,
+        ``fig9_nfe.png``, ``fig10_actions.png``.
+    :param trainings: independent trainings per configuration (default: the preset's).
+    :param workers: local worker processes (default one per core; 0 = serial in this process).
+    :param ray: ``None`` (local processes), a Ray cluster address (``"auto"``) or an initialised
+        ``ray`` module (see :func:`tasks.evaluation.parallel.run_jobs`).
+    :param context: start method of the local processes, ``"spawn"`` or ``"forkserver"``.
+    :param encoding: encoding of the condition h (``"mask"``, ``"one_hot"``, ``"index"``).
+    :param modes, tolerances, depths, episodes, nggp: override the preset's grid (M values,
+        dopri5 rtol = atol values, flow depths, evaluation episodes per training, whether to
+        train NGGP).
+    :param data_seed: seed of the expert demonstrations.
+    :param seed: seed of training 0 (training r uses ``seed + r``).
+    :param progress: progress bar and printed tables.
+    :param figures: write the figures.
+    :returns: the report written to ``results.json`` (as a dict).
+    :raises ValueError: a bad argument, named in the message.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
+    if not isinstance(out, (str, os.PathLike)) or not str(out):
+        raise ValueError(f"`out` must be a folder path, got {out!r}.")
+    if encoding not in ENCODINGS:
+        raise ValueError(f"`encoding` must be one of {sorted(ENCODINGS)}, got {encoding!r}.")
+    if context not in CONTEXTS:
+        raise ValueError(f"`context` must be one of {CONTEXTS}, got {context!r}.")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
+        raise ValueError(f"`workers` must be None or an integer >= 0 (0 = serial), got {workers!r}.")
+    for name, value in (("data_seed", data_seed), ("seed", seed)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            raise ValueError(f"`{name}` must be an integer >= 0, got {value!r}.")
+    if ray is not None:
+        ray = ray_handle(ray)
+    cfg = PRESETS[preset]
+    overrides = {}
+    if trainings is not None:
+        overrides["trainings"] = _positive_int("trainings", trainings)
+    if episodes is not None:
+        overrides["episodes"] = _positive_int("episodes", episodes)
+    if modes is not None:
+        overrides["modes"] = _check_int_tuple("modes", modes, 1)
+    if tolerances is not None:
+        overrides["tolerances"] = _check_tolerances(tolerances)
+    if depths is not None:
+        overrides["depths"] = _check_int_tuple("depths", depths, 1)
+    if nggp is not None:
+        if not isinstance(nggp, bool):
+            raise ValueError(f"`nggp` must be a bool, got {nggp!r}.")
+        overrides["include_nggp"] = nggp
+    cfg = replace(cfg, **overrides)
+    out = str(out)
+    os.makedirs(out, exist_ok=True)
+
+    start = time.perf_counter()
+    states, actions, info = make_dataset(cfg.demonstrations, seed=int(data_seed), return_info=True)
+    save_dataset(os.path.join(out, "demonstrations.npz"), states, actions, seed=int(data_seed),
+                 settings=dataset_settings(cfg.demonstrations), episode=info["episode"],
+                 step=info["step"], rewards=info["rewards"])
+    cells = build_cells(cfg, states, actions, encoding=encoding, seed=int(seed))
+    rows = run_jobs(run_cell, cells, workers=workers, ray=ray, context=context, threads=1,
+                    progress=progress, desc="object-swiping trainings")
+    wall = time.perf_counter() - start
+    summary = summarise(rows)
+    t2 = table2(summary)
+    targets = check_targets(summary)
+    paths = plot_study(summary, rows, out) if figures else {}
+
+    cell_fields = ["model", "num_modes", "depth", "tol", "training", "seed", "encoding", "score",
+                   "score_std", "nfe_forward", "nfe_backward", "nfe_forward_per_step",
+                   "nfe_backward_per_step", "steps", "train_seconds", "train_cpu_seconds", "fit_seconds",
+                   "eval_seconds", "final_objective", "error"]
+    _write_csv(os.path.join(out, "cells.csv"), rows, cell_fields)
+    if summary:
+        _write_csv(os.path.join(out, "summary.csv"), summary, list(summary[0]))
+    if t2:
+        _write_csv(os.path.join(out, "table2.csv"), t2, list(t2[0]))
+    runner = ("ray" if ray is not None else
+              "serial" if workers == 0 or len(cells) <= 1 else f"{context} processes")
+    report = {
+        "preset": preset, "settings": asdict(cfg), "encoding": encoding, "data_seed": data_seed,
+        "seed": seed, "demonstrations": int(len(states)),
+        "expert_score": float(np.mean(info["scores"])), "runner": runner,
+        "workers": workers, "wall_seconds": wall, "cells": rows, "summary": summary,
+        "table2": t2, "targets": targets, "figures": paths,
+    }
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(_jsonable(report), f, indent=1)
+    print(format_summary(summary))
+    print()
+    print(format_table2(t2))
+    for t in targets:
+        print(f"target M={t['num_modes']} depth {t['depth']} tol {t['tol']:g}: score "
+              f"{t['score']:.2f} vs NGGP {t['score_nggp']:.2f} "
+              f"({'higher' if t['higher_score'] else 'not higher'}); NFE {t['nfe']:.0f} vs "
+              f"{t['nfe_nggp']:.0f} ({'fewer' if t['fewer_nfe'] else 'not fewer'})")
+    print(f"{len(cells)} trainings in {wall:.0f} s ({runner}); results in {out}")
+    return report
+
+
+def run_from_args(args) -> int:
+    """Entry point for ``cgp-flows reproduce object-swiping``: calls :func:`reproduce` with the
+    attributes of an ``argparse.Namespace`` (any of ``preset``, ``out``, ``trainings``,
+    ``workers``, ``ray``, ``context``, ``encoding``, ``modes``, ``tolerances``, ``depths``,
+    ``episodes``, ``no_nggp``, ``data_seed``, ``seed``, ``quiet``, ``no_figures``; missing ones
+    take the defaults)."""
+    get = lambda name, default=None: getattr(args, name, default)  # noqa: E731
+    reproduce(get("preset", "quick"), out=get("out") or "results/object_swiping",
+              trainings=get("trainings"), workers=get("workers"), ray=get("ray"),
+              context=get("context") or "spawn", encoding=get("encoding") or "mask",
+              modes=get("modes"), tolerances=get("tolerances"), depths=get("depths"),
+              episodes=get("episodes"), nggp=False if get("no_nggp", False) else None,
+              data_seed=get("data_seed") or 0, seed=get("seed") or 0,
+              progress=not get("quiet", False), figures=not get("no_figures", False))
+    return 0

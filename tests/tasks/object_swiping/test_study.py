@@ -1,0 +1,179 @@
+"""The object-swiping study at the tiny preset: outputs, runner equivalence, bad arguments."""
+
+import csv
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from tasks.evaluation.parallel import run_jobs
+from tasks.object_swiping.study import (
+    PRESETS,
+    build_cells,
+    evaluate_policy,
+    format_summary,
+    format_table2,
+    reproduce,
+    run_cell,
+    summarise,
+    table2,
+)
+
+
+class FakeRay:
+    """Stand-in for an initialised ``ray`` (remote/wait/get), finishing jobs in reverse order."""
+
+    class _Ref:
+        def __init__(self, value):
+            self.value = value
+
+    def __init__(self):
+        self.options = []
+
+    def remote(self, **options):
+        self.options.append(options)
+
+        def decorate(fn):
+            class _Remote:
+                @staticmethod
+                def remote(*args):
+                    return FakeRay._Ref(fn(*args))
+
+            return _Remote()
+
+        return decorate
+
+    def wait(self, refs, num_returns=1):
+        return list(refs)[-num_returns:], list(refs)[:-num_returns]
+
+    def get(self, ref):
+        return ref.value
+
+
+def _numbers(rows):
+    """What must not depend on the runner (everything but the timings)."""
+    keys = ("model", "num_modes", "tol", "depth", "training", "seed", "score", "episode_scores",
+            "nfe_forward", "nfe_backward", "steps", "final_objective", "fig_actions", "error")
+    return [{k: r.get(k) for k in keys} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("swiping_tiny")
+    report = reproduce("tiny", out=str(out), workers=0, progress=False)
+    return out, report
+
+
+def test_tiny_study_writes_csv_json_and_figures(tiny_run):
+    out, report = tiny_run
+    cfg = PRESETS["tiny"]
+    n_cells = len(cfg.modes) * len(cfg.tolerances) * len(cfg.depths) * cfg.trainings
+    n_cells += len(cfg.tolerances) * len(cfg.depths) * cfg.trainings  # NGGP
+    assert len(report["cells"]) == n_cells
+    for r in report["cells"]:
+        assert r["error"] is None
+        assert 0.0 <= r["score"] <= 5.0 and len(r["episode_scores"]) == cfg.episodes
+        assert r["nfe_forward"] > 0 and r["nfe_backward"] > 0 and r["train_seconds"] > 0
+        assert 0 < r["train_cpu_seconds"]
+        assert np.asarray(r["fig_actions"]).shape == (cfg.fig_samples, 2)
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["preset"] == "tiny" and len(saved["cells"]) == n_cells
+    assert saved["demonstrations"] == 5 * cfg.demonstrations
+    with open(out / "cells.csv") as f:
+        assert len(list(csv.DictReader(f))) == n_cells
+    with open(out / "table2.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(cfg.depths) * len(cfg.tolerances)
+    assert {"depth", "tol", "NGGP", "M=2"} <= set(rows[0])
+    assert (out / "summary.csv").exists() and (out / "demonstrations.npz").exists()
+    for name in ("fig8_score", "fig9_nfe", "fig10_actions"):
+        assert os.path.getsize(out / f"{name}.png") > 10_000
+    assert "CGP-Flow" in format_summary(report["summary"])
+    assert "NGGP" in format_table2(report["table2"])
+
+
+def test_parallel_and_ray_runners_give_the_serial_numbers(tiny_run):
+    from tasks.object_swiping import make_dataset
+
+    _, report = tiny_run
+    cfg = PRESETS["tiny"]
+    states, actions = make_dataset(cfg.demonstrations, seed=0)
+    cells = build_cells(cfg, states, actions)
+    serial = _numbers(report["cells"])
+    pooled = run_jobs(run_cell, cells, workers=2, progress=False)
+    assert _numbers(pooled) == serial
+    fake = FakeRay()
+    assert _numbers(run_jobs(run_cell, cells, ray=fake, progress=False)) == serial
+    assert fake.options == [{"num_cpus": 1}]
+
+
+def test_summary_spread_and_table2_from_rows():
+    rows = [
+        {"model": "CGP-Flow", "num_modes": 3, "depth": 3, "tol": 1e-2, "score": s, "error": None,
+         "nfe_forward": 10.0, "nfe_backward": 8.0, "nfe_forward_per_step": 1.0,
+         "nfe_backward_per_step": 0.8, "train_seconds": t, "train_cpu_seconds": t}
+        for s, t in ((2.0, 1.0), (4.0, 3.0))
+    ] + [{"model": "NGGP", "num_modes": None, "depth": 3, "tol": 1e-2, "score": float("nan"),
+          "error": "SolverError: too many steps"}]
+    summary = summarise(rows)
+    cgp = next(s for s in summary if s["model"] == "CGP-Flow")
+    assert cgp["score_mean"] == 3.0 and math.isclose(cgp["score_std"], math.sqrt(2.0))
+    assert cgp["trainings"] == 2 and cgp["failed"] == 0
+    ng = next(s for s in summary if s["model"] == "NGGP")
+    assert ng["failed"] == 1 and math.isnan(ng["score_mean"])
+    t2 = table2(summary)
+    assert t2[0]["M=3"] == 2.0 and math.isnan(t2[0]["NGGP"])
+
+
+def test_evaluate_policy_scores_a_perfect_policy():
+    """A stand-in policy that samples the expert's action: scores near 5, deterministic by seed."""
+    import torch
+
+    from tasks.object_swiping import Expert
+
+    class ExpertPolicy:
+        dtype, device = torch.float64, torch.device("cpu")
+
+        def predict(self, x):
+            a = Expert(seed=int(torch.randint(0, 2**31 - 1, ()))).sample(x.numpy())
+            return torch.distributions.Normal(torch.as_tensor(a), 1e-6)
+
+    a = evaluate_policy(ExpertPolicy(), 3, seed=5)
+    b = evaluate_policy(ExpertPolicy(), 3, seed=5)
+    assert a.shape == (3,) and np.array_equal(a, b) and a.mean() >= 4.0
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    ({"preset": "huge"}, "preset"),
+    ({"trainings": 0}, "trainings"),
+    ({"workers": -2}, "workers"),
+    ({"encoding": "binary"}, "encoding"),
+    ({"modes": [0, 2]}, "modes"),
+    ({"tolerances": [0.0]}, "tolerances"),
+    ({"depths": []}, "depths"),
+    ({"episodes": 1.5}, "episodes"),
+    ({"context": "fork"}, "context"),
+    ({"nggp": "yes"}, "nggp"),
+    ({"seed": -1}, "seed"),
+    ({"out": ""}, "out"),
+    ({"ray": object()}, "ray"),
+])
+def test_bad_arguments_raise_value_error_naming_them(kwargs, name, tmp_path):
+    kwargs = {"out": str(tmp_path), **kwargs}
+    preset = kwargs.pop("preset", "tiny")
+    with pytest.raises(ValueError, match=name):
+        reproduce(preset, progress=False, figures=False, **kwargs)
+
+
+def test_cli_entry_point_passes_the_namespace_on(tmp_path):
+    import argparse
+
+    from tasks.object_swiping.study import run_from_args
+
+    args = argparse.Namespace(preset="tiny", out=str(tmp_path), trainings=0, quiet=True)
+    with pytest.raises(ValueError, match="trainings"):
+        run_from_args(args)
+    with pytest.raises(ValueError, match="encoding"):
+        run_from_args(argparse.Namespace(preset="tiny", out=str(tmp_path), encoding="bits"))
