@@ -49,7 +49,7 @@ def test_bound_equals_exact_marginal_likelihood_at_one_component():
     with cg.settings.cholesky_jitter(1e-10):
         model = _single_component(n=30, num_inducing=30)
         assert torch.equal(model.responsibilities, torch.ones(30, 1, dtype=torch.float64))
-        ours = float(model.objective())
+        ours = float(model.objective().detach())
     exact = _gpytorch_exact_mll(model)
     assert ours == pytest.approx(exact, rel=1e-6)
 
