@@ -18,7 +18,14 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from ..evaluation import ModelSpec, action_latency, chi2_test, mean_and_spread, train_policy, wilson_interval
+from ..evaluation import (
+    ModelSpec,
+    action_latency,
+    chi2_test,
+    mean_and_spread,
+    train_policy,
+    wilson_interval,
+)
 from .dataset import expert_branches, make_dataset, save_dataset
 from .simulate import X_RANGE_CM, simulate_shots
 
