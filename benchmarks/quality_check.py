@@ -33,17 +33,19 @@ def sample_precision(model, x_test: torch.Tensor, num: int = 20) -> float:
 
 
 def models(scale: float, flow: dict):
-    rounds = max(1, round(10 * scale))
+    """Every model gets the same number of optimiser steps: 10 rounds x 500 M-steps for the EM
+    models and 5000 for NGGP at scale 1 (the paper's schedules), times ``scale``."""
+    em = {"rounds": 10, "m_steps": max(1, round(500 * scale))}
     return {
         "ExactGPPolicy": (lambda x, y, s: cg.ExactGPPolicy(x, y, seed=s), {"steps": 500}),
         "SparseOMGP (M=4)": (lambda x, y, s: cg.SparseOMGP(x, y, num_modes=4, seed=s),
-                             {"rounds": rounds, "lr": 0.01}),
+                             {**em, "lr": 0.01}),
         "NGGP": (lambda x, y, s: cg.NGGP(x, y, seed=s, **flow),
                  {"steps": max(1, round(5000 * scale)), "lr": 5e-3}),
         "CGP-Flow (M=2)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=2, seed=s, **flow),
-                           {"rounds": rounds, "lr": 5e-3}),
+                           {**em, "lr": 5e-3}),
         "CGP-Flow (M=4)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=4, seed=s, **flow),
-                           {"rounds": rounds, "lr": 5e-3}),
+                           {**em, "lr": 5e-3}),
     }
 
 
@@ -68,8 +70,6 @@ def main():
                 continue
             start = time.perf_counter()
             model = build(x, y, seed)
-            if fit_kwargs.get("rounds") and "m_steps" not in fit_kwargs and args.steps_scale < 1:
-                fit_kwargs = {**fit_kwargs, "m_steps": max(1, round(500 * args.steps_scale))}
             cg.fit(model, progress=False, **fit_kwargs)
             seconds = time.perf_counter() - start
             with torch.no_grad():
