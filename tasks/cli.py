@@ -58,9 +58,12 @@ def _reproduce(args) -> int:
 
         return run_from_args(args)
     if args.task == "grasping":
-        from tasks.grasping.reproduce import run_from_args as run_grasping
+        from tasks.grasping.reproduce import reproduce as reproduce_grasping
 
-        return run_grasping(args)
+        reproduce_grasping(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
+                           batch_size=args.batch_size, executions=args.executions,
+                           rnode=args.rnode, progress=not args.quiet)
+        return 0
     from tasks.ball_shooting.reproduce import reproduce
 
     reproduce(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
@@ -87,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--seeds", type=int, default=None, help="independent repetitions (mean and spread)")
     shared.add_argument("--models", nargs="+", default=None, help="subset, e.g. --models OMGP CGP-Flow")
     shared.add_argument("--rnode", type=float, default=None, help="RNODE weight for the flow models")
+    shared.add_argument("--batch-size", type=int, default=None,
+                        help="grasping: M-step mini-batch size (0 = full batch)")
+    shared.add_argument("--executions", type=int, default=None, help="grasping: test executions per model")
     swipe = rep.add_argument_group("object-swiping study")
     swipe.add_argument("--trainings", type=int, default=None, help="trainings per cell (default: the preset's)")
     swipe.add_argument("--workers", type=int, default=None, help="parallel processes (0 = serial)")

@@ -20,7 +20,10 @@ class ExactGPCore(Module):
 
     :meth:`log_marginal` is :math:`\sum_d\log\mathcal N(\mathbf t_d\mid 0,\mathbf K_d+\sigma_d^2\mathbf I)`;
     :meth:`posterior` is the exact predictive of the noise-free f at new inputs (marginal variances).
-    The noise lives in the likelihood and is passed in.
+    The noise lives in the likelihood and is passed in. In eval mode under ``no_grad`` the Cholesky
+    factor of the training covariance is cached (cleared by ``train()`` / ``clear_cache()``), so
+    predicting one action costs O(N²) instead of O(N³). Callers must pass the same training data
+    while the cache is alive (the models do).
     """
 
     def __init__(self, num_inputs: int, num_outputs: int, *, lengthscale: float, outputscale: float,
@@ -28,6 +31,14 @@ class ExactGPCore(Module):
         super().__init__()
         self.covar_module = default_kernel(num_inputs, torch.Size([num_outputs]),
                                            lengthscale=lengthscale, outputscale=outputscale, dtype=dtype)
+        self._cache = None  # (chol [D, N, N], alpha [D, N, 1]) in eval mode
+
+    def train(self, mode: bool = True):
+        self._cache = None  # hyperparameters may change: forget the factorisation
+        return super().train(mode)
+
+    def clear_cache(self) -> None:
+        self._cache = None
 
     def _jitter(self, dtype) -> float:
         return settings.cholesky_jitter.for_dtype(dtype)
@@ -44,14 +55,20 @@ class ExactGPCore(Module):
         d, n = targets.shape[-1], train_x.shape[0]
         xt = train_x.expand(d, *train_x.shape)
         xs = x.expand(d, *x.shape)
-        k_tt = self.covar_module(xt).to_dense()
         k_ts = self.covar_module(xt, xs).to_dense()
         k_ss = self.covar_module(xs, diag=True)
-        noise = noise.reshape(-1, 1, 1) if noise.numel() > 1 else noise.reshape(1, 1, 1)
-        eye = torch.eye(n, dtype=x.dtype, device=x.device)
-        chol = psd_cholesky(k_tt + noise * eye, jitter=self._jitter(x.dtype), what="K + σ²I")
+        if self._cache is None or self.training or torch.is_grad_enabled():
+            k_tt = self.covar_module(xt).to_dense()
+            noise = noise.reshape(-1, 1, 1) if noise.numel() > 1 else noise.reshape(1, 1, 1)
+            eye = torch.eye(n, dtype=x.dtype, device=x.device)
+            chol = psd_cholesky(k_tt + noise * eye, jitter=self._jitter(x.dtype), what="K + σ²I")
+            alpha = torch.linalg.solve_triangular(chol, targets.mT.unsqueeze(-1), upper=False)
+            if not self.training and not torch.is_grad_enabled():
+                # prediction in eval mode: the O(N³) factorisation is reused by later calls
+                self._cache = (chol, alpha)
+        else:
+            chol, alpha = self._cache
         w = torch.linalg.solve_triangular(chol, k_ts, upper=False)  # [D, N, n]
-        alpha = torch.linalg.solve_triangular(chol, targets.mT.unsqueeze(-1), upper=False)
         mean = (w.mT @ alpha).squeeze(-1)
         var = (k_ss - w.square().sum(-2)).clamp_min(1e-12)
         return MultivariateNormal(mean, DiagLinearOperator(var))

@@ -52,3 +52,6 @@ class ExactGPPolicy(PolicyModel):
     def latent(self, x: torch.Tensor) -> MultivariateNormal:
         """Posterior q(f(x)) at standardised inputs: batch ``[D]``, event ``[n]``."""
         return self.gp.posterior(self.train_inputs, self.train_targets, self.likelihood.noise, x)
+
+    def _after_state_change(self) -> None:
+        self.gp.clear_cache()

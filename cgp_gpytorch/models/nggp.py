@@ -87,6 +87,7 @@ class NGGP(PolicyModel):
         """Cache the training latents L = φ⁻¹(Y) that the GP predictive conditions on."""
         latents, _ = self.head.inverse(self.train_targets, self.train_x)
         self.train_latents.copy_(latents)
+        self.gp.clear_cache()
         self.fixed_step_validation = self.head.validate_fixed_step(self.train_targets, self.train_x)
 
     def latent(self, x: torch.Tensor) -> MultivariateNormal:
@@ -95,3 +96,6 @@ class NGGP(PolicyModel):
 
     def round_extras(self) -> dict:
         return self.head.take_nfe()
+
+    def _after_state_change(self) -> None:
+        self.gp.clear_cache()

@@ -8,15 +8,17 @@ leg and the number of modes of its state (for analysis; a policy sees only state
 
 from __future__ import annotations
 
-import json
 import pathlib
 
 import numpy as np
 
+from ..demonstrations import load_demonstrations, save_demonstrations
 from .expert import Expert
 from .scene import CHAIR_ROT_RANGE_DEG, OBSTACLE_ROT_RANGE_DEG
 
 __all__ = ["make_dataset", "save_dataset", "load_dataset", "sample_states"]
+
+_EXTRAS = ("legs", "num_modes")
 
 
 def _check_int(name: str, value, minimum: int) -> int:
@@ -69,11 +71,12 @@ def make_dataset(n: int = 2000, seed: int = 0, *, expert: Expert | None = None) 
 def save_dataset(path, data: dict | None = None, *, states=None, actions=None, legs=None,
                  num_modes=None, seed: int | None = None, settings: dict | None = None
                  ) -> pathlib.Path:
-    """Write a data set to ``path`` (``.npz``, no pickles).
+    """Write a data set to ``path`` (``.npz``, no pickles) with
+    :func:`tasks.demonstrations.save_demonstrations`.
 
     Pass the dict returned by :func:`make_dataset` as ``data``, or the arrays as keywords
-    (``states [n, 2]`` and ``actions [n, 4]`` required; ``legs``, ``num_modes`` ``[n]`` optional;
-    keywords override entries of ``data``).
+    (``states [n, 2]`` and ``actions [n, 4]`` required; ``legs``, ``num_modes`` ``[n]`` optional
+    integers; keywords override entries of ``data``).
     """
     src = dict(data or {})
     for key, val in (("states", states), ("actions", actions), ("legs", legs),
@@ -82,45 +85,19 @@ def save_dataset(path, data: dict | None = None, *, states=None, actions=None, l
             src[key] = val
     if src.get("states") is None or src.get("actions") is None:
         raise ValueError("states and actions are required")
-    st = np.asarray(src["states"], dtype=np.float64)
-    ac = np.asarray(src["actions"], dtype=np.float64)
-    if st.ndim != 2 or st.shape[1] != 2:
-        raise ValueError(f"states must have shape [n, 2], got {st.shape}")
-    if ac.shape != (st.shape[0], 4):
-        raise ValueError(f"actions must have shape [{st.shape[0]}, 4], got {ac.shape}")
-    arrays = {"states": st, "actions": ac}
-    for key in ("legs", "num_modes"):
-        if src.get(key) is not None:
+    n = np.shape(src["states"])[0] if np.ndim(src["states"]) == 2 else None
+    extras = {}
+    for key in _EXTRAS:  # integers only: save_demonstrations would cast floats silently
+        if src.get(key) is not None and n is not None:
             v = np.asarray(src[key])
-            if v.shape != (st.shape[0],) or not np.issubdtype(v.dtype, np.integer):
-                raise ValueError(f"{key} must be integers of shape [{st.shape[0]}], got {v.shape}")
-            arrays[key] = v.astype(np.int64)
-    sd = src.get("seed")
-    if sd is not None:
-        sd = _check_int("seed", sd, 0)
-    arrays["seed"] = np.array(-1 if sd is None else sd, dtype=np.int64)
-    try:
-        arrays["settings"] = np.array(json.dumps(src.get("settings") or {}, sort_keys=True))
-    except TypeError as err:
-        raise ValueError(f"settings must be JSON-serialisable: {err}") from None
-    path = pathlib.Path(path)
-    if path.suffix != ".npz":
-        raise ValueError(f"path must end in .npz, got {str(path)!r}")
-    np.savez(path, **arrays)
-    return path
+            if v.shape != (n,) or not np.issubdtype(v.dtype, np.integer):
+                raise ValueError(f"{key} must be integers of shape [{n}], got {v.dtype} {v.shape}")
+        extras[key] = (src.get(key), np.int64)
+    return save_demonstrations(path, src["states"], src["actions"], state_dim=2, action_dim=4,
+                               seed=src.get("seed"), settings=src.get("settings"), extras=extras)
 
 
 def load_dataset(path) -> dict:
     """Read a data set written by :func:`save_dataset` (same keys as :func:`make_dataset`;
     ``seed`` is None when it was not saved, ``legs``/``num_modes`` only when saved)."""
-    with np.load(path, allow_pickle=False) as z:
-        out = {
-            "states": z["states"],
-            "actions": z["actions"],
-            "seed": None if int(z["seed"]) < 0 else int(z["seed"]),
-            "settings": json.loads(str(z["settings"])),
-        }
-        for key in ("legs", "num_modes"):
-            if key in z.files:
-                out[key] = z[key]
-    return out
+    return load_demonstrations(path, extras=_EXTRAS)

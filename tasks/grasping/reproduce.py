@@ -1,0 +1,613 @@
+"""Reproduce the paper's object-grasping study (section 6, Table 3, Fig. 14) in simulation.
+
+``cgp-flows reproduce grasping --preset quick|paper|tiny --seeds K --out DIR``
+
+For each seed: draw the 2000 expert demonstrations (:func:`tasks.grasping.make_dataset`), train
+every model of the preset (OMGP M = 3 and 4, NGGP, CGP-Flow M = 2 and 3), execute each learned
+policy at ``executions`` random test states (the same states for every model) with one action
+*sampled* from the policy per state, clipped into the environment's action box
+(:data:`tasks.grasping.env.ACTION_LOW` / ``ACTION_HIGH``, as ``GraspingEnv.step`` does), and
+record the simulator's success (:func:`tasks.grasping.evaluate_grasps`, with the lift).
+
+Reported per model: the success rate over the first ``paper_executions`` (40, the paper's count)
+of those executions and over all of them (400, for a tighter interval), each with its Wilson 95 %
+interval; χ² tests of CGP-Flow (M = 3) against every other model on both counts; the training
+wall time and the median time to sample one action at one state; the success split by the
+expert's number of modes at the test state and the failure reasons.  The Fig. 14-like figure
+shows 20 sampled grasps per model at a three-mode state (green: success, red: failure).
+
+Presets (:data:`PRESETS`).  ``paper`` follows section 6.2.1; where the paper is silent, our
+choice is marked *:
+
+* OMGP (M = 3, 4): θ = 0.5, σ = 0.02; 10 EM rounds × 500 Adam steps, lr 2e-3 × 0.9 per round;
+  50 inducing inputs per GP*; mini-batches of 256 in the M-step* (the library's ``batch_size``).
+* NGGP: θ = 0.2, σ = 0.1*; the cCNF below; 5000 Adam steps, lr 2e-3 × 0.9 every 500.  Always
+  **full batch**: its exact GP marginal likelihood couples all N points, so it has no unbiased
+  mini-batch estimate (``cg.NGGP`` does not support ``batch_size``).
+* CGP-Flow (M = 2, 3): θ = 0.2, σ = 0.1; cCNF of one block with 2 × 180 units, SiLU*, dopri5 at
+  rtol = atol = 1e-5, condition h(s) = s; 10 rounds × 500 steps, lr 2e-3 × 0.9 per round, base
+  learning rate 10 % of the flow's (section 7); 50 inducing inputs*; mini-batches of 256*.
+* every model learns in the ``"task"`` units of :mod:`tasks.grasping.policy`* (x, y, z share one
+  length scale; the library's per-dimension standardisation would blow the expert's 2 mm height
+  jitter up to the spread of the legs).
+
+``quick`` (≈ 7 min on a shared 2-core CPU): the same models with a 2 × 64 cCNF at tolerance 1e-3;
+OMGPs 5 × 100 steps at lr 1e-2; CGP-Flows 12 × 100 steps at lr 5e-3 starting from the OMGP's
+θ = 0.5, σ = 0.02 with the base at the flow's learning rate (at this short schedule the paper's
+θ = 0.2, σ = 0.1 leaves q(Z) mixing the legs: 8 % success against 36 %, measured); NGGP 20
+full-batch steps at lr 1e-2 (an exact GP step on N = 2000 costs seconds here); mini-batches
+of 256 throughout.  ``tiny``: 60 demonstrations and a handful of steps, for the tests.
+
+``batch_size`` overrides the mini-batch size of every model that supports one (``0``: full
+batch, the paper's procedure), which is how the mini-batch vs full-batch comparison is run.
+:func:`estimate_training_time` extrapolates a preset's training time from a few timed steps
+(used for the paper preset, which takes hours on a CPU).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import statistics
+import time
+from dataclasses import asdict, replace
+
+import numpy as np
+import torch
+
+from ..evaluation import (
+    MODEL_CLASSES,
+    ModelSpec,
+    action_latency,
+    chi2_test,
+    mean_and_spread,
+    wilson_interval,
+)
+from .dataset import make_dataset, sample_states, save_dataset
+from .env import ACTION_HIGH, ACTION_LOW
+from .expert import Expert, num_modes
+from .policy import SCALINGS, TaskScaling, train_grasp_policy
+from .simulate import evaluate_grasps
+
+__all__ = ["PRESETS", "PAPER_TABLE", "FIGURE_STATE", "REFERENCE_MODEL", "reproduce",
+           "evaluate_policy", "estimate_training_time", "format_table", "plot_figure14"]
+
+#: The paper's Table 3 (real robot; success over 40 executions, RTX 4080 training time).
+PAPER_TABLE = {
+    "OMGP (M=3)": {"rate": 0.55, "train_seconds": 180, "action_ms": 12},
+    "OMGP (M=4)": {"rate": 0.675, "train_seconds": 223, "action_ms": 15},
+    "NGGP": {"rate": 0.50, "train_seconds": 1302, "action_ms": 74},
+    "CGP-Flow (M=2)": {"rate": 0.85, "train_seconds": 1283, "action_ms": 62},
+    "CGP-Flow (M=3)": {"rate": 0.90, "train_seconds": 1072, "action_ms": 70},
+}
+
+#: χ² tests compare this model with every other one.
+REFERENCE_MODEL = "CGP-Flow (M=3)"
+
+#: A three-mode state for the figure: both leg pairs within the wrist range, the obstacle in
+#: front of leg 0 (chair_rot = 10 deg, obstacle_rot = 55 deg).
+FIGURE_STATE = (10.0, 55.0)
+FIGURE_SAMPLES = 20
+
+_PAPER_FLOW = {"hidden_dims": (180, 180), "activation": "silu", "rtol": 1e-5, "atol": 1e-5}
+_PAPER_EM = {"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9}
+_OMGP = {"lengthscale": 0.5, "noise_std": 0.02}
+_FLOW_BASE = {"lengthscale": 0.2, "noise_std": 0.1}
+
+_QUICK_FLOW = {"hidden_dims": (64, 64), "activation": "silu", "rtol": 1e-3, "atol": 1e-3}
+_QUICK_EM = {"rounds": 5, "m_steps": 100, "lr": 1e-2, "lr_decay": 0.9, "batch_size": 256}
+# quick: the flows start from the OMGP's θ = 0.5, σ = 0.02 and train the base at the flow's rate
+# (measured at 5 x 100 steps, CGP-Flow M = 3, 300 test states: θ = 0.2, σ = 0.1 -> 8 % success,
+# its q(Z) mixes the legs; θ = 0.5, σ = 0.02 -> 36 %; with base_lr_ratio = 1 -> 43 %)
+_QUICK_FLOW_BASE = {"lengthscale": 0.5, "noise_std": 0.02, "base_lr_ratio": 1.0}
+_QUICK_FLOW_EM = {"rounds": 12, "m_steps": 100, "lr": 5e-3, "lr_decay": 0.9, "batch_size": 256}
+_TINY_FLOW = {"hidden_dims": (8, 8), "activation": "silu", "rtol": 1e-3, "atol": 1e-3}
+
+#: Presets: ``paper`` (section 6.2.1), ``quick`` (a CPU in minutes) and ``tiny`` (the tests).
+PRESETS: dict[str, dict] = {
+    "paper": {
+        "demonstrations": 2000,
+        "executions": 400,
+        "paper_executions": 40,
+        "scaling": "task",
+        "models": [
+            ModelSpec("OMGP (M=3)", "OMGP", {"num_modes": 3, **_OMGP},
+                      {**_PAPER_EM, "batch_size": 256}),
+            ModelSpec("OMGP (M=4)", "OMGP", {"num_modes": 4, **_OMGP},
+                      {**_PAPER_EM, "batch_size": 256}),
+            ModelSpec("NGGP", "NGGP", {**_FLOW_BASE, **_PAPER_FLOW},
+                      {"steps": 5000, "lr": 2e-3, "lr_decay": 0.9, "decay_every": 500}),
+            ModelSpec("CGP-Flow (M=2)", "CGP-Flow", {"num_modes": 2, **_FLOW_BASE, **_PAPER_FLOW},
+                      {**_PAPER_EM, "batch_size": 256}),
+            ModelSpec("CGP-Flow (M=3)", "CGP-Flow", {"num_modes": 3, **_FLOW_BASE, **_PAPER_FLOW},
+                      {**_PAPER_EM, "batch_size": 256}),
+        ],
+    },
+    "quick": {
+        "demonstrations": 2000,
+        "executions": 400,
+        "paper_executions": 40,
+        "scaling": "task",
+        "models": [
+            ModelSpec("OMGP (M=3)", "OMGP", {"num_modes": 3, **_OMGP}, _QUICK_EM),
+            ModelSpec("OMGP (M=4)", "OMGP", {"num_modes": 4, **_OMGP}, _QUICK_EM),
+            ModelSpec("NGGP", "NGGP", {**_FLOW_BASE, **_QUICK_FLOW},
+                      {"steps": 20, "lr": 1e-2, "lr_decay": 0.9, "decay_every": 10}),
+            ModelSpec("CGP-Flow (M=2)", "CGP-Flow",
+                      {"num_modes": 2, **_QUICK_FLOW_BASE, **_QUICK_FLOW}, _QUICK_FLOW_EM),
+            ModelSpec("CGP-Flow (M=3)", "CGP-Flow",
+                      {"num_modes": 3, **_QUICK_FLOW_BASE, **_QUICK_FLOW}, _QUICK_FLOW_EM),
+        ],
+    },
+    "tiny": {  # for the tests: seconds, not a result
+        "demonstrations": 60,
+        "executions": 16,
+        "paper_executions": 8,
+        "scaling": "task",
+        "models": [
+            ModelSpec("OMGP (M=3)", "OMGP", {"num_modes": 3, "num_inducing": 10, **_OMGP},
+                      {"rounds": 1, "m_steps": 5, "batch_size": 32}),
+            ModelSpec("OMGP (M=4)", "OMGP", {"num_modes": 4, "num_inducing": 10, **_OMGP},
+                      {"rounds": 1, "m_steps": 5, "batch_size": 32}),
+            ModelSpec("NGGP", "NGGP", {**_FLOW_BASE, **_TINY_FLOW}, {"steps": 3}),
+            ModelSpec("CGP-Flow (M=2)", "CGP-Flow",
+                      {"num_modes": 2, "num_inducing": 10, **_FLOW_BASE, **_TINY_FLOW},
+                      {"rounds": 1, "m_steps": 3, "batch_size": 32}),
+            ModelSpec("CGP-Flow (M=3)", "CGP-Flow",
+                      {"num_modes": 3, "num_inducing": 10, **_FLOW_BASE, **_TINY_FLOW},
+                      {"rounds": 1, "m_steps": 3, "batch_size": 32}),
+        ],
+    },
+}
+
+
+# ------------------------------------------------------------------------------ arguments
+def _check_count(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"`{name}` must be an integer >= {minimum}, got {value!r}.")
+    return int(value)
+
+
+def _select_specs(preset: str, models, batch_size, rnode) -> list[ModelSpec]:
+    if not isinstance(preset, str) or preset not in PRESETS:
+        raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
+    specs = list(PRESETS[preset]["models"])
+    if models is not None:
+        if isinstance(models, str) or not all(isinstance(m, str) for m in models) or not models:
+            raise ValueError(f"`models` must be a non-empty list of model names or kinds, got {models!r}.")
+        choices = [s.name for s in specs] + sorted({s.kind for s in specs})
+        unknown = [m for m in models if m not in choices]
+        if unknown:
+            raise ValueError(f"`models` has unknown entries {unknown}; choose from {choices}.")
+        specs = [s for s in specs if s.name in models or s.kind in models]
+    if batch_size is not None:
+        size = _check_count("batch_size", batch_size, minimum=0)
+        specs = [_with_batch(s, size) for s in specs]
+    if rnode is not None:
+        if isinstance(rnode, bool) or not isinstance(rnode, (int, float)) or rnode < 0:
+            raise ValueError(f"`rnode` must be None or a float >= 0, got {rnode!r}.")
+        specs = [replace(s, model_kwargs={**s.model_kwargs, "rnode": float(rnode)})
+                 if s.kind in ("NGGP", "CGP-Flow") else s for s in specs]
+    return specs
+
+
+def _with_batch(spec: ModelSpec, size: int) -> ModelSpec:
+    """``spec`` with mini-batches of ``size`` (0: full batch); models without mini-batch
+    support (NGGP, exact GP) stay full batch."""
+    if not MODEL_CLASSES[spec.kind].supports_minibatch:
+        return spec
+    fit = {k: v for k, v in spec.fit_kwargs.items() if k != "batch_size"}
+    if size > 0:
+        fit["batch_size"] = size
+    return replace(spec, fit_kwargs=fit)
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name).strip("_").lower()
+
+
+# ------------------------------------------------------------------------------ evaluation
+def draw_test_states(executions: int, seed: int) -> np.ndarray:
+    """The ``executions`` test states ``[n, 2]`` of a seed (uniform, shared by all models)."""
+    return sample_states(_check_count("executions", executions), np.random.default_rng(10_000 + seed))
+
+
+def sample_actions(model, states, seed: int) -> np.ndarray:
+    """One action per state sampled from the policy, clipped into the environment's action box."""
+    torch.manual_seed(20_000 + seed)
+    with torch.no_grad():
+        a = model.predict(torch.as_tensor(states, dtype=model.dtype)).sample()
+    a = a.double().numpy().reshape(len(states), 4)
+    return np.clip(a, ACTION_LOW.astype(np.float64), ACTION_HIGH.astype(np.float64))
+
+
+def evaluate_policy(model, executions: int, seed: int, paper_executions: int = 40) -> dict:
+    """Execute the policy at ``executions`` uniform random test states with sampled actions.
+
+    :returns: counts, rates and Wilson intervals over all executions and over the first
+        ``paper_executions``; success by the expert's number of modes; failure reasons; the
+        states, actions and outcomes.
+    """
+    executions = _check_count("executions", executions)
+    paper_executions = min(_check_count("paper_executions", paper_executions), executions)
+    states = draw_test_states(executions, seed)
+    actions = sample_actions(model, states, seed)
+    result = evaluate_grasps(states, actions)
+    success = np.asarray(result.success, dtype=bool)
+    modes = num_modes(states)
+    k, k40 = int(success.sum()), int(success[:paper_executions].sum())
+    low, high = wilson_interval(k, executions)
+    low40, high40 = wilson_interval(k40, paper_executions)
+    by_modes = {}
+    for m in range(1, 5):
+        sel = modes == m
+        if sel.any():
+            by_modes[str(m)] = {"successes": int(success[sel].sum()), "executions": int(sel.sum()),
+                                "rate": float(success[sel].mean())}
+    return {
+        "successes": k, "executions": executions, "rate": k / executions,
+        "wilson_low": low, "wilson_high": high,
+        "successes_40": k40, "executions_40": paper_executions, "rate_40": k40 / paper_executions,
+        "wilson_low_40": low40, "wilson_high_40": high40,
+        "by_num_modes": by_modes, "reasons": result.reason_counts(),
+        "states": states, "actions": actions, "success": success, "reason": np.asarray(result.reason),
+        "num_modes": modes,
+    }
+
+
+def figure_grasps(model, seed: int, state=FIGURE_STATE, k: int = FIGURE_SAMPLES):
+    """``k`` sampled grasps ``[k, 4]`` at ``state`` and their simulated success ``[k]``."""
+    torch.manual_seed(30_000 + seed)
+    with torch.no_grad():
+        a = model.predict(torch.as_tensor([state], dtype=model.dtype)).sample(torch.Size([k]))
+    a = np.clip(a.double().numpy().reshape(k, 4), ACTION_LOW.astype(np.float64),
+                ACTION_HIGH.astype(np.float64))
+    return a, np.asarray(evaluate_grasps(np.asarray(state, dtype=np.float64), a).success)
+
+
+def _job(job: dict) -> dict:
+    """Train one model on one seed's demonstrations and evaluate it (a module-level function,
+    so :func:`tasks.evaluation.parallel.run_jobs` can run it in a worker process)."""
+    torch.set_num_threads(job.get("threads", 1))
+    spec, seed = job["spec"], job["seed"]
+    data = make_dataset(job["demonstrations"], seed=seed)
+    model, history, seconds = train_grasp_policy(spec, data["states"], data["actions"], seed=seed,
+                                                 scaling=job["scaling"], progress=job["progress"])
+    evaluation = evaluate_policy(model, job["executions"], seed, job["paper_executions"])
+    latency = action_latency(model, [list(FIGURE_STATE)])
+    fig_actions, fig_success = figure_grasps(model, seed)
+    steps = len(history.objective)
+    run = {"model": spec.name, "seed": seed, "train_seconds": seconds, "steps": steps,
+           "seconds_per_step": seconds / max(1, steps), "action_ms": 1e3 * latency,
+           "batch_size": spec.fit_kwargs.get("batch_size"), "scaling": job["scaling"],
+           **{k: v for k, v in evaluation.items()
+              if k not in ("states", "actions", "success", "reason", "num_modes")}}
+    if "nfe_forward" in history.extras:
+        run["nfe_forward_per_round"] = [int(v) for v in history.extras["nfe_forward"]]
+        run["mean_nfe_forward_per_step"] = float(np.sum(history.extras["nfe_forward"]) / max(1, steps))
+    if history.stopped_early:
+        run["stopped_early"] = history.stopped_early
+    return {"run": run, "evaluation": evaluation, "figure": (fig_actions, fig_success)}
+
+
+# ------------------------------------------------------------------------------ the study
+def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/grasping",
+              models: list[str] | None = None, batch_size: int | None = None,
+              executions: int | None = None, scaling: str | None = None,
+              rnode: float | None = None, workers: int = 0, progress: bool = True,
+              figures: bool = True) -> dict:
+    """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
+    demonstrations and ``fig14_grasps.png`` under ``out``; print the table.
+
+    :param preset: ``"quick"``, ``"paper"`` or ``"tiny"`` (see :data:`PRESETS`).
+    :param seeds: independent repetitions (data, training, test states); counts are pooled.
+    :param out: output folder (created).
+    :param models: a subset, by name (``"CGP-Flow (M=3)"``) or kind (``"OMGP"``, ``"NGGP"``,
+        ``"CGP-Flow"``).
+    :param batch_size: override the mini-batch size of every model that supports one; ``0`` trains
+        them on full batches (NGGP is always full batch).
+    :param executions: override the number of test executions (the paper's 40 stay the first 40).
+    :param scaling: override the units the models learn in: ``"task"`` or ``"standardize"``
+        (see :mod:`tasks.grasping.policy`).
+    :param rnode: RNODE weight for the flow models.
+    :param workers: train the (model, seed) jobs in this many processes
+        (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
+        Training times measured in parallel share the CPU.
+    :returns: the report written to ``results.json``.
+    """
+    specs = _select_specs(preset, models, batch_size, rnode)
+    seeds = _check_count("seeds", seeds)
+    config = dict(PRESETS[preset])
+    if executions is not None:
+        config["executions"] = _check_count("executions", executions)
+    if scaling is not None:
+        if scaling not in SCALINGS:
+            raise ValueError(f"`scaling` must be one of {SCALINGS}, got {scaling!r}.")
+        config["scaling"] = scaling
+    workers = _check_count("workers", workers, minimum=0)
+    if not isinstance(out, (str, os.PathLike)):
+        raise ValueError(f"`out` must be a folder path, got {out!r}.")
+    os.makedirs(out, exist_ok=True)
+    start = time.perf_counter()
+    for seed in range(seeds):
+        data = make_dataset(config["demonstrations"], seed=seed)
+        save_dataset(os.path.join(out, f"demonstrations_seed{seed}.npz"), data)
+    jobs = [{"spec": spec, "seed": seed, "demonstrations": config["demonstrations"],
+             "executions": config["executions"], "paper_executions": config["paper_executions"],
+             "scaling": config["scaling"], "progress": progress and workers == 0}
+            for seed in range(seeds) for spec in specs]
+    if workers == 0:
+        results = []
+        for job in jobs:
+            results.append(_job(job))
+            if progress:
+                _print_run(results[-1]["run"])
+    else:
+        from ..evaluation.parallel import run_jobs
+
+        results = run_jobs(_job, jobs, workers=workers, progress=progress, desc="grasping")
+        if progress:
+            for r in results:
+                _print_run(r["run"])
+    rows = [r["run"] for r in results]
+    summary = _summarise(specs, rows)
+    report = {"preset": preset, "seeds": seeds, "batch_size": batch_size, "rnode": rnode,
+              "scaling": config["scaling"],
+              "executions": config["executions"], "paper_executions": config["paper_executions"],
+              "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),
+              "wall_seconds": time.perf_counter() - start, "runs": rows, "summary": summary,
+              "paper_table": PAPER_TABLE, "specs": [asdict(s) for s in specs]}
+    _write_outputs(out, report, results)
+    if figures:
+        seed0 = [(r["run"]["model"], r["figure"]) for r in results if r["run"]["seed"] == 0]
+        report["figure"] = plot_figure14(seed0, os.path.join(out, "fig14_grasps.png"))
+    report["wall_seconds"] = time.perf_counter() - start
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(report, f, indent=2, default=_json_default)
+    print(format_table(summary))
+    return report
+
+
+def _print_run(run: dict) -> None:
+    print(f"  seed {run['seed']} {run['model']:15s} success {run['rate']:6.1%} "
+          f"(first {run['executions_40']}: {run['rate_40']:6.1%})  train {run['train_seconds']:7.1f} s  "
+          f"action {run['action_ms']:6.1f} ms", flush=True)
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.integer, np.floating, np.bool_)):
+        return obj.item()
+    return str(obj)
+
+
+_CSV_FIELDS = ["model", "seed", "successes", "executions", "rate", "wilson_low", "wilson_high",
+               "successes_40", "executions_40", "rate_40", "wilson_low_40", "wilson_high_40",
+               "train_seconds", "steps", "seconds_per_step", "action_ms", "batch_size",
+               "mean_nfe_forward_per_step"]
+
+
+def _write_outputs(out: str, report: dict, results: list[dict]) -> None:
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(report, f, indent=2, default=_json_default)
+    with open(os.path.join(out, "results.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=_CSV_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(report["runs"])
+    with open(os.path.join(out, "executions.csv"), "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["model", "seed", "index", "chair_rot_deg", "obstacle_rot_deg", "x_cm",
+                         "y_cm", "z_cm", "yaw_deg", "num_modes", "success", "reason"])
+        for r in results:
+            e = r["evaluation"]
+            for i, (s, a) in enumerate(zip(e["states"], e["actions"], strict=True)):
+                writer.writerow([r["run"]["model"], r["run"]["seed"], i, *np.round(s, 4),
+                                 *np.round(a, 4), int(e["num_modes"][i]), int(e["success"][i]),
+                                 e["reason"][i]])
+
+
+def _summarise(specs, rows) -> dict:
+    summary = {}
+    for spec in specs:
+        r = [x for x in rows if x["model"] == spec.name]
+        succ, n = sum(x["successes"] for x in r), sum(x["executions"] for x in r)
+        s40, n40 = sum(x["successes_40"] for x in r), sum(x["executions_40"] for x in r)
+        low, high = wilson_interval(succ, n)
+        low40, high40 = wilson_interval(s40, n40)
+        rates = mean_and_spread([x["rate"] for x in r]) if len(r) > 1 else None
+        by_modes = {}
+        for m in ("1", "2", "3", "4"):
+            k = sum(x["by_num_modes"].get(m, {}).get("successes", 0) for x in r)
+            t = sum(x["by_num_modes"].get(m, {}).get("executions", 0) for x in r)
+            if t:
+                by_modes[m] = k / t
+        summary[spec.name] = {
+            "successes": succ, "executions": n, "rate": succ / n, "wilson_low": low,
+            "wilson_high": high, "successes_40": s40, "executions_40": n40, "rate_40": s40 / n40,
+            "wilson_low_40": low40, "wilson_high_40": high40,
+            "rate_mean": rates.mean if rates else succ / n, "rate_std": rates.std if rates else 0.0,
+            "train_seconds": float(statistics.median(x["train_seconds"] for x in r)),
+            "seconds_per_step": float(statistics.median(x["seconds_per_step"] for x in r)),
+            "action_ms": float(statistics.median(x["action_ms"] for x in r)),
+            "rate_by_num_modes": by_modes,
+            "paper_rate": PAPER_TABLE.get(spec.name, {}).get("rate"),
+        }
+    ref = REFERENCE_MODEL if REFERENCE_MODEL in summary else next(
+        (s.name for s in specs if s.kind == "CGP-Flow"), None)
+    if ref is not None:
+        a = summary[ref]
+        for name, b in summary.items():
+            if name == ref:
+                continue
+            b["reference"] = ref
+            b["chi2"], b["p"] = chi2_test(a["successes"], a["executions"], b["successes"],
+                                          b["executions"])
+            b["chi2_40"], b["p_40"] = chi2_test(a["successes_40"], a["executions_40"],
+                                                b["successes_40"], b["executions_40"])
+    return summary
+
+
+def format_table(summary: dict) -> str:
+    """The results as a text table (one row per model)."""
+    first = next(iter(summary.values()), {"executions_40": 0, "executions": 0})
+    n40, n = first["executions_40"], first["executions"]
+    head = (f"{'model':15s} {f'succ. ({n40})':>10s} {'95% Wilson':>15s} {f'succ. ({n})':>11s} "
+            f"{'95% Wilson':>15s} {'p vs ref':>9s} {'train s':>8s} {'ms/act':>7s} "
+            f"{'paper':>6s} {'by modes 1/2/3/4':>20s}")
+    lines = [head]
+    for name, s in summary.items():
+        p = f"{s['p']:.2g}" if "p" in s else "ref"
+        paper = f"{s['paper_rate']:.0%}" if s.get("paper_rate") is not None else "-"
+        modes = "/".join(f"{s['rate_by_num_modes'][m]:.0%}" if m in s["rate_by_num_modes"] else "-"
+                         for m in ("1", "2", "3", "4"))
+        lines.append(
+            f"{name:15s} {s['rate_40']:10.1%} {_interval(s, '_40'):>15s} {s['rate']:11.1%} "
+            f"{_interval(s, ''):>15s} {p:>9s} {s['train_seconds']:8.1f} {s['action_ms']:7.1f} "
+            f"{paper:>6s} {modes:>20s}")
+    lines.append(f"(success over the first {n40} and all {n} executions; p: χ² test against "
+                 f"{REFERENCE_MODEL} on all executions; paper: Table 3, 40 real-robot executions)")
+    return "\n".join(lines)
+
+
+def _interval(s: dict, suffix: str) -> str:
+    return f"[{s['wilson_low' + suffix]:.0%}, {s['wilson_high' + suffix]:.0%}]"
+
+
+# ------------------------------------------------------------------------------ figure
+def plot_figure14(panels, path: str, state=FIGURE_STATE, *, expert_seed: int = 0) -> str:
+    """Fig. 14 of the paper: ``FIGURE_SAMPLES`` sampled grasps per model at a three-mode state
+    (green: success, red: failure), one panel per model, the expert's own samples first.
+
+    :param panels: ``[(name, (actions [k, 4], success [k])), ...]``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plots import plot_grasps
+
+    rng = np.random.default_rng(expert_seed)
+    expert = Expert().sample(np.repeat(np.asarray([state], dtype=np.float64), FIGURE_SAMPLES, 0),
+                             rng=rng)
+    panels = [("expert", (expert, None)), *panels]
+    cols = min(3, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), layout="constrained",
+                             squeeze=False)
+    for ax, (name, (actions, success)) in zip(axes.flat, panels, strict=False):
+        plot_grasps(state, actions, success, ax=ax, legend=True, show_candidates=True,
+                    title=f"{name}: {len(actions)} sampled grasps")
+        ax.legend(loc="lower left", fontsize=7, framealpha=0.85)  # the obstacle is upper right
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    fig.suptitle(f"grasps at the three-mode state (chair {state[0]:g}°, obstacle {state[1]:g}°)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ------------------------------------------------------------------------------ time estimate
+def estimate_training_time(preset: str = "paper", *, models: list[str] | None = None,
+                           batch_size: int | None = None, steps: int = 3, seed: int = 0,
+                           progress: bool = True) -> dict:
+    """Extrapolate each model's training time from a few timed steps on this machine.
+
+    Builds each model on the preset's demonstrations, times one E-step (EM models) and the
+    median of ``steps`` Adam steps (as :func:`cgp_gpytorch.fit` takes them, with the preset's
+    mini-batches), and returns ``rounds · (E-step + m_steps · step)`` or ``steps · step``.  The
+    flows start at the identity map, whose ODE solves are the cheapest; a trained flow needs
+    more function evaluations, so for them this is a lower bound.
+    """
+    specs = _select_specs(preset, models, batch_size, None)
+    steps = _check_count("steps", steps)
+    config = PRESETS[preset]
+    data = make_dataset(config["demonstrations"], seed=seed)
+    states, actions, extra = data["states"], data["actions"], {}
+    if config["scaling"] == "task":
+        t = TaskScaling.fit(states, actions)
+        states, actions, extra = t.states(states), t.actions(actions), {"standardize": False}
+    x = torch.as_tensor(states, dtype=torch.float64)
+    y = torch.as_tensor(actions, dtype=torch.float64)
+    out = {}
+    for spec in specs:
+        cls = MODEL_CLASSES[spec.kind]
+        torch.manual_seed(seed)
+        model = cls(x, y, seed=seed, **spec.model_kwargs, **extra)
+        fit = {**cls.fit_defaults, **spec.fit_kwargs}
+        e_step = 0.0
+        if model.training_procedure == "em":
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                model.e_step(max_iters=fit["e_step_max_iters"], tol=fit["e_step_tol"])
+            e_step = time.perf_counter() - t0
+        optimizer = torch.optim.Adam(model.parameter_groups(fit["lr"]))
+        generator = torch.Generator().manual_seed(seed)
+        size = fit.get("batch_size")
+        times = []
+        model.train()
+        for _ in range(steps + 1):  # the first step warms up
+            t0 = time.perf_counter()
+            optimizer.zero_grad(set_to_none=True)
+            if size is None or size >= model.num_data:
+                objective = model.objective()
+            else:
+                objective = model.objective(batch=torch.randperm(model.num_data, generator=generator)[:size])
+            (-objective / model.num_data).backward()
+            optimizer.step()
+            times.append(time.perf_counter() - t0)
+        step = statistics.median(times[1:])
+        if model.training_procedure == "em":
+            total = fit["rounds"] * (e_step + fit["m_steps"] * step)
+            n_steps = fit["rounds"] * fit["m_steps"]
+        else:
+            total, n_steps = fit["steps"] * step, fit["steps"]
+        out[spec.name] = {"seconds_per_step": step, "e_step_seconds": e_step, "steps": n_steps,
+                          "batch_size": size, "estimated_seconds": total,
+                          "paper_seconds": PAPER_TABLE.get(spec.name, {}).get("train_seconds")}
+        if progress:
+            print(f"  {spec.name:15s} {step:7.3f} s/step (batch {size or 'full'})  E-step "
+                  f"{e_step:6.2f} s  x {n_steps} steps -> ~{total / 60:7.1f} min", flush=True)
+    return out
+
+
+# ------------------------------------------------------------------------------ command line
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tasks.grasping.reproduce`` (the same options as
+    ``cgp-flows reproduce grasping``)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m tasks.grasping.reproduce",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument("--out", default="results/grasping")
+    ap.add_argument("--models", nargs="+", default=None,
+                    help="names or kinds, e.g. --models OMGP 'CGP-Flow (M=3)'")
+    ap.add_argument("--batch-size", type=int, default=None,
+                    help="mini-batch size of the OMGP/CGP-Flow M-steps; 0 = full batch")
+    ap.add_argument("--executions", type=int, default=None)
+    ap.add_argument("--scaling", default=None, choices=SCALINGS)
+    ap.add_argument("--rnode", type=float, default=None)
+    ap.add_argument("--workers", type=int, default=0, help="training processes (0 = serial)")
+    ap.add_argument("--estimate", action="store_true",
+                    help="only extrapolate the preset's training times from a few timed steps")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    if args.estimate:
+        est = estimate_training_time(args.preset, models=args.models, batch_size=args.batch_size,
+                                     progress=not args.quiet)
+        total = sum(e["estimated_seconds"] for e in est.values())
+        print(f"estimated training time of the {args.preset} preset: {total / 60:.1f} min")
+        return 0
+    reproduce(args.preset, seeds=args.seeds, out=args.out, models=args.models,
+              batch_size=args.batch_size, executions=args.executions, scaling=args.scaling,
+              rnode=args.rnode, workers=args.workers, progress=not args.quiet)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

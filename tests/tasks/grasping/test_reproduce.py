@@ -1,0 +1,138 @@
+"""A smoke run of the grasping study at the tiny preset, its outputs and its argument checks."""
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from tasks.grasping.expert import num_modes
+from tasks.grasping.reproduce import (
+    FIGURE_STATE,
+    PRESETS,
+    REFERENCE_MODEL,
+    estimate_training_time,
+    format_table,
+    reproduce,
+)
+
+
+def test_figure_state_has_three_modes():
+    assert num_modes(np.array(FIGURE_STATE))[0] == 3
+
+
+def test_tiny_pipeline_writes_json_csv_and_figure(tmp_path):
+    report = reproduce("tiny", out=str(tmp_path), progress=False)
+    config = PRESETS["tiny"]
+    names = [s.name for s in config["models"]]
+    assert list(report["summary"]) == names and REFERENCE_MODEL in names
+    for name in names:
+        s = report["summary"][name]
+        assert s["executions"] == config["executions"]
+        assert s["executions_40"] == config["paper_executions"]
+        assert 0 <= s["wilson_low"] <= s["rate"] <= s["wilson_high"] <= 1
+        assert 0 <= s["wilson_low_40"] <= s["rate_40"] <= s["wilson_high_40"] <= 1
+        assert s["train_seconds"] > 0 and s["action_ms"] > 0
+        if name != REFERENCE_MODEL:
+            assert 0 <= s["p"] <= 1 and 0 <= s["p_40"] <= 1
+    runs = {r["model"]: r for r in report["runs"]}
+    assert runs["NGGP"]["batch_size"] is None  # exact GP: always full batch
+    assert runs[REFERENCE_MODEL]["batch_size"] == 32
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["preset"] == "tiny" and len(saved["runs"]) == len(names)
+    assert os.path.basename(saved["figure"]) == "fig14_grasps.png"
+    with open(tmp_path / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["model"] for r in rows] == names
+    with open(tmp_path / "executions.csv") as f:
+        execs = list(csv.DictReader(f))
+    assert len(execs) == len(names) * config["executions"]
+    assert {r["success"] for r in execs} <= {"0", "1"}
+    assert (tmp_path / "demonstrations_seed0.npz").exists()
+    assert os.path.getsize(tmp_path / "fig14_grasps.png") > 20_000
+    table = format_table(report["summary"])
+    assert all(name in table for name in names)
+
+
+def test_batch_size_override_and_subset(tmp_path):
+    report = reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=3)", "NGGP"],
+                       batch_size=0, executions=4, progress=False, figures=False)
+    assert list(report["summary"]) == ["NGGP", "CGP-Flow (M=3)"]
+    assert all(r["batch_size"] is None and r["executions"] == 4 for r in report["runs"])
+    assert not (tmp_path / "fig14_grasps.png").exists()
+
+
+def test_estimate_training_time_extrapolates():
+    est = estimate_training_time("tiny", models=["OMGP (M=3)", "NGGP"], steps=1, progress=False)
+    assert set(est) == {"OMGP (M=3)", "NGGP"}
+    assert est["OMGP (M=3)"]["steps"] == 5 and est["NGGP"]["steps"] == 3
+    assert all(e["estimated_seconds"] > 0 for e in est.values())
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    (dict(preset="huge"), "preset"),
+    (dict(seeds=0), "seeds"),
+    (dict(seeds=1.5), "seeds"),
+    (dict(models=["SVM"]), "models"),
+    (dict(models="OMGP"), "models"),
+    (dict(models=[]), "models"),
+    (dict(batch_size=-1), "batch_size"),
+    (dict(batch_size=2.5), "batch_size"),
+    (dict(executions=0), "executions"),
+    (dict(workers=-1), "workers"),
+    (dict(rnode="big"), "rnode"),
+    (dict(out=3), "out"),
+    (dict(scaling="log"), "scaling"),
+])
+def test_reproduce_rejects_bad_arguments(tmp_path, kwargs, name):
+    kwargs = {"preset": "tiny", "out": str(tmp_path), "progress": False, **kwargs}
+    with pytest.raises(ValueError, match=name):
+        reproduce(**kwargs)
+
+
+def test_estimate_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="preset"):
+        estimate_training_time("huge")
+    with pytest.raises(ValueError, match="steps"):
+        estimate_training_time("tiny", steps=0)
+
+
+def test_task_scaling_and_scaled_policy_predict_in_task_units():
+    from tasks.evaluation import ModelSpec
+    from tasks.grasping.dataset import make_dataset
+    from tasks.grasping.policy import ScaledPolicy, TaskScaling, train_grasp_policy
+
+    data = make_dataset(60, seed=1)
+    t = TaskScaling.fit(data["states"], data["actions"])
+    assert t.action_scale[0] == t.action_scale[1] == t.action_scale[2]
+    np.testing.assert_allclose(t.states(data["states"]).std(0), 1.0)
+    assert t.actions(data["actions"])[:, 2].std() < 0.2  # the height jitter stays small
+    spec = ModelSpec("OMGP", "OMGP", {"num_modes": 2, "num_inducing": 8}, {"rounds": 1, "m_steps": 2})
+    policy, _, seconds = train_grasp_policy(spec, data["states"], data["actions"], seed=0,
+                                            progress=False)
+    assert isinstance(policy, ScaledPolicy) and seconds > 0
+    pred = policy.predict(data["states"][:5])
+    assert pred.sample(torch.Size([3])).shape == (3, 5, 4)
+    assert pred.log_prob(torch.as_tensor(data["actions"][:5])).shape == (5,)
+    mean = pred.sample(torch.Size([400])).mean(0)  # in cm: near the expert's height of 3 cm
+    assert torch.all((mean[:, 2] > 2) & (mean[:, 2] < 4))
+    with pytest.raises(ValueError, match="scaling"):
+        train_grasp_policy(spec, data["states"], data["actions"], seed=0, scaling="log")
+
+
+def test_parallel_workers_give_the_serial_counts(tmp_path):
+    kwargs = dict(models=["OMGP (M=3)", "CGP-Flow (M=3)"], executions=6, progress=False,
+                  figures=False)
+    serial = reproduce("tiny", out=str(tmp_path / "serial"), **kwargs)
+    parallel = reproduce("tiny", out=str(tmp_path / "parallel"), workers=2, **kwargs)
+    for name in serial["summary"]:
+        assert serial["summary"][name]["successes"] == parallel["summary"][name]["successes"]
+
+    def actions(folder):
+        with open(tmp_path / folder / "executions.csv") as f:
+            return np.array([[float(r[k]) for k in ("x_cm", "y_cm", "z_cm", "yaw_deg")]
+                             for r in csv.DictReader(f)])
+
+    np.testing.assert_allclose(actions("serial"), actions("parallel"), atol=1e-3)
