@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import check_nonnegative
 from .make_expert_table import DEFAULT_TABLE_PATH
 from .simulate import PATH_LABELS
 
@@ -81,16 +82,6 @@ def load_table(table=None) -> dict:
     return table
 
 
-def _check_nonneg(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
-    return v
-
-
 class Expert:
     """Multimodal expert for the ball-shooting task (see the module docstring for the rules).
 
@@ -113,9 +104,9 @@ class Expert:
         seed: int | None = None,
     ):
         self.table = load_table(table)
-        self.noise_deg = _check_nonneg("noise_deg", noise_deg)
-        self.min_width_deg = _check_nonneg("min_width_deg", min_width_deg)
-        self.sliver_deg = _check_nonneg("sliver_deg", sliver_deg)
+        self.noise_deg = check_nonnegative("noise_deg", noise_deg)
+        self.min_width_deg = check_nonnegative("min_width_deg", min_width_deg)
+        self.sliver_deg = check_nonnegative("sliver_deg", sliver_deg)
         if interpolation not in ("linear", "nearest"):
             raise ValueError(f"interpolation must be 'linear' or 'nearest', got {interpolation!r}")
         self.interpolation = interpolation
@@ -196,7 +187,7 @@ class Expert:
         rng = self.rng if rng is None else rng
         if not isinstance(rng, np.random.Generator):
             raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-        sigma = self.noise_deg if noise_deg is None else _check_nonneg("noise_deg", noise_deg)
+        sigma = self.noise_deg if noise_deg is None else check_nonnegative("noise_deg", noise_deg)
         try:
             xs = np.asarray(x0, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):

@@ -63,6 +63,7 @@ import math
 
 import numpy as np
 
+from ..checks import check_nonnegative
 from .scene import (
     CHAIR_ROT_RANGE_DEG,
     LEG_AZIMUTH_OFFSET_DEG,
@@ -179,16 +180,6 @@ def mode_count_probabilities(exclusion_radius_cm: float = EXCLUSION_RADIUS_CM) -
     }
 
 
-def _check_nonneg(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
-    return v
-
-
 class Expert:
     """The multimodal grasping expert (see the module docstring).
 
@@ -209,9 +200,9 @@ class Expert:
         seed: int | None = None,
     ):
         self.exclusion_radius_cm = _check_radius(exclusion_radius_cm)
-        self.noise_xy_cm = _check_nonneg("noise_xy_cm", noise_xy_cm)
-        self.noise_z_cm = _check_nonneg("noise_z_cm", noise_z_cm)
-        self.noise_yaw_deg = _check_nonneg("noise_yaw_deg", noise_yaw_deg)
+        self.noise_xy_cm = check_nonnegative("noise_xy_cm", noise_xy_cm)
+        self.noise_z_cm = check_nonnegative("noise_z_cm", noise_z_cm)
+        self.noise_yaw_deg = check_nonnegative("noise_yaw_deg", noise_yaw_deg)
         self.rng = np.random.default_rng(seed)
 
     @property

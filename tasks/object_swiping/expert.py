@@ -17,22 +17,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import check_nonnegative
 from .simulate import N_OBJECTS, TABLE_CENTER_CM, remaining_from_positions
 
 __all__ = ["Expert", "expert_modes", "DISTANCE_CM", "NOISE_CM"]
 
 DISTANCE_CM = 8.0
 NOISE_CM = 0.2
-
-
-def _check_nonneg(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
-    return v
 
 
 def _as_states(states) -> np.ndarray:
@@ -54,7 +45,7 @@ def expert_modes(state, distance_cm: float = DISTANCE_CM, *, return_objects: boo
     :returns: ``[k, 2]`` (cm), k = number of objects left (0..5); with ``return_objects`` also the
         ``[k]`` object indices.
     """
-    d = _check_nonneg("distance_cm", distance_cm)
+    d = check_nonnegative("distance_cm", distance_cm)
     s = _as_states(state)
     if s.ndim != 1:
         raise ValueError(f"state must have shape [10] (one state), got {s.shape}")
@@ -76,8 +67,8 @@ class Expert:
 
     def __init__(self, distance_cm: float = DISTANCE_CM, noise_cm: float = NOISE_CM,
                  seed: int | None = None):
-        self.distance_cm = _check_nonneg("distance_cm", distance_cm)
-        self.noise_cm = _check_nonneg("noise_cm", noise_cm)
+        self.distance_cm = check_nonnegative("distance_cm", distance_cm)
+        self.noise_cm = check_nonnegative("noise_cm", noise_cm)
         self.rng = np.random.default_rng(seed)
 
     def modes(self, state) -> np.ndarray:
@@ -96,7 +87,7 @@ class Expert:
         rng = self.rng if rng is None else rng
         if not isinstance(rng, np.random.Generator):
             raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-        sigma = self.noise_cm if noise_cm is None else _check_nonneg("noise_cm", noise_cm)
+        sigma = self.noise_cm if noise_cm is None else check_nonnegative("noise_cm", noise_cm)
         s = _as_states(states)
         flat = s.reshape(-1, 2 * N_OBJECTS)
         actions = np.empty((flat.shape[0], 2))
