@@ -154,16 +154,8 @@ def stick_breaking_cavi(kt: om.KernelTerms, y: torch.Tensor, noise: torch.Tensor
     else:
         kl_v = stick_kl(a, b, alpha=mean_alpha)
     bound = ((r * (ell + expected_log_stick_weights(a, b))).sum() - torch.special.xlogy(r, r).sum()
-             - _whitened_kl(mean, chol) - kl_v)
+             - om.whitened_kl(mean, chol) - kl_v)
     return CAVIState(r, mean, chol, a, b, alpha_shape, alpha_rate, noise, sweeps, float(bound))
-
-
-def _whitened_kl(mean: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
-    """KL(N(m, C Cᵀ) ‖ N(0, I)) summed, for mean ``[T, P, D]`` and a Cholesky ``[T, P, P]`` shared by D."""
-    d, p = mean.shape[-1], mean.shape[-2]
-    log_det = 2 * chol.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1)
-    trace = chol.square().sum((-2, -1))
-    return 0.5 * (d * (trace - p - log_det) + mean.square().sum((-2, -1))).sum()
 
 
 @torch.no_grad()

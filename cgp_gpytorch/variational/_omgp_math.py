@@ -49,7 +49,7 @@ import torch
 from .._linalg import psd_cholesky
 
 __all__ = ["KernelTerms", "kernel_terms", "kernel_matrices", "posterior_terms", "collapsed_bound",
-           "predictive_moments",
+           "predictive_moments", "whitened_kl",
            "expected_log_likelihood", "assignment_kl"]
 
 
@@ -169,3 +169,13 @@ def expected_log_likelihood(kt: KernelTerms, whitened_mean: torch.Tensor,
     sq = (y.unsqueeze(0) - mean).square().sum(-1)  # [M, N]
     ell = -0.5 * d * torch.log(2 * math.pi * noise) - 0.5 * (sq + d * var) / noise
     return ell.mT
+
+
+def whitened_kl(mean: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    r""":math:`\sum_{m,d}\mathrm{KL}(\mathcal N(\mathbf m_{md}, \mathbf C_m\mathbf C_m^\top)\,\|\,\mathcal N(0, \mathbf I))`
+    for a whitened q(f̄) with mean ``[M, P, D]`` and covariance Cholesky ``[M, P, P]`` (shared by
+    the D outputs)."""
+    d, p = mean.shape[-1], mean.shape[-2]
+    log_det = 2 * chol.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1)
+    trace = chol.square().sum((-2, -1))
+    return 0.5 * (d * (trace - p - log_det) + mean.square().sum((-2, -1))).sum()

@@ -156,7 +156,7 @@ class OMGPVariationalStrategy(Module):
         mean, chol = self.whitened_inducing_distribution()
         ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
         data = (r * ell).sum() - om.assignment_kl(r, self.mixing_weights)
-        return scale * data - _whitened_kl(mean, chol)
+        return scale * data - om.whitened_kl(mean, chol)
 
     # ------------------------------------------------------------------ E-step
     @torch.no_grad()
@@ -200,14 +200,3 @@ class OMGPVariationalStrategy(Module):
 def _softmax_with_prior(ell: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     logits = ell + weights.clamp_min(1e-300).log()
     return torch.softmax(logits, dim=-1)
-
-
-def _whitened_kl(mean: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
-    r""":math:`\sum_{m,d}\mathrm{KL}(\mathcal N(\mathbf m_{md}, \mathbf S_m)\,\|\,\mathcal N(0, \mathbf I))`
-    for mean ``[M, P, D]`` and covariance Cholesky ``[M, P, P]``."""
-    d = mean.shape[-1]
-    p = mean.shape[-2]
-    trace = chol.square().sum((-2, -1))
-    log_det = 2 * chol.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1)
-    quad = mean.square().sum((-2, -1))
-    return (0.5 * (d * (trace - p - log_det)) + 0.5 * quad).sum()
