@@ -21,7 +21,7 @@ The trace is
   net (:meth:`ConditionalDynamics.forward_with_tangents`; any other dynamics module goes through
   ``torch.func.vmap(torch.func.jvp)``). Noise-free; works under :func:`torch.no_grad` and, with
   grad, is differentiable in the parameters. The default for :math:`D \\le 4`.
-  Measured at D = 4, N = 100, 3x256 SiLU (``benchmarks/flows_bench.py``, CPU): 1.7x faster per
+  Measured at D = 4, N = 100, 3x256 SiLU (``tasks/benchmarks/flows_bench.py``, CPU): 1.7x faster per
   evaluation + backward and 1.5x per solve + backward than an autograd loop over the D output
   dims; ``torch.func.vmap(jvp)`` was 0.6-0.7x (slower than the loop), hence the hand-written
   forward mode.

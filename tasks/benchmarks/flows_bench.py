@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    python benchmarks/flows_bench.py [--repeats 7] [--train-steps 150]
+    python -m tasks.benchmarks.flows_bench [--repeats 7] [--train-steps 150]
 
 1. One batched solve of N = 100 points, D = 1, 3x256 SiLU, dopri5 with rtol = atol = 1e-5:
    time and NFE of the forward solve (the inverse direction, y -> l, with log-det, as in

@@ -1,6 +1,6 @@
 """Benchmark of the sparse OMGP: fit time at the paper's schedule and prediction time.
 
-    python benchmarks/omgp_bench.py [--repeats 3] [--quick]
+    python -m tasks.benchmarks.omgp_bench [--repeats 3] [--quick]
 
 Prints medians over repeats (the machines are shared and noisy). Shape: N = 2000, M = 3, P = 50,
 D = 4, Dx = 1, float64, one torch thread.

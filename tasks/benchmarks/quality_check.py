@@ -1,7 +1,7 @@
 """Quality check: CGP-Flow vs SparseOMGP vs NGGP vs ExactGPPolicy on a 1-D policy whose modality
 changes with the state (4 branches for s < 1, then 3, 2, 1; `cg.datasets.changing_modality`).
 
-    python benchmarks/quality_check.py [--seeds 3] [--n 200] [--steps-scale 1.0]
+    python -m tasks.benchmarks.quality_check [--seeds 3] [--n 200] [--steps-scale 1.0]
 
 Reports, per model (median over seeds): held-out NLL per point, and *sample precision* — the
 fraction of actions sampled at held-out states that land within 3 noise-σ of a branch that is

@@ -1,7 +1,7 @@
 """Benchmark of the Dirichlet-process OMGP: construction (symmetry-breaking initialisation), one
 SVI step, and the whole ``cg.fit`` at its defaults, for N = 100 and N = 2000.
 
-    python benchmarks/dp_bench.py [--repeats 3] [--sizes 100 2000] [--steps 300]
+    python -m tasks.benchmarks.dp_bench [--repeats 3] [--sizes 100 2000] [--steps 300]
 
 Prints medians over repeats (the machines are shared and noisy). Shape: four parallel branches,
 Dx = 1, D = 1, truncation T = 10, P = 20 inducing points, 4 particles, float64, one torch thread.

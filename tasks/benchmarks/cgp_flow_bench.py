@@ -1,6 +1,6 @@
 """Benchmark of CGP-Flow at the paper's ball-shooting shape.
 
-    python benchmarks/cgp_flow_bench.py [--repeats 1] [--scale 1.0]
+    python -m tasks.benchmarks.cgp_flow_bench [--repeats 1] [--scale 1.0]
 
 N = 100 expert demonstrations (1-D state and action), M = 2, cCNF 3 × 256 SiLU, dopri5 at 1e-5,
 10 EM rounds × 500 M-steps. Reports the training time with and without RNODE (λ = 0.1), the mean
