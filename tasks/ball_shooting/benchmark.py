@@ -7,22 +7,12 @@ Reports medians over repeats of (a) batches of expert shots and of uniformly ran
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
+from ..evaluation.timing import median_wall_and_cpu as _median_time
 from .expert import Expert
 from .simulate import X_RANGE_CM, simulate_shot, simulate_shots
-
-
-def _median_time(fn, repeats: int) -> tuple[float, float]:
-    wall, cpu = [], []
-    for _ in range(repeats):
-        w, c = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - w)
-        cpu.append(time.process_time() - c)
-    return float(np.median(wall)), float(np.median(cpu))
 
 
 def main(argv=None) -> None:

@@ -10,13 +10,12 @@ Dx = 1, D = 1, truncation T = 10, P = 20 inducing points, 4 particles, float64, 
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
 
 import cgp_gpytorch as cg
 from cgp_gpytorch.dp import DirichletProcessOMGP
+from tasks.evaluation.timing import median_and_runs as median_time
 
 
 def make_data(n: int, branches: int = 4, seed: int = 0):
@@ -26,15 +25,6 @@ def make_data(n: int, branches: int = 4, seed: int = 0):
     offset = (branch.to(torch.float64) - (branches - 1) / 2) * 2.0
     y = offset.unsqueeze(-1) + torch.sin(2 * x) + 0.1 * torch.randn(n, 1, generator=gen, dtype=torch.float64)
     return x, y
-
-
-def median_time(fn, repeats: int):
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), times
 
 
 def main():

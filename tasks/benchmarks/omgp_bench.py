@@ -9,12 +9,11 @@ D = 4, Dx = 1, float64, one torch thread.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
 
 import cgp_gpytorch as cg
+from tasks.evaluation.timing import median_and_runs as median_time
 
 
 def make_data(n=2000, d=4, seed=0):
@@ -26,15 +25,6 @@ def make_data(n=2000, d=4, seed=0):
     y = (offsets.unsqueeze(-1) + torch.sin(x * slopes) * (branch.unsqueeze(-1) - 1)
          + 0.05 * torch.randn(n, d, generator=gen, dtype=torch.float64))
     return x, y
-
-
-def median_time(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), times
 
 
 def main():

@@ -9,23 +9,13 @@ score.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
+from ..evaluation.timing import median_wall_and_cpu as _median_time
 from .env import ObjectSwipingEnv
 from .expert import Expert
 from .simulate import ACTION_RANGE_CM, INITIAL_POSITIONS_CM, simulate_swipe
-
-
-def _median_time(fn, repeats: int) -> tuple[float, float]:
-    wall, cpu = [], []
-    for _ in range(repeats):
-        w, c = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - w)
-        cpu.append(time.process_time() - c)
-    return float(np.median(wall)), float(np.median(cpu))
 
 
 def main(argv=None) -> None:
