@@ -6,11 +6,9 @@ bottom under ``CGP_SMOKE=1`` in well under a minute (tests/test_notebooks.py).
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 
-import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+from ..notebook_builder import build_notebook, notebook_main
 
 DEFAULT_PATH = pathlib.Path(__file__).resolve().parents[2] / "notebooks" / "06_grasping.ipynb"
 
@@ -105,22 +103,12 @@ extrapolates a preset's training time from a few timed steps)."""),
 ]
 
 
-def build() -> nbformat.NotebookNode:
-    nb = new_notebook()
-    nb.cells = [new_markdown_cell(src) if kind == "md" else new_code_cell(src) for kind, src in CELLS]
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    nb.metadata["language_info"] = {"name": "python"}
-    return nb
+def build():
+    return build_notebook(CELLS)
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(DEFAULT_PATH))
-    args = ap.parse_args(argv)
-    nb = build()
-    nbformat.validate(nb)
-    nbformat.write(nb, args.out)
-    print(f"wrote {args.out}")
+    notebook_main(CELLS, DEFAULT_PATH, __doc__.splitlines()[0], argv)
 
 
 if __name__ == "__main__":
