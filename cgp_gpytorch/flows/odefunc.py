@@ -202,6 +202,15 @@ class BoundODEFunc:
         """:meth:`CNFODEFunc.trace_and_jacobian` with this solve's settings (not counted)."""
         return self.func.trace_and_jacobian(t, x, self.context, self.trace, self.noise)
 
+    def flat(self, t: float, y: Tensor) -> Tensor:
+        """The augmented dynamics on a flat state ``y = [l, s, r]`` ``[N, D + 1 + R]`` (the form
+        the built-in integrators of :mod:`cgp_gpytorch.flows.solvers` use); counted like
+        :meth:`__call__`."""
+        dim = y.shape[-1] - 1 - self.func.num_reg_states
+        t = torch.as_tensor(t, dtype=y.dtype, device=y.device)
+        out = self(t, (y[..., :dim],))
+        return torch.cat([out[0], out[1].unsqueeze(-1), *out[2:]], dim=-1)
+
     def __call__(self, t: Tensor, state: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
         out = self.func(t, state, self.context, self.trace, self.noise)
         if self.in_solve:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["RNODE", "CoreStateNorm"]
+__all__ = ["RNODE", "CoreStateNorm", "CoreColumnsNorm"]
 
 
 def _rms(x: Tensor) -> Tensor:
@@ -108,3 +108,27 @@ class CoreStateNorm:
 
     def __repr__(self) -> str:
         return f"CoreStateNorm(num_core={self.num_core})"
+
+
+class CoreColumnsNorm:
+    """:class:`CoreStateNorm` for a flat state ``[N, D + 1 + R]`` = ``[l, log-det, r]``.
+
+    .. math::
+
+        \\lVert e \\rVert = \\max(\\mathrm{rms}(e_{:, :D}), \\mathrm{rms}(e_{:, D}))
+
+    (the columns of ``r`` are left out). Used by the built-in integrators
+    (:mod:`cgp_gpytorch.flows.solvers`).
+    """
+
+    def __init__(self, dim: int):
+        if dim < 1:
+            raise ValueError(f"dim must be >= 1, got {dim}.")
+        self.dim = int(dim)
+
+    def __call__(self, error: Tensor) -> Tensor:
+        d = self.dim
+        return torch.maximum(_rms(error[..., :d]), _rms(error[..., d]))
+
+    def __repr__(self) -> str:
+        return f"CoreColumnsNorm(dim={self.dim})"
