@@ -161,6 +161,41 @@ class ConditionalDynamics(nn.Module):
                 h = self.activation(h)
         return h
 
+    @torch.no_grad()
+    def frozen(self, context: Tensor | None):
+        """A fast ``g(t, l)`` for one fixed ``context`` ``[N, H]``, for solves without gradients.
+
+        The condition's share of every gate and shift, :math:`G_c c + g` and :math:`B_c c`, is
+        computed once; an evaluation then costs five tensor operations per layer and no module
+        calls (about 3x cheaper for one state, where the overheads dominate). The closure reads
+        the weights as they are now: make a new one after changing them.
+        """
+        layers = []
+        for layer in self.layers:
+            g_w, b_w = layer.hyper_gate.weight, layer.hyper_bias.weight
+            if context is None or self.context_dim == 0:
+                gate_c = layer.hyper_gate.bias.unsqueeze(0)
+                shift_c = torch.zeros_like(gate_c)
+            else:
+                gate_c = torch.addmm(layer.hyper_gate.bias, context, g_w[:, 1:].t())
+                shift_c = context @ b_w[:, 1:].t()
+            layers.append((layer.linear.weight.t(), layer.linear.bias, gate_c, g_w[:, 0],
+                           shift_c, b_w[:, 0]))
+        activation, last = self.activation, len(layers) - 1
+
+        def g(t, l: Tensor) -> Tensor:  # noqa: E741
+            t = float(t)
+            h = l
+            for k, (w_t, bias, gate_c, gate_t, shift_c, shift_t) in enumerate(layers):
+                gate = torch.add(gate_c, gate_t, alpha=t).sigmoid_()
+                h = torch.addcmul(torch.add(shift_c, shift_t, alpha=t), torch.addmm(bias, h, w_t),
+                                  gate)
+                if k < last:
+                    h = activation(h)
+            return h
+
+        return g
+
     def forward_with_tangents(
         self,
         t: Tensor | float,

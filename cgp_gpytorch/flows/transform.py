@@ -483,9 +483,14 @@ class ConditionalODEFlow(nn.Module):
         if x.shape[0] == 0:
             return x.clone()
         dynamics = self.dynamics
+        fast = None
+        if not torch.is_grad_enabled() and isinstance(dynamics, ConditionalDynamics):
+            fast = dynamics.frozen(context)  # no module calls per evaluation
 
         def func(t, state):
             self.odefunc.nfe_forward += 1
+            if fast is not None:
+                return fast(t, state)
             if not isinstance(t, Tensor):
                 t = torch.as_tensor(t, dtype=state.dtype, device=state.device)
             return dynamics(t, state, context)

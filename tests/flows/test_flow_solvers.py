@@ -146,3 +146,20 @@ def test_flow_builtin_failure_is_a_solver_error():
             p.normal_(0.0, 3.0)
     with pytest.raises(SolverError, match="max_num_steps"):
         flow(torch.randn(4, 1))
+
+
+@pytest.mark.parametrize("context_dim", [0, 2])
+def test_frozen_dynamics_equal_the_module(context_dim):
+    from cgp_gpytorch.flows import ConditionalDynamics
+
+    torch.manual_seed(1)
+    dyn = ConditionalDynamics(2, context_dim, (8, 8), "silu").double()
+    with torch.no_grad():
+        for p in dyn.parameters():
+            p.normal_(0.0, 0.5)
+    l = torch.randn(5, 2, dtype=torch.float64)  # noqa: E741
+    c = torch.randn(5, context_dim, dtype=torch.float64) if context_dim else None
+    g = dyn.frozen(c)
+    for t in (0.0, 0.37, 1.0):
+        torch.testing.assert_close(g(t, l), dyn(torch.tensor(t, dtype=torch.float64), l, c),
+                                   rtol=1e-12, atol=1e-12)
