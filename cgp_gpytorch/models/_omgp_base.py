@@ -35,11 +35,13 @@ class OMGPComponents(ApproximateGP):
 
     def __init__(self, inducing_points: torch.Tensor, num_modes: int, num_outputs: int,
                  num_data: int, *, lengthscale: float, outputscale: float,
-                 learn_inducing_locations: bool, learn_mixing_weights: bool, jitter: float | None):
+                 learn_inducing_locations: bool, learn_mixing_weights: bool,
+                 mixing_concentration: float, jitter: float | None):
         strategy = OMGPVariationalStrategy(
             self, inducing_points, num_modes, num_outputs, num_data,
             learn_inducing_locations=learn_inducing_locations,
-            learn_mixing_weights=learn_mixing_weights, jitter=jitter,
+            learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
+            jitter=jitter,
         )
         super().__init__(strategy)
         batch = torch.Size([num_modes])
@@ -59,7 +61,8 @@ class OMGPBase(Module):
     def __init__(self, train_inputs: torch.Tensor, num_outputs: int, output_transform: Standardizer,
                  *, num_modes: int, num_inducing: int, inducing_points: torch.Tensor | None,
                  lengthscale: float, outputscale: float, noise_std: float,
-                 learn_inducing_locations: bool, learn_mixing_weights: bool, jitter: float | None):
+                 learn_inducing_locations: bool, learn_mixing_weights: bool,
+                 mixing_concentration: float = 1.0, jitter: float | None = None):
         super().__init__()
         if inducing_points is None:
             inducing_points = initial_inducing_points(train_inputs, num_inducing)
@@ -67,7 +70,8 @@ class OMGPBase(Module):
             inducing_points, num_modes, num_outputs, train_inputs.shape[0],
             lengthscale=lengthscale, outputscale=outputscale,
             learn_inducing_locations=learn_inducing_locations,
-            learn_mixing_weights=learn_mixing_weights, jitter=jitter,
+            learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
+            jitter=jitter,
         )
         self.likelihood = ComponentGaussianLikelihood(output_transform, noise_std=noise_std)
         self.mll = SparseOMGPBound(self.likelihood, self.gp)
@@ -103,8 +107,7 @@ class OMGPBase(Module):
         else:
             resp = torch.full((x.shape[0], m), 1.0 / m, dtype=x.dtype, device=x.device)
         strategy.responsibilities.copy_(resp)
-        if strategy.learn_mixing_weights:
-            strategy.mixing_weights.copy_(resp.mean(0))
+        strategy.update_mixing_weights()
         strategy.update_inducing_distribution(x, targets, self.likelihood.noise)
 
     def e_step(self, x: torch.Tensor, targets: torch.Tensor, *, max_iters: int = 100,

@@ -53,7 +53,8 @@ class CGPFlow(PolicyModel):
     def __init__(self, train_x, train_y, num_modes: int = 2, *, num_inducing: int | None = None,
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
                  noise_std: float = 0.1, learn_inducing_locations: bool = True,
-                 learn_mixing_weights: bool = True, init: str = "sequential",
+                 learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
+                 init: str = "sequential",
                  jitter: float | None = None, base_lr_ratio: float = 0.1, condition=None,
                  hidden_dims: Sequence[int] = (256, 256, 256), activation="silu",
                  method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-5,
@@ -69,7 +70,8 @@ class CGPFlow(PolicyModel):
         self._remember(num_modes=base_kwargs["num_modes"], num_inducing=base_kwargs["num_inducing"],
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
-                       learn_mixing_weights=learn_mixing_weights, init=init, jitter=jitter,
+                       learn_mixing_weights=learn_mixing_weights,
+                       mixing_concentration=mixing_concentration, init=init, jitter=jitter,
                        base_lr_ratio=base_lr_ratio, condition=condition, flow_dtype=flow_dtype,
                        hidden_dims=hidden_dims, activation=activation, method=method, rtol=rtol,
                        atol=atol, trace=trace, adjoint=adjoint, rnode=rnode,
@@ -77,7 +79,8 @@ class CGPFlow(PolicyModel):
         torch.manual_seed(self.seed)
         self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform,
                              learn_inducing_locations=learn_inducing_locations,
-                             learn_mixing_weights=learn_mixing_weights, jitter=jitter, **base_kwargs)
+                             learn_mixing_weights=learn_mixing_weights,
+                             mixing_concentration=mixing_concentration, jitter=jitter, **base_kwargs)
         self.base.to(device=self.device, dtype=self.dtype)
         self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
                              **flow_kwargs).to(device=self.device)

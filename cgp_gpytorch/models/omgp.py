@@ -30,6 +30,9 @@ class SparseOMGP(PolicyModel):
     :param noise_std: initial noise σ (standardised units; paper: 0.05).
     :param learn_inducing_locations: move the inducing inputs in the M-step.
     :param learn_mixing_weights: set Π to its optimum in the E-step (else uniform).
+    :param mixing_concentration: α ≥ 1 of a symmetric Dirichlet prior on Π (1: none, the
+        paper's update); α > 1 keeps a component that loses its data alive (see
+        :class:`~cgp_gpytorch.variational.OMGPVariationalStrategy`).
     :param init: q(Z) initialisation: ``"sequential"`` (deterministic, default), ``"uniform"``,
         ``"random"`` (seeded by ``seed``).
     :param jitter: Cholesky jitter for K_uu (default by dtype).
@@ -44,7 +47,8 @@ class SparseOMGP(PolicyModel):
     def __init__(self, train_x, train_y, num_modes: int = 2, *, num_inducing: int | None = None,
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
                  noise_std: float = 0.05, learn_inducing_locations: bool = True,
-                 learn_mixing_weights: bool = True, init: str = "sequential",
+                 learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
+                 init: str = "sequential",
                  jitter: float | None = None, **kwargs):
         super().__init__(train_x, train_y, **kwargs)
         base_kwargs = omgp_base_arguments(self, num_modes, num_inducing, inducing_points,
@@ -52,10 +56,12 @@ class SparseOMGP(PolicyModel):
         self._remember(num_modes=base_kwargs["num_modes"], num_inducing=base_kwargs["num_inducing"],
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
-                       learn_mixing_weights=learn_mixing_weights, init=init, jitter=jitter)
+                       learn_mixing_weights=learn_mixing_weights,
+                       mixing_concentration=mixing_concentration, init=init, jitter=jitter)
         self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform,
                              learn_inducing_locations=learn_inducing_locations,
-                             learn_mixing_weights=learn_mixing_weights, jitter=jitter, **base_kwargs)
+                             learn_mixing_weights=learn_mixing_weights,
+                             mixing_concentration=mixing_concentration, jitter=jitter, **base_kwargs)
         self.to(device=self.device, dtype=self.dtype)
         self.base.initialize(self.train_inputs, self.train_targets, init, seed=self.seed)
 

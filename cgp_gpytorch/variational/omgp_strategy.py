@@ -39,13 +39,20 @@ class OMGPVariationalStrategy(Module):
     :param learn_inducing_locations: whether the M-step moves the inducing inputs.
     :param learn_mixing_weights: whether the E-step sets :math:`\Pi` to its optimum
         :math:`\Pi_m = \frac1N\sum_n r_{nm}`; otherwise it stays uniform.
+    :param mixing_concentration: :math:`\alpha \ge 1` of a symmetric Dirichlet prior on
+        :math:`\Pi`; the E-step then sets :math:`\Pi` to its MAP value
+        :math:`\Pi_m = (\sum_n r_{nm} + \alpha - 1) / (N + M(\alpha - 1))`, which keeps a
+        component that loses its data from being switched off for good (:math:`\Pi_m = 0` makes
+        its responsibilities 0 at every later E-step). 1 (the default) is the maximum-likelihood
+        update of the paper.
     :param jitter: diagonal jitter for :math:`\mathbf K_{\bar X\bar X}` (default by dtype, see
         :class:`cgp_gpytorch.settings.cholesky_jitter`).
     """
 
     def __init__(self, model, inducing_points: torch.Tensor, num_modes: int, num_outputs: int,
                  num_data: int, *, learn_inducing_locations: bool = True,
-                 learn_mixing_weights: bool = True, jitter: float | None = None):
+                 learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
+                 jitter: float | None = None):
         super().__init__()
         m = check_positive_int("num_modes", num_modes)
         d = check_positive_int("num_outputs", num_outputs)
@@ -65,6 +72,12 @@ class OMGPVariationalStrategy(Module):
             learn_inducing_locations=learn_inducing_locations, jitter_val=self.jitter,
         )
         self.learn_mixing_weights = bool(learn_mixing_weights)
+        if (isinstance(mixing_concentration, bool) or not isinstance(mixing_concentration, (int, float))
+                or not 1.0 <= mixing_concentration < float("inf")):
+            raise ValueError(
+                f"`mixing_concentration` must be a finite float >= 1 (1: no prior), got {mixing_concentration!r}."
+            )
+        self.mixing_concentration = float(mixing_concentration)
         self.register_buffer("responsibilities", torch.full((n, m), 1.0 / m, dtype=dtype))
         self.register_buffer("mixing_weights", torch.full((m,), 1.0 / m, dtype=dtype))
 
@@ -176,8 +189,15 @@ class OMGPVariationalStrategy(Module):
         mean, chol = self.whitened_inducing_distribution()
         ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
         self.responsibilities.copy_(_softmax_with_prior(ell, self.mixing_weights))
-        if self.learn_mixing_weights:
-            self.mixing_weights.copy_(self.responsibilities.mean(0))
+        self.update_mixing_weights()
+
+    @torch.no_grad()
+    def update_mixing_weights(self) -> None:
+        """Π ← its optimum given q(Z) (MAP under the Dirichlet prior), if ``learn_mixing_weights``."""
+        if not self.learn_mixing_weights:
+            return
+        counts = self.responsibilities.sum(0) + (self.mixing_concentration - 1.0)
+        self.mixing_weights.copy_(counts / counts.sum())
 
     @torch.no_grad()
     def e_step(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor, *,

@@ -183,3 +183,31 @@ def test_direct_predictive_matches_gpytorch_strategy():
     assert ours.mean.shape == theirs.mean.shape == (2, 3, 11)
     assert torch.allclose(ours.mean, theirs.mean, atol=1e-7)
     assert torch.allclose(ours.variance, theirs.variance, atol=1e-6)  # GPyTorch adds its jitter
+
+
+def test_dirichlet_prior_on_the_mixing_weights():
+    """α = 1 is the ML update Π = mean r; α > 1 is the MAP value under Dir(α), which maximises
+    Σ_nm r_nm log Π_m + (α - 1) Σ_m log Π_m, and keeps an emptied component's weight positive."""
+    x, y, _ = crossing_lines(n=40, seed=2)
+    ml = cg.SparseOMGP(x, y, num_modes=3, num_inducing=10)
+    resp = torch.tensor([[0.7, 0.3, 0.0]], dtype=torch.float64).expand(40, 3).clone()
+    ml.base.strategy.responsibilities.copy_(resp)
+    ml.base.strategy.update_mixing_weights()
+    torch.testing.assert_close(ml.mixing_weights, resp.mean(0))
+    alpha = 5.0
+    mp = cg.SparseOMGP(x, y, num_modes=3, num_inducing=10, mixing_concentration=alpha)
+    strategy = mp.base.strategy
+    strategy.responsibilities.copy_(resp)
+    strategy.update_mixing_weights()
+    pi = mp.mixing_weights
+    assert float(pi[2]) == pytest.approx((alpha - 1) / (40 + 3 * (alpha - 1)))
+
+    def log_posterior(weights):
+        return float((resp.sum(0) * weights.log()).sum() + (alpha - 1) * weights.log().sum())
+
+    for delta in ([0.01, -0.01, 0.0], [0.0, 0.01, -0.01], [-0.02, 0.0, 0.02]):
+        assert log_posterior(pi) > log_posterior(pi + torch.tensor(delta, dtype=torch.float64))
+    with pytest.raises(ValueError, match="mixing_concentration"):
+        cg.SparseOMGP(x, y, num_modes=2, mixing_concentration=0.5)
+    with pytest.raises(ValueError, match="mixing_concentration"):
+        cg.CGPFlow(x, y, num_modes=2, hidden_dims=(8,), mixing_concentration=float("inf"))
