@@ -211,3 +211,28 @@ def test_dirichlet_prior_on_the_mixing_weights():
         cg.SparseOMGP(x, y, num_modes=2, mixing_concentration=0.5)
     with pytest.raises(ValueError, match="mixing_concentration"):
         cg.CGPFlow(x, y, num_modes=2, hidden_dims=(8,), mixing_concentration=float("inf"))
+
+
+def test_cached_prediction_path_equals_the_gpytorch_path_and_follows_changes():
+    x, y, _ = crossing_lines(n=40, seed=3)
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=12)
+    strategy = model.base.strategy
+    xs = torch.linspace(-1.5, 1.5, 7, dtype=torch.float64).unsqueeze(-1)
+
+    def both():
+        with torch.no_grad():
+            fast = strategy.predictive(xs)
+        slow = strategy.predictive(xs)  # grad enabled: the uncached GPyTorch kernel path
+        return fast, slow
+
+    for _ in range(2):  # second pass: from the cache
+        fast, slow = both()
+        torch.testing.assert_close(fast.mean, slow.mean.detach(), rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(fast.variance, slow.variance.detach(), rtol=1e-10, atol=1e-10)
+    before = fast.mean.clone()
+    model.base.gp.covar_module.base_kernel.lengthscale = torch.tensor(0.9)  # hyperparameters change
+    model.e_step()
+    fast, slow = both()
+    assert not torch.allclose(fast.mean, before)
+    torch.testing.assert_close(fast.mean, slow.mean.detach(), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(fast.variance, slow.variance.detach(), rtol=1e-10, atol=1e-10)
