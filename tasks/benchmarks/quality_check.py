@@ -2,10 +2,14 @@
 changes with the state (4 branches for s < 1, then 3, 2, 1; `cg.datasets.changing_modality`).
 
     python -m tasks.benchmarks.quality_check [--seeds 3] [--n 200] [--steps-scale 1.0]
+        [--mixing-concentration 20] [--only NAME ...]
 
 Reports, per model (median over seeds): held-out NLL per point, and *sample precision* — the
 fraction of actions sampled at held-out states that land within 3 noise-σ of a branch that is
-active at that state (an action between branches, or on an ended branch, is a miss).
+active at that state (an action between branches, or on an ended branch, is a miss). The held-out
+NLL is also printed per unit interval of the state (4, 3, 2 and 1 active branches), which is where
+the models differ. ``--mixing-concentration α`` gives the OMGP-based models a Dirichlet(α) prior
+on their mixing weights (1: none, the paper's update).
 """
 
 from __future__ import annotations
@@ -32,19 +36,22 @@ def sample_precision(model, x_test: torch.Tensor, num: int = 20) -> float:
     return float(hits.double().mean())
 
 
-def models(scale: float, flow: dict):
+def models(scale: float, flow: dict, alpha: float = 1.0):
     """Every model gets the same number of optimiser steps: 10 rounds x 500 M-steps for the EM
     models and 5000 for NGGP at scale 1 (the paper's schedules), times ``scale``."""
     em = {"rounds": 10, "m_steps": max(1, round(500 * scale))}
     return {
         "ExactGPPolicy": (lambda x, y, s: cg.ExactGPPolicy(x, y, seed=s), {"steps": 500}),
-        "SparseOMGP (M=4)": (lambda x, y, s: cg.SparseOMGP(x, y, num_modes=4, seed=s),
+        "SparseOMGP (M=4)": (lambda x, y, s: cg.SparseOMGP(x, y, num_modes=4, seed=s,
+                                                           mixing_concentration=alpha),
                              {**em, "lr": 0.01}),
         "NGGP": (lambda x, y, s: cg.NGGP(x, y, seed=s, **flow),
                  {"steps": max(1, round(5000 * scale)), "lr": 5e-3}),
-        "CGP-Flow (M=2)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=2, seed=s, **flow),
+        "CGP-Flow (M=2)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=2, seed=s,
+                                                      mixing_concentration=alpha, **flow),
                            {**em, "lr": 5e-3}),
-        "CGP-Flow (M=4)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=4, seed=s, **flow),
+        "CGP-Flow (M=4)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=4, seed=s,
+                                                      mixing_concentration=alpha, **flow),
                            {**em, "lr": 5e-3}),
     }
 
@@ -58,6 +65,7 @@ def main():
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--rtol", type=float, default=1e-4)
     parser.add_argument("--only", nargs="*", default=None)
+    parser.add_argument("--mixing-concentration", type=float, default=1.0)
     args = parser.parse_args()
     torch.set_num_threads(1)
     flow = {"hidden_dims": (args.width,) * 3, "rtol": args.rtol, "atol": args.rtol}
@@ -65,7 +73,8 @@ def main():
     for seed in range(args.seeds):
         x, y, _ = changing_modality(n=args.n, noise=NOISE, seed=seed)
         xt, yt, _ = changing_modality(n=500, noise=NOISE, seed=1000 + seed)
-        for name, (build, fit_kwargs) in models(args.steps_scale, flow).items():
+        for name, (build, fit_kwargs) in models(args.steps_scale, flow,
+                                                args.mixing_concentration).items():
             if args.only and name not in args.only:
                 continue
             start = time.perf_counter()
@@ -73,10 +82,13 @@ def main():
             cg.fit(model, progress=False, **fit_kwargs)
             seconds = time.perf_counter() - start
             with torch.no_grad():
-                nll = -float(model.predict(xt).log_prob(yt).mean())
+                log_p = model.predict(xt).log_prob(yt)
+            nll = -float(log_p.mean())
+            regions = [-float(log_p[(xt[:, 0] >= a) & (xt[:, 0] < a + 1)].mean()) for a in range(4)]
             prec = sample_precision(model, xt)
             results.setdefault(name, []).append((nll, prec, seconds))
-            print(f"seed {seed} {name:18s} NLL {nll:7.3f}  precision {prec:6.1%}  {seconds:6.1f} s", flush=True)
+            print(f"seed {seed} {name:18s} NLL {nll:7.3f}  precision {prec:6.1%}  {seconds:6.1f} s"
+                  f"  NLL by state interval [0,1)..[3,4): {[round(r, 2) for r in regions]}", flush=True)
     print(f"\n{'model':18s} {'test NLL':>9s} {'precision':>10s} {'train s':>8s}   (medians over {args.seeds} seeds)")
     for name, vals in results.items():
         med = [statistics.median(v[i] for v in vals) for i in range(3)]
