@@ -44,7 +44,9 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         ``supports_minibatch``); ``None`` uses all N points (the paper).
     :param progress: show a tqdm progress bar.
     :param checkpoint: a path; the model is saved there after every round.
-    :param keep_best: end on the state with the best objective seen at the end of a round.
+    :param keep_best: end on the state with the best objective seen at the end of a round (the
+        full-data objective of the state the round ended in, evaluated once more without
+        gradients, so mini-batch noise does not pick the round).
     :param callback: called as ``callback(model, history)`` after every round.
     :param seed: seeds the mini-batch draws.
     :return: a :class:`~cgp_gpytorch.training.History`.
@@ -140,6 +142,8 @@ class _Trainer:
         if hasattr(model, "round_extras"):
             for name, val in model.round_extras().items():
                 history.record_extra(name, val)
+        if self.keep_best:
+            value = self._state_value(value)
         history.round_seconds.append(time.perf_counter() - t0)
         history.round_objective.append(value)
         if self.keep_best and math.isfinite(value) and (self.best is None or value > self.best[0]):
@@ -182,6 +186,17 @@ class _Trainer:
             self.history.objective.append(value)
             return value
         raise FittingError("unreachable")  # pragma: no cover
+
+    def _state_value(self, fallback: float) -> float:
+        """The full-data objective of the current state (for ``keep_best``): the last step's value
+        was computed before that step's update and, with mini-batches, on one batch only, so
+        rounds compared by it would be compared by noise."""
+        try:
+            with torch.no_grad():
+                value = float(self.model.objective())
+        except (SolverError, *_RECOVERABLE):
+            return fallback
+        return value if math.isfinite(value) else fallback
 
     def _objective(self) -> torch.Tensor:
         size = self.opts["batch_size"]

@@ -159,3 +159,19 @@ def test_gp_averages_modes_while_omgp_separates_them(lines):
     both_branches = torch.tensor([[0.8], [-0.8]], dtype=torch.float64)
     assert float(omgp.predict(xs).log_prob(both_branches).sum()) > float(
         gp.predict(xs).log_prob(both_branches).sum()) + 1.0
+
+
+def test_keep_best_compares_rounds_by_the_full_objective():
+    """With mini-batches the last step's value is one noisy batch; keep_best must rank rounds by
+    the full-data objective of the state each round ended in."""
+    x, y, _ = crossing_lines(n=60, seed=4)
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10)
+    seen = []
+
+    def record(m, history):
+        with torch.no_grad():
+            seen.append(float(m.objective()))
+
+    history = cg.fit(model, rounds=3, m_steps=10, batch_size=16, progress=False, callback=record)
+    assert history.round_objective == pytest.approx(seen, rel=1e-12)
+    assert history.best_round == max(range(3), key=lambda i: seen[i])
