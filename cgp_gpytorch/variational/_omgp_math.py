@@ -109,8 +109,46 @@ def assignment_kl(responsibilities: torch.Tensor, mixing_weights: torch.Tensor) 
     return torch.special.xlogy(r, r).sum() - (r * mixing_weights.clamp_min(1e-300).log()).sum()
 
 
+def scaled_rbf_hyperparameters(kernel) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(lengthscale [M, 1, Dx], outputscale [M])`` if ``kernel`` is a plain batch-[M]
+    ``ScaleKernel(RBFKernel)`` (the models' default), else ``None``."""
+    from gpytorch.kernels import RBFKernel, ScaleKernel
+
+    if (type(kernel) is not ScaleKernel or type(kernel.base_kernel) is not RBFKernel
+            or kernel.active_dims is not None or kernel.base_kernel.active_dims is not None):
+        return None
+    return kernel.base_kernel.lengthscale, kernel.outputscale
+
+
+def scaled_rbf(lengthscale: torch.Tensor, outputscale: torch.Tensor, a: torch.Tensor,
+               b: torch.Tensor) -> torch.Tensor:
+    r""":math:`s_m \exp(-\tfrac12 \lVert (a_i - b_j) / \ell_m \rVert^2)` for ``a`` ``[M, P, Dx]``
+    and ``b`` ``[N, Dx]`` or ``[M, N, Dx]``: ``[M, P, N]`` (differentiable in everything)."""
+    # the factors ½ and s are folded into the small operands: every operation on the big
+    # [M, P, N] result (and its backward) costs a pass over memory, which dominates the M-step
+    scale = lengthscale * math.sqrt(2.0)
+    a = a / scale
+    b = b / scale
+    if a.shape[-1] == 1:  # one input dim: the difference is exact and as cheap
+        half_sq = (a - b.mT).square()
+    else:  # the expanded form, clamped like GPyTorch's sq_dist
+        half_sq = (a.square().sum(-1, keepdim=True) + b.square().sum(-1).unsqueeze(-2)
+                   - 2.0 * a @ b.mT).clamp_min(0.0)
+    return torch.exp(outputscale.log()[:, None, None] - half_sq)
+
+
 def kernel_matrices(kernel, inducing_points: torch.Tensor, x: torch.Tensor):
-    """``K_uu`` ``[M, P, P]``, ``K_uf`` ``[M, P, N]`` and ``diag K_ff`` ``[M, N]`` of a batch-[M] kernel."""
+    """``K_uu`` ``[M, P, P]``, ``K_uf`` ``[M, P, N]`` and ``diag K_ff`` ``[M, N]`` of a batch-[M] kernel.
+
+    The default scaled RBF is evaluated directly (:func:`scaled_rbf`): the same numbers as
+    GPyTorch's kernel call without its lazy-tensor and caching machinery, which costs more than
+    the arithmetic for mini-batches and single states."""
+    hyper = scaled_rbf_hyperparameters(kernel)
+    if hyper is not None:
+        lengthscale, outputscale = hyper
+        k_ff_diag = outputscale.unsqueeze(-1).expand(outputscale.shape[0], x.shape[-2])
+        return (scaled_rbf(lengthscale, outputscale, inducing_points, inducing_points),
+                scaled_rbf(lengthscale, outputscale, inducing_points, x), k_ff_diag)
     xb = x.expand(inducing_points.shape[0], *x.shape)
     return (kernel(inducing_points).to_dense(), kernel(inducing_points, xb).to_dense(),
             kernel(xb, diag=True))
@@ -133,11 +171,14 @@ def collapsed_bound(k_uu: torch.Tensor, k_uf: torch.Tensor, k_ff_diag: torch.Ten
     k_uu = k_uu + jitter * torch.eye(k_uu.shape[-1], dtype=k_uu.dtype, device=k_uu.device)
     chol_uu = psd_cholesky(k_uu, jitter=0.0, what="The inducing-point covariance K_uu")
     b = r.mT / noise  # [M, N]
-    kb = k_uf * b.unsqueeze(-2)  # [M, P, N]
-    stat = kb @ k_uf.mT  # [M, P, P]
+    # S = W Wᵀ with W = K_uf B^½: one [M, P, N] product instead of K_uf B and K_uf, so the
+    # backward pass reaches K_uf along one path (B^½ = r^½ / σ, finite-gradient at r = 0)
+    sqrt_b = r.mT.sqrt() / noise.sqrt()  # [M, N]
+    w = k_uf * sqrt_b.unsqueeze(-2)  # [M, P, N]
+    stat = w @ w.mT  # [M, P, P]
     # L Lᵀ rather than k_uu: if the factorisation had to add jitter, Q must see the same jitter
     chol_q = psd_cholesky(chol_uu @ chol_uu.mT + stat, jitter=0.0, what="K_uu + K_uf B K_fu")
-    v = torch.linalg.solve_triangular(chol_q, kb @ y, upper=False)  # [M, P, D]
+    v = torch.linalg.solve_triangular(chol_q, w @ (sqrt_b.unsqueeze(-1) * y), upper=False)
     log_det = (chol_q.diagonal(dim1=-2, dim2=-1).log().sum()
                - chol_uu.diagonal(dim1=-2, dim2=-1).log().sum())
     trace = (b * k_ff_diag).sum() - torch.cholesky_solve(stat, chol_uu).diagonal(

@@ -106,50 +106,12 @@ class OMGPVariationalStrategy(Module):
     def predictive(self, x: torch.Tensor) -> MultivariateNormal:
         """q(f(x)) computed directly from the closed-form pieces (marginal variances): the same
         distribution as ``strategy(x)`` without GPyTorch's lazy-tensor overhead (a few ms per call,
-        which dominates predicting one action). Batch ``[D, M]``, event ``[n]``.
-
-        Without gradients and with the default scaled-RBF kernel, the factor of
-        :math:`\\mathbf K_{\\bar X\\bar X}` and the kernel's hyperparameters are cached (keyed on the
-        values they come from, so any change of the inducing inputs or hyperparameters recomputes
-        them; q(f̄) is read on every call) and the cross-covariance is evaluated directly, which
-        more than halves the time to predict at one state."""
-        cached = self._prediction_pieces() if not torch.is_grad_enabled() else None
-        if cached is None:
-            kt = self.kernel_terms(x)
-        else:
-            chol_uu, inducing, lengthscale, outputscale = cached
-            diff = (inducing / lengthscale).unsqueeze(-2) - (x / lengthscale).unsqueeze(-3)
-            k_uf = outputscale[:, None, None] * torch.exp(-0.5 * diff.square().sum(-1))  # [M, P, n]
-            a = torch.linalg.solve_triangular(chol_uu, k_uf, upper=False)
-            lam = (outputscale.unsqueeze(-1) - a.square().sum(-2)).clamp_min(0.0)
-            kt = om.KernelTerms(chol_uu, a, lam)
+        which dominates predicting one action). Batch ``[D, M]``, event ``[n]``."""
+        kt = self.kernel_terms(x)
         mean, var = om.predictive_moments(kt, *self.whitened_inducing_distribution())
         d = mean.shape[-1]
         return MultivariateNormal(mean.permute(2, 0, 1),
                                   DiagLinearOperator(var.unsqueeze(0).expand(d, *var.shape)))
-
-    def _prediction_pieces(self):
-        """``(chol K_uu [M, P, P], inducing [M, P, Dx], lengthscale [M, 1, Dx], outputscale [M])``
-        for the default ``ScaleKernel(RBFKernel)`` (``None`` for any other kernel)."""
-        from gpytorch.kernels import RBFKernel, ScaleKernel
-
-        kernel = self.model.covar_module
-        if (type(kernel) is not ScaleKernel or type(kernel.base_kernel) is not RBFKernel
-                or kernel.active_dims is not None or kernel.base_kernel.active_dims is not None):
-            return None
-        # keyed on the values (GPyTorch's setters write through ``.data``, which no version
-        # counter sees); comparing ~M(P + 2) numbers costs microseconds
-        key = (self.inducing_points, kernel.raw_outputscale, kernel.base_kernel.raw_lengthscale)
-        cache = getattr(self, "_prediction_cache", None)
-        if (cache is not None and cache[2] == self.jitter
-                and all(a.shape == b.shape and torch.equal(a, b) for a, b in zip(cache[0], key, strict=True))):
-            return cache[1]
-        k_uu = kernel(self.inducing_points).to_dense()
-        pieces = (om.psd_cholesky(k_uu, jitter=self.jitter, what="The inducing-point covariance K_uu"),
-                  self.inducing_points.detach().clone(), kernel.base_kernel.lengthscale.detach().clone(),
-                  kernel.outputscale.detach().clone())
-        self._prediction_cache = (tuple(t.detach().clone() for t in key), pieces, self.jitter)
-        return pieces
 
     def kl_divergence(self) -> torch.Tensor:
         r""":math:`\mathrm{KL}(q(\bar f^{(m)}_d)\,\|\,p(\bar f^{(m)}_d))`, ``[D, M]``."""

@@ -213,26 +213,46 @@ def test_dirichlet_prior_on_the_mixing_weights():
         cg.CGPFlow(x, y, num_modes=2, hidden_dims=(8,), mixing_concentration=float("inf"))
 
 
-def test_cached_prediction_path_equals_the_gpytorch_path_and_follows_changes():
+@pytest.mark.parametrize("num_inputs", [1, 3])
+def test_direct_kernel_matrices_equal_gpytorchs_kernel_with_gradients(num_inputs):
+    """The default scaled RBF evaluated directly = GPyTorch's kernel call, values and gradients."""
+    from cgp_gpytorch.models._kernels import default_kernel
+
+    torch.manual_seed(0)
+    kernel = default_kernel(num_inputs, torch.Size([3]), lengthscale=0.7, outputscale=1.3,
+                            dtype=torch.float64)
+    kernel.base_kernel.lengthscale = torch.rand(3, 1, num_inputs, dtype=torch.float64) + 0.3
+    inducing = torch.randn(3, 6, num_inputs, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(9, num_inputs, dtype=torch.float64)
+    direct = om.kernel_matrices(kernel, inducing, x)
+    xb = x.expand(3, *x.shape)
+    reference = (kernel(inducing).to_dense(), kernel(inducing, xb).to_dense(), kernel(xb, diag=True))
+    for a, b in zip(direct, reference, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    weights = [torch.randn_like(t) for t in direct]
+    params = [inducing, kernel.raw_outputscale, kernel.base_kernel.raw_lengthscale]
+    g1 = torch.autograd.grad(sum((w * t).sum() for w, t in zip(weights, direct, strict=True)), params)
+    g2 = torch.autograd.grad(sum((w * t).sum() for w, t in zip(weights, reference, strict=True)), params)
+    for a, b in zip(g1, g2, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_fast_predictive_equals_gpytorchs_variational_strategy_after_changes():
     x, y, _ = crossing_lines(n=40, seed=3)
     model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=12)
     strategy = model.base.strategy
     xs = torch.linspace(-1.5, 1.5, 7, dtype=torch.float64).unsqueeze(-1)
 
-    def both():
+    def check():
         with torch.no_grad():
             fast = strategy.predictive(xs)
-        slow = strategy.predictive(xs)  # grad enabled: the uncached GPyTorch kernel path
-        return fast, slow
+            strategy.clear_cache()
+            reference = strategy(xs)  # GPyTorch's own q(f(x))
+        torch.testing.assert_close(fast.mean, reference.mean, rtol=1e-8, atol=1e-8)
+        torch.testing.assert_close(fast.variance, reference.variance, rtol=1e-8, atol=1e-8)
+        return fast.mean
 
-    for _ in range(2):  # second pass: from the cache
-        fast, slow = both()
-        torch.testing.assert_close(fast.mean, slow.mean.detach(), rtol=1e-10, atol=1e-10)
-        torch.testing.assert_close(fast.variance, slow.variance.detach(), rtol=1e-10, atol=1e-10)
-    before = fast.mean.clone()
+    before = check()
     model.base.gp.covar_module.base_kernel.lengthscale = torch.tensor(0.9)  # hyperparameters change
     model.e_step()
-    fast, slow = both()
-    assert not torch.allclose(fast.mean, before)
-    torch.testing.assert_close(fast.mean, slow.mean.detach(), rtol=1e-10, atol=1e-10)
-    torch.testing.assert_close(fast.variance, slow.variance.detach(), rtol=1e-10, atol=1e-10)
+    assert not torch.allclose(check(), before)
