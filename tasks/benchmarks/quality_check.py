@@ -2,7 +2,7 @@
 changes with the state (4 branches for s < 1, then 3, 2, 1; `cg.datasets.changing_modality`).
 
     python -m tasks.benchmarks.quality_check [--seeds 3] [--n 200] [--steps-scale 1.0]
-        [--mixing-concentration 20] [--only NAME ...]
+        [--mixing-concentration 20] [--only NAME ...] [--first-seed 0]
 
 Reports, per model (median over seeds): held-out NLL per point, and *sample precision* — the
 fraction of actions sampled at held-out states that land within 3 noise-σ of a branch that is
@@ -59,6 +59,7 @@ def models(scale: float, flow: dict, alpha: float = 1.0):
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     parser.add_argument("--n", type=int, default=200)
     parser.add_argument("--steps-scale", type=float, default=1.0,
                         help="scales every schedule (1.0 = paper: 10 x 500 EM, 5000 MLE steps)")
@@ -70,7 +71,7 @@ def main():
     torch.set_num_threads(1)
     flow = {"hidden_dims": (args.width,) * 3, "rtol": args.rtol, "atol": args.rtol}
     results: dict[str, list[tuple[float, float, float]]] = {}
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         x, y, _ = changing_modality(n=args.n, noise=NOISE, seed=seed)
         xt, yt, _ = changing_modality(n=500, noise=NOISE, seed=1000 + seed)
         for name, (build, fit_kwargs) in models(args.steps_scale, flow,
