@@ -4,11 +4,12 @@ A flow solve needs one thing from the solver: the end point of one flat state ``
 (``[l, log-det, regularisers]`` side by side). torchdiffeq is general — it flattens and splits
 tuple states on every evaluation, fits an interpolating polynomial after every accepted step and
 reads the end point from it — and those extra operations are recorded for backprop too. Measured
-on the paper's ball-shooting flow (``python -m tasks.benchmarks.flows_bench``) they cost as much as
-a third of a training step. These integrators do only what the end point needs, with the same
+here (``python -m tasks.benchmarks.flows_bench --only 3``) they cost about 10 % of a training solve
+and half the time of sampling one state. These integrators do only what the end point needs, with the same
 numerical method and step-size controller as torchdiffeq's ``dopri5`` and ``rk4``:
 
-* :func:`dopri5`: the Dormand–Prince 5(4) pair with first-same-as-last, local extrapolation
+* :func:`dopri5`: the Dormand–Prince 5(4) pair (Shampine's error estimator, as torchdiffeq)
+  with first-same-as-last, local extrapolation
   (the 5th-order solution is propagated), Hairer's initial step (one extra evaluation), the
   controller :math:`h \\leftarrow h\\,\\min(10, \\max(0.9\\,\\epsilon^{-1/5}, f))` with
   :math:`f = 0.2` after a rejection and 1 after an acceptance, where
@@ -42,8 +43,9 @@ __all__ = ["dopri5", "rk4", "BUILTIN_METHODS"]
 #: Methods these integrators provide (others go through torchdiffeq).
 BUILTIN_METHODS = ("dopri5", "rk4")
 
-# Dormand & Prince (1980) 5(4): nodes, stage weights, 5th-order weights (= last stage row, FSAL)
-# and the error weights b5 - b4.
+# Dormand & Prince (1980) 5(4): nodes, stage weights and the 5th-order weights (= last stage row,
+# FSAL); the error weights b5 - b4 use Shampine's embedded 4th-order solution, as torchdiffeq does
+# (the step sizes, and so the NFE, then match its dopri5).
 _C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
 _A = (
     (),
@@ -55,13 +57,13 @@ _A = (
     (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
 )
 _E = (
-    71 / 57600,
+    35 / 384 - 1951 / 21600,
     0.0,
-    -71 / 16695,
-    71 / 1920,
-    -17253 / 339200,
-    22 / 525,
-    -1 / 40,
+    500 / 1113 - 22642 / 50085,
+    125 / 192 - 451 / 720,
+    -2187 / 6784 + 12231 / 42400,
+    11 / 84 - 649 / 6300,
+    -1 / 60,
 )
 _SAFETY, _MAX_GROWTH, _MAX_SHRINK, _ORDER = 0.9, 10.0, 0.2, 5
 

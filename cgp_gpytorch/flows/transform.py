@@ -96,8 +96,9 @@ class ConditionalODEFlow(nn.Module):
         :class:`ConditionalDynamics` (then ``hidden_dims``/``activation`` are unused).
     :param integrator: ``"auto"`` solves ``dopri5``/``rk4`` (backprop mode) with the lean
         end-point integrators of :mod:`cgp_gpytorch.flows.solvers` — the same method and step-size
-        controller as torchdiffeq, without its interpolation and tuple bookkeeping (measured
-        1.3-2x faster per solve here, most for small batches) — and everything else with
+        controller as torchdiffeq, without its interpolation and tuple bookkeeping (measured here:
+        the same NFE, about 1.1x faster per training solve and 2-3x per one-state sample; it also
+        never steps past the end time, which torchdiffeq sometimes does by several units) — and everything else with
         torchdiffeq; ``"torchdiffeq"`` always uses torchdiffeq.
 
     Attributes: ``dynamics``, ``odefunc`` (:class:`CNFODEFunc`), ``nfe_forward``,

@@ -11,6 +11,9 @@ Run from the repository root::
 2. Exact trace at D = 4 (N = 100, 3x256 SiLU): the library's forward-mode JVP (hand-written,
    all D columns in one pass), ``torch.func.vmap(jvp)``, and an autograd loop over the D
    output dims; per evaluation (with backward, and under no_grad) and per full solve + backward.
+3. Integrators on the same trained flow (section 1's RNODE flow): the built-in end-point dopri5
+   (``integrator="auto"``) against torchdiffeq's (``integrator="torchdiffeq"``): training solve +
+   backward at N = 100, and sampling one state (no trace, no gradients).
 """
 
 from __future__ import annotations
@@ -81,6 +84,35 @@ def solve_stats(flow: ConditionalODEFlow, x, y, repeats: int) -> dict[str, float
         "nfe_f": med(fwd_n),
         "nfe_b": med(bwd_n),
     }
+
+
+def bench_integrators(repeats: int, steps: int) -> None:
+    print(f"== 3. integrators, the RNODE flow of section 1 ({steps} training steps), {repeats} repeats")
+    x, y = bimodal_data(100)
+    torch.manual_seed(0)
+    flow = ConditionalODEFlow(1, 1, regularization=RNODE(0.1, 0.1))
+    train(flow, x, y, steps)
+    one_l, one_c = torch.zeros(1, 1), torch.zeros(1, 1)
+    results = {}
+    for integrator in ("torchdiffeq", "auto", "torchdiffeq", "auto"):  # interleaved
+        flow.integrator = integrator
+        stats = solve_stats(flow, x, y, repeats)
+        with torch.no_grad():
+            flow.reset_nfe()
+            flow(one_l, one_c, logdet=False)
+            nfe_one = flow.nfe_forward
+            one = median_time(lambda: flow(one_l, one_c, logdet=False), 10 * repeats)
+        results.setdefault(integrator, []).append((stats["fwd_ms"] + stats["bwd_ms"], stats["nfe_f"],
+                                                   stats["nfe_b"], 1e3 * one, nfe_one))
+    for integrator, runs in results.items():
+        med = [statistics.median(r[i] for r in runs) for i in range(5)]
+        print(f"  {integrator:12s} solve+backward {med[0]:7.1f} ms (NFE {med[1]:.0f}/{med[2]:.0f})   "
+              f"one state, sample {med[3]:6.2f} ms (NFE {med[4]:.0f})")
+    ratio = [statistics.median(r[0] for r in results["torchdiffeq"]) /
+             statistics.median(r[0] for r in results["auto"]),
+             statistics.median(r[3] for r in results["torchdiffeq"]) /
+             statistics.median(r[3] for r in results["auto"])]
+    print(f"  built-in speed-up: {ratio[0]:.2f}x per training solve, {ratio[1]:.2f}x per sample")
 
 
 def bench_solves(repeats: int, steps: int) -> None:
@@ -204,10 +236,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--train-steps", type=int, default=150)
+    parser.add_argument("--only", type=int, nargs="*", default=None, help="sections to run (1 2 3)")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float32, CPU")
-    bench_solves(args.repeats, args.train_steps)
-    bench_trace(args.repeats)
+    sections = {1: lambda: bench_solves(args.repeats, args.train_steps),
+                2: lambda: bench_trace(args.repeats),
+                3: lambda: bench_integrators(args.repeats, args.train_steps)}
+    for number, run in sections.items():
+        if args.only is None or number in args.only:
+            run()
 
 
 if __name__ == "__main__":
