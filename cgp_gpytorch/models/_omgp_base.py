@@ -21,6 +21,7 @@ from ..variational import (
     sequential_responsibilities,
 )
 from ..variational import _omgp_math as om
+from ..variational.gating import make_gating
 from ._kernels import default_kernel
 
 __all__ = ["OMGPComponents", "OMGPBase"]
@@ -36,12 +37,13 @@ class OMGPComponents(ApproximateGP):
     def __init__(self, inducing_points: torch.Tensor, num_modes: int, num_outputs: int,
                  num_data: int, *, lengthscale: float, outputscale: float,
                  learn_inducing_locations: bool, learn_mixing_weights: bool,
-                 mixing_concentration: float, jitter: float | None):
+                 mixing_concentration: float, mixing: str, jitter: float | None):
+        gating = make_gating(mixing, inducing_points.shape[-1], num_modes, inducing_points.dtype)
         strategy = OMGPVariationalStrategy(
             self, inducing_points, num_modes, num_outputs, num_data,
             learn_inducing_locations=learn_inducing_locations,
             learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
-            jitter=jitter,
+            gating=gating, jitter=jitter,
         )
         super().__init__(strategy)
         batch = torch.Size([num_modes])
@@ -62,7 +64,8 @@ class OMGPBase(Module):
                  *, num_modes: int, num_inducing: int, inducing_points: torch.Tensor | None,
                  lengthscale: float, outputscale: float, noise_std: float,
                  learn_inducing_locations: bool, learn_mixing_weights: bool,
-                 mixing_concentration: float = 1.0, jitter: float | None = None):
+                 mixing_concentration: float = 1.0, mixing: str = "constant",
+                 jitter: float | None = None):
         super().__init__()
         if inducing_points is None:
             inducing_points = initial_inducing_points(train_inputs, num_inducing)
@@ -71,7 +74,7 @@ class OMGPBase(Module):
             lengthscale=lengthscale, outputscale=outputscale,
             learn_inducing_locations=learn_inducing_locations,
             learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
-            jitter=jitter,
+            mixing=mixing, jitter=jitter,
         )
         self.likelihood = ComponentGaussianLikelihood(output_transform, noise_std=noise_std)
         self.mll = SparseOMGPBound(self.likelihood, self.gp)
@@ -131,4 +134,4 @@ class OMGPBase(Module):
         return [p for p in self.parameters() if p.requires_grad and id(p) not in variational]
 
     def latent(self, x: torch.Tensor) -> MixtureOfGPs:
-        return MixtureOfGPs(self.strategy.predictive(x), self.strategy.mixing_weights)
+        return MixtureOfGPs(self.strategy.predictive(x), self.strategy.mixing_matrix(x))

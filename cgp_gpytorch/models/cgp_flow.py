@@ -54,7 +54,7 @@ class CGPFlow(PolicyModel):
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
                  noise_std: float = 0.1, learn_inducing_locations: bool = True,
                  learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
-                 init: str = "sequential",
+                 mixing: str = "constant", init: str = "sequential",
                  jitter: float | None = None, base_lr_ratio: float = 0.1, condition=None,
                  hidden_dims: Sequence[int] = (256, 256, 256), activation="silu",
                  method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-5,
@@ -71,7 +71,8 @@ class CGPFlow(PolicyModel):
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
                        learn_mixing_weights=learn_mixing_weights,
-                       mixing_concentration=mixing_concentration, init=init, jitter=jitter,
+                       mixing_concentration=mixing_concentration, mixing=mixing, init=init,
+                       jitter=jitter,
                        base_lr_ratio=base_lr_ratio, condition=condition, flow_dtype=flow_dtype,
                        hidden_dims=hidden_dims, activation=activation, method=method, rtol=rtol,
                        atol=atol, trace=trace, adjoint=adjoint, rnode=rnode,
@@ -80,7 +81,8 @@ class CGPFlow(PolicyModel):
         self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform,
                              learn_inducing_locations=learn_inducing_locations,
                              learn_mixing_weights=learn_mixing_weights,
-                             mixing_concentration=mixing_concentration, jitter=jitter, **base_kwargs)
+                             mixing_concentration=mixing_concentration, mixing=mixing,
+                             jitter=jitter, **base_kwargs)
         self.base.to(device=self.device, dtype=self.dtype)
         self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
                              **flow_kwargs).to(device=self.device)
@@ -97,8 +99,19 @@ class CGPFlow(PolicyModel):
 
     @property
     def mixing_weights(self) -> torch.Tensor:
-        """Π: ``[M]``."""
-        return self.base.strategy.mixing_weights
+        """Π: ``[M]`` (with ``mixing="state"``: the gate's weights averaged over the training
+        states; :meth:`mixing_matrix` gives them per state)."""
+        strategy = self.base.strategy
+        if strategy.gating is None:
+            return strategy.mixing_weights
+        with torch.no_grad():
+            return strategy.mixing_matrix(self.train_inputs).mean(0)
+
+    def mixing_matrix(self, x) -> torch.Tensor:
+        """Π at user-unit states ``x`` ``[n, Dx]``: ``[n, M]``."""
+        x = self._check_x(x)
+        with torch.no_grad():
+            return self.base.strategy.mixing_matrix(self.x_transform(x)).expand(x.shape[0], -1)
 
     @torch.no_grad()
     def e_step(self, *, max_iters: int = 100, tol: float = 1e-6) -> list[float]:

@@ -33,6 +33,9 @@ class SparseOMGP(PolicyModel):
     :param mixing_concentration: α ≥ 1 of a symmetric Dirichlet prior on Π (1: none, the
         paper's update); α > 1 keeps a component that loses its data alive (see
         :class:`~cgp_gpytorch.variational.OMGPVariationalStrategy`).
+    :param mixing: ``"constant"`` (Π the same at every state, the paper's setting) or ``"state"``:
+        Π(x) = softmax of a small MLP of the state (:class:`~cgp_gpytorch.variational.gating.StateGating`),
+        fitted in the M-step, for policies whose number of modes changes with the state.
     :param init: q(Z) initialisation: ``"sequential"`` (deterministic, default), ``"uniform"``,
         ``"random"`` (seeded by ``seed``).
     :param jitter: Cholesky jitter for K_uu (default by dtype).
@@ -48,7 +51,7 @@ class SparseOMGP(PolicyModel):
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
                  noise_std: float = 0.05, learn_inducing_locations: bool = True,
                  learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
-                 init: str = "sequential",
+                 mixing: str = "constant", init: str = "sequential",
                  jitter: float | None = None, **kwargs):
         super().__init__(train_x, train_y, **kwargs)
         base_kwargs = omgp_base_arguments(self, num_modes, num_inducing, inducing_points,
@@ -57,11 +60,13 @@ class SparseOMGP(PolicyModel):
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
                        learn_mixing_weights=learn_mixing_weights,
-                       mixing_concentration=mixing_concentration, init=init, jitter=jitter)
+                       mixing_concentration=mixing_concentration, mixing=mixing, init=init,
+                       jitter=jitter)
         self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform,
                              learn_inducing_locations=learn_inducing_locations,
                              learn_mixing_weights=learn_mixing_weights,
-                             mixing_concentration=mixing_concentration, jitter=jitter, **base_kwargs)
+                             mixing_concentration=mixing_concentration, mixing=mixing,
+                             jitter=jitter, **base_kwargs)
         self.to(device=self.device, dtype=self.dtype)
         self.base.initialize(self.train_inputs, self.train_targets, init, seed=self.seed)
 
@@ -76,8 +81,19 @@ class SparseOMGP(PolicyModel):
 
     @property
     def mixing_weights(self) -> torch.Tensor:
-        """Π: ``[M]``."""
-        return self.base.strategy.mixing_weights
+        """Π: ``[M]`` (with ``mixing="state"``: the gate's weights averaged over the training
+        states; :meth:`mixing_matrix` gives them per state)."""
+        strategy = self.base.strategy
+        if strategy.gating is None:
+            return strategy.mixing_weights
+        with torch.no_grad():
+            return strategy.mixing_matrix(self.train_inputs).mean(0)
+
+    def mixing_matrix(self, x) -> torch.Tensor:
+        """Π at user-unit states ``x`` ``[n, Dx]``: ``[n, M]``."""
+        x = self._check_x(x)
+        with torch.no_grad():
+            return self.base.strategy.mixing_matrix(self.x_transform(x)).expand(x.shape[0], -1)
 
     def e_step(self, *, max_iters: int = 100, tol: float = 1e-6) -> list[float]:
         return self.base.e_step(self.train_inputs, self.train_targets, max_iters=max_iters, tol=tol)

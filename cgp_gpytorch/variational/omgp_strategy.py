@@ -23,7 +23,10 @@ class OMGPVariationalStrategy(Module):
     share its kernel and its covariance), and adds
 
     * ``responsibilities`` — q(Z) as an ``[N, M]`` buffer, :math:`r_{nm} = q(z_{nm} = 1)`;
-    * ``mixing_weights`` — the prior :math:`\Pi` as an ``[M]`` buffer (constant over inputs);
+    * ``mixing_weights`` — the prior :math:`\Pi` as an ``[M]`` buffer (constant over inputs), or,
+      with ``gating``, :math:`\Pi(\mathbf x) = \mathrm{softmax}(g(\mathbf x))` per input
+      (:meth:`mixing_matrix`; the paper's :math:`\Pi` is an :math:`N \times M` matrix, "typically
+      constant for all the inputs");
     * the closed-form E-step of the paper's Appendix B (each update is the exact optimum of its
       factor, so the bound never decreases) and the collapsed bound :math:`J^*` used by the M-step.
 
@@ -45,6 +48,13 @@ class OMGPVariationalStrategy(Module):
         component that loses its data from being switched off for good (:math:`\Pi_m = 0` makes
         its responsibilities 0 at every later E-step). 1 (the default) is the maximum-likelihood
         update of the paper.
+    :param gating: ``None`` (Π constant over the inputs) or an ``nn.Module`` mapping inputs
+        ``[N, Dx]`` to logits ``[N, M]``: then :math:`\Pi_{nm} = \mathrm{softmax}_m g(\mathbf x_n)`,
+        the E-step's q(Z) update uses it as the prior and the M-step fits the gate through the
+        bound's :math:`-\mathrm{KL}(q(Z)\,\|\,p(Z \mid \mathbf X))` term (a cross-entropy to the
+        responsibilities). ``learn_mixing_weights`` concerns the constant Π only;
+        ``mixing_concentration`` α > 1 smooths the gate's weights with the same pseudo-counts,
+        :math:`\Pi \leftarrow (\Pi + (\alpha - 1)/N) / (1 + M(\alpha - 1)/N)`.
     :param jitter: diagonal jitter for :math:`\mathbf K_{\bar X\bar X}` (default by dtype, see
         :class:`cgp_gpytorch.settings.cholesky_jitter`).
     """
@@ -52,7 +62,7 @@ class OMGPVariationalStrategy(Module):
     def __init__(self, model, inducing_points: torch.Tensor, num_modes: int, num_outputs: int,
                  num_data: int, *, learn_inducing_locations: bool = True,
                  learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
-                 jitter: float | None = None):
+                 gating: torch.nn.Module | None = None, jitter: float | None = None):
         super().__init__()
         m = check_positive_int("num_modes", num_modes)
         d = check_positive_int("num_outputs", num_outputs)
@@ -78,6 +88,9 @@ class OMGPVariationalStrategy(Module):
                 f"`mixing_concentration` must be a finite float >= 1 (1: no prior), got {mixing_concentration!r}."
             )
         self.mixing_concentration = float(mixing_concentration)
+        if gating is not None and not isinstance(gating, torch.nn.Module):
+            raise TypeError(f"`gating` must be None or an nn.Module [N, Dx] -> [N, M], got {type(gating).__name__}.")
+        self.gating = gating
         self.register_buffer("responsibilities", torch.full((n, m), 1.0 / m, dtype=dtype))
         self.register_buffer("mixing_weights", torch.full((m,), 1.0 / m, dtype=dtype))
 
@@ -148,7 +161,7 @@ class OMGPVariationalStrategy(Module):
         """:math:`J^*` with q(f̄) at its optimum for the current q(Z) (the M-step objective)."""
         k_uu, k_uf, k_ff_diag = om.kernel_matrices(self.model.covar_module, self.inducing_points, x)
         return om.collapsed_bound(k_uu, k_uf, k_ff_diag, self.responsibilities,
-                                  self.mixing_weights, y, noise, self.jitter)
+                                  self.mixing_matrix(x), y, noise, self.jitter)
 
     def elbo(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
              batch: torch.Tensor | None = None) -> torch.Tensor:
@@ -168,7 +181,7 @@ class OMGPVariationalStrategy(Module):
         kt = self.kernel_terms(x)
         mean, chol = self.whitened_inducing_distribution()
         ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
-        data = (r * ell).sum() - om.assignment_kl(r, self.mixing_weights)
+        data = (r * ell).sum() - om.assignment_kl(r, self.mixing_matrix(x))
         return scale * data - om.whitened_kl(mean, chol)
 
     # ------------------------------------------------------------------ E-step
@@ -188,13 +201,29 @@ class OMGPVariationalStrategy(Module):
         kt = kt if kt is not None else self.kernel_terms(x)
         mean, chol = self.whitened_inducing_distribution()
         ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
-        self.responsibilities.copy_(_softmax_with_prior(ell, self.mixing_weights))
+        self.responsibilities.copy_(_softmax_with_prior(ell, self.mixing_matrix(x)))
         self.update_mixing_weights()
+
+    def mixing_matrix(self, x: torch.Tensor) -> torch.Tensor:
+        r"""The prior :math:`\Pi` at inputs ``x`` ``[n, Dx]``: ``[n, M]`` with a gate, else the
+        constant ``[M]`` (which broadcasts)."""
+        if self.gating is None:
+            return self.mixing_weights
+        logits = self.gating(x)
+        if logits.shape != (x.shape[0], self.num_modes):
+            raise ValueError(
+                f"`gating` must map [n, Dx] inputs to [n, {self.num_modes}] logits, got {list(logits.shape)}."
+            )
+        weights = torch.softmax(logits, dim=-1)
+        if self.mixing_concentration > 1.0:  # the pseudo-counts of the constant Π's MAP update
+            pseudo = (self.mixing_concentration - 1.0) / self.responsibilities.shape[0]
+            weights = (weights + pseudo) / (1.0 + self.num_modes * pseudo)
+        return weights
 
     @torch.no_grad()
     def update_mixing_weights(self) -> None:
         """Π ← its optimum given q(Z) (MAP under the Dirichlet prior), if ``learn_mixing_weights``."""
-        if not self.learn_mixing_weights:
+        if not self.learn_mixing_weights or self.gating is not None:
             return
         counts = self.responsibilities.sum(0) + (self.mixing_concentration - 1.0)
         self.mixing_weights.copy_(counts / counts.sum())

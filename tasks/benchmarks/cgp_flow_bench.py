@@ -31,9 +31,10 @@ def run(rnode, scale, seed, method="dopri5", step_size=None):
     x, y, xt, yt = (torch.as_tensor(a, dtype=torch.float64) for a in (x, y, xt, yt))
     model = cg.CGPFlow(x, y, num_modes=2, rnode=rnode, seed=seed, method=method,
                        step_size=step_size)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     history = cg.fit(model, m_steps=max(1, round(500 * scale)), progress=False)
     seconds = time.perf_counter() - start
+    cpu_seconds = time.process_time() - cpu_start  # robust to time-slicing on a shared machine
     steps = len(history.objective)
     nfe_f = sum(history.extras["nfe_forward"]) / steps
     nfe_b = sum(history.extras["nfe_backward"]) / steps
@@ -43,7 +44,7 @@ def run(rnode, scale, seed, method="dopri5", step_size=None):
         flow.method, flow.step_size = "dopri5", None  # measure the honest density and action
     with torch.no_grad():
         nll = -float(model.predict(xt).log_prob(yt).mean())
-    return seconds, nfe_f, nfe_b, nll, action_latency(model, [[2.0]], repeats=50)
+    return seconds, nfe_f, nfe_b, nll, action_latency(model, [[2.0]], repeats=50), cpu_seconds
 
 
 def main():
@@ -62,8 +63,8 @@ def main():
             continue  # a fixed-step flow needs RNODE
         rows = [run(rnode, args.scale, seed, args.method, args.step_size)
                 for seed in range(args.repeats)]
-        med = [statistics.median(r[i] for r in rows) for i in range(5)]
-        print(f"RNODE={rnode}: train {med[0]:.1f} s, NFE/step fwd {med[1]:.1f} bwd {med[2]:.1f}, "
+        med = [statistics.median(r[i] for r in rows) for i in range(6)]
+        print(f"RNODE={rnode}: train {med[0]:.1f} s wall ({med[5]:.1f} s CPU), NFE/step fwd {med[1]:.1f} bwd {med[2]:.1f}, "
               f"test NLL {med[3]:.3f}, one action {1e3 * med[4]:.2f} ms  "
               f"(median of {args.repeats}; runs: {[round(r[0], 1) for r in rows]})", flush=True)
 

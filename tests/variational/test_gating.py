@@ -1,0 +1,80 @@
+"""State-dependent mixing weights (``mixing="state"``, :class:`StateGating`)."""
+
+import pytest
+import torch
+
+import cgp_gpytorch as cg
+from cgp_gpytorch.variational.gating import StateGating
+from tests.conftest import crossing_lines
+
+
+def _ending_branch(n=120, seed=0):
+    """Two branches for x < 0, one (y = 1) for x >= 0."""
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=gen, dtype=torch.float64) * 4 - 2
+    lower = (torch.rand(n, 1, generator=gen, dtype=torch.float64) < 0.5) & (x < 0)
+    y = torch.where(lower, -1.0, 1.0) + 0.05 * torch.randn(n, 1, generator=gen, dtype=torch.float64)
+    return x, y
+
+
+def test_a_fresh_gate_is_the_uniform_constant_prior():
+    x, y, _ = crossing_lines(n=50, seed=1)
+    gated = cg.SparseOMGP(x, y, num_modes=3, num_inducing=10, mixing="state")
+    uniform = cg.SparseOMGP(x, y, num_modes=3, num_inducing=10, learn_mixing_weights=False)
+    torch.testing.assert_close(gated.mixing_matrix(x), torch.full((50, 3), 1 / 3, dtype=torch.float64))
+    with torch.no_grad():
+        assert float(gated.objective()) == pytest.approx(float(uniform.objective()), rel=1e-10)
+
+
+def test_e_step_never_decreases_the_bound_with_a_gate():
+    x, y, _ = crossing_lines(n=60, seed=2)
+    model = cg.SparseOMGP(x, y, num_modes=3, num_inducing=12, init="random", mixing="state")
+    with torch.no_grad():
+        for p in model.base.strategy.gating.parameters():
+            p.normal_(0.0, 0.5)  # a non-trivial, fixed Π(x)
+    bounds = torch.tensor(model.e_step(max_iters=40, tol=0.0))
+    assert (bounds.diff() >= -1e-7 * bounds[-1].abs()).all()
+    assert bounds[-1] > bounds[0]
+
+
+def test_the_gate_learns_where_a_branch_ends():
+    x, y = _ending_branch()
+    constant = cg.SparseOMGP(x, y, num_modes=2, num_inducing=15)
+    gated = cg.SparseOMGP(x, y, num_modes=2, num_inducing=15, mixing="state")
+    for model in (constant, gated):
+        cg.fit(model, rounds=4, m_steps=150, lr=0.02, progress=False)
+    states = torch.tensor([[-1.5], [1.5]], dtype=torch.float64)
+    pi = gated.mixing_matrix(states)
+    assert 0.25 < float(pi[0].min()) and float(pi[1].max()) > 0.85  # both modes left, one right
+    # where one branch remains the constant Π wastes the ended component's share
+    xt = torch.full((200, 1), 1.5, dtype=torch.float64)
+    yt = 1.0 + 0.05 * torch.randn(200, 1, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    nll_gated = -float(gated.predict(xt).log_prob(yt).mean())
+    nll_constant = -float(constant.predict(xt).log_prob(yt).mean())
+    assert nll_gated < nll_constant - 0.2
+
+
+def test_gated_models_save_and_load_exactly(tmp_path):
+    x, y = _ending_branch(n=40)
+    for model in (cg.SparseOMGP(x, y, num_modes=2, num_inducing=8, mixing="state"),
+                  cg.CGPFlow(x, y, num_modes=2, num_inducing=8, mixing="state", hidden_dims=(8,),
+                             rtol=1e-3, atol=1e-3)):
+        cg.fit(model, rounds=1, m_steps=5, progress=False)
+        path = tmp_path / f"{type(model).__name__}.pt"
+        model.save(path)
+        loaded = cg.load(path)
+        xs = torch.linspace(-2, 2, 5, dtype=torch.float64).unsqueeze(-1)
+        torch.testing.assert_close(loaded.mixing_matrix(xs), model.mixing_matrix(xs))
+        ys = torch.zeros(5, 1, dtype=torch.float64)
+        with torch.no_grad():
+            torch.testing.assert_close(loaded.predict(xs).log_prob(ys), model.predict(xs).log_prob(ys))
+
+
+def test_gating_errors():
+    x, y, _ = crossing_lines(n=30, seed=0)
+    with pytest.raises(ValueError, match="mixing"):
+        cg.SparseOMGP(x, y, num_modes=2, mixing="per-state")
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8, mixing="state")
+    model.base.strategy.gating = StateGating(1, 3).double()  # wrong number of modes
+    with pytest.raises(ValueError, match="gating"):
+        model.objective()
