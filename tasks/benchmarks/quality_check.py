@@ -2,14 +2,16 @@
 changes with the state (4 branches for s < 1, then 3, 2, 1; `cg.datasets.changing_modality`).
 
     python -m tasks.benchmarks.quality_check [--seeds 3] [--n 200] [--steps-scale 1.0]
-        [--mixing-concentration 20] [--only NAME ...] [--first-seed 0]
+        [--mixing-concentration 20] [--mixing constant|state] [--only NAME ...]
+        [--first-seed 0]
 
 Reports, per model (median over seeds): held-out NLL per point, and *sample precision* — the
 fraction of actions sampled at held-out states that land within 3 noise-σ of a branch that is
 active at that state (an action between branches, or on an ended branch, is a miss). The held-out
 NLL is also printed per unit interval of the state (4, 3, 2 and 1 active branches), which is where
 the models differ. ``--mixing-concentration α`` gives the OMGP-based models a Dirichlet(α) prior
-on their mixing weights (1: none, the paper's update).
+on their mixing weights (1: none, the paper's update); ``--mixing state`` lets their mixing weights
+depend on the state (a gate, see ``cgp_gpytorch.variational.StateGating``).
 """
 
 from __future__ import annotations
@@ -36,22 +38,24 @@ def sample_precision(model, x_test: torch.Tensor, num: int = 20) -> float:
     return float(hits.double().mean())
 
 
-def models(scale: float, flow: dict, alpha: float = 1.0):
+def models(scale: float, flow: dict, alpha: float = 1.0, mixing: str = "constant"):
     """Every model gets the same number of optimiser steps: 10 rounds x 500 M-steps for the EM
     models and 5000 for NGGP at scale 1 (the paper's schedules), times ``scale``."""
     em = {"rounds": 10, "m_steps": max(1, round(500 * scale))}
     return {
         "ExactGPPolicy": (lambda x, y, s: cg.ExactGPPolicy(x, y, seed=s), {"steps": 500}),
         "SparseOMGP (M=4)": (lambda x, y, s: cg.SparseOMGP(x, y, num_modes=4, seed=s,
-                                                           mixing_concentration=alpha),
+                                                           mixing_concentration=alpha, mixing=mixing),
                              {**em, "lr": 0.01}),
         "NGGP": (lambda x, y, s: cg.NGGP(x, y, seed=s, **flow),
                  {"steps": max(1, round(5000 * scale)), "lr": 5e-3}),
         "CGP-Flow (M=2)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=2, seed=s,
-                                                      mixing_concentration=alpha, **flow),
+                                                      mixing_concentration=alpha, mixing=mixing,
+                                                      **flow),
                            {**em, "lr": 5e-3}),
         "CGP-Flow (M=4)": (lambda x, y, s: cg.CGPFlow(x, y, num_modes=4, seed=s,
-                                                      mixing_concentration=alpha, **flow),
+                                                      mixing_concentration=alpha, mixing=mixing,
+                                                      **flow),
                            {**em, "lr": 5e-3}),
     }
 
@@ -67,6 +71,8 @@ def main():
     parser.add_argument("--rtol", type=float, default=1e-4)
     parser.add_argument("--only", nargs="*", default=None)
     parser.add_argument("--mixing-concentration", type=float, default=1.0)
+    parser.add_argument("--mixing", default="constant", choices=["constant", "state"],
+                        help="the OMGP-based models' mixing weights: constant or a state gate")
     args = parser.parse_args()
     torch.set_num_threads(1)
     flow = {"hidden_dims": (args.width,) * 3, "rtol": args.rtol, "atol": args.rtol}
@@ -74,8 +80,8 @@ def main():
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         x, y, _ = changing_modality(n=args.n, noise=NOISE, seed=seed)
         xt, yt, _ = changing_modality(n=500, noise=NOISE, seed=1000 + seed)
-        for name, (build, fit_kwargs) in models(args.steps_scale, flow,
-                                                args.mixing_concentration).items():
+        for name, (build, fit_kwargs) in models(args.steps_scale, flow, args.mixing_concentration,
+                                                args.mixing).items():
             if args.only and name not in args.only:
                 continue
             start = time.perf_counter()
