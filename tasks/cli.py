@@ -62,12 +62,12 @@ def _reproduce(args) -> int:
 
         reproduce_grasping(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
                            batch_size=args.batch_size, executions=args.executions,
-                           rnode=args.rnode, progress=not args.quiet)
+                           rnode=args.rnode, mixing=args.mixing, progress=not args.quiet)
         return 0
     from tasks.ball_shooting.reproduce import reproduce
 
     reproduce(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
-              rnode=args.rnode, progress=not args.quiet)
+              rnode=args.rnode, mixing=args.mixing, progress=not args.quiet)
     return 0
 
 
@@ -90,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--seeds", type=int, default=None, help="independent repetitions (mean and spread)")
     shared.add_argument("--models", nargs="+", default=None, help="subset, e.g. --models OMGP CGP-Flow")
     shared.add_argument("--rnode", type=float, default=None, help="RNODE weight for the flow models")
+    shared.add_argument("--mixing", default=None, choices=["constant", "state"],
+                        help="mixing weights of the OMGP-based models (default: the preset's, constant)")
     shared.add_argument("--batch-size", type=int, default=None,
                         help="grasping: M-step mini-batch size (0 = full batch)")
     shared.add_argument("--executions", type=int, default=None, help="grasping: test executions per model")

@@ -25,6 +25,7 @@ from ..evaluation import (
     mean_and_spread,
     train_policy,
     wilson_interval,
+    with_model_options,
 )
 from .dataset import expert_branches, make_dataset, save_dataset
 from .simulate import X_RANGE_CM, simulate_shots
@@ -95,8 +96,11 @@ def evaluate_policy(model, executions: int, seed: int) -> dict:
 
 def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/ball_shooting",
               models: list[str] | None = None, rnode: float | None = None,
-              progress: bool = True, figures: bool = True) -> dict:
-    """Run the study; write ``results.json``, ``results.csv`` and figures under ``out``."""
+              mixing: str | None = None, progress: bool = True, figures: bool = True) -> dict:
+    """Run the study; write ``results.json``, ``results.csv`` and figures under ``out``.
+
+    ``rnode`` (λ) and ``mixing`` (``"constant"``/``"state"``) override the presets' flow and
+    OMGP options (see :func:`tasks.evaluation.with_model_options`)."""
     if preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     if not isinstance(seeds, int) or seeds < 1:
@@ -108,9 +112,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/ball
         if unknown:
             raise ValueError(f"`models` has unknown entries {unknown}; choose from {[s.kind for s in specs]}.")
         specs = [s for s in specs if s.kind in models]
-    if rnode is not None:
-        specs = [ModelSpec(s.name, s.kind, {**s.model_kwargs, "rnode": rnode}, s.fit_kwargs)
-                 if s.kind in ("NGGP", "CGP-Flow") else s for s in specs]
+    specs = with_model_options(specs, rnode=rnode, mixing=mixing)
     os.makedirs(out, exist_ok=True)
     rows, runs = [], {s.name: [] for s in specs}
     for seed in range(seeds):
@@ -133,7 +135,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/ball
             if figures and seed == 0:
                 _figures(out, spec.name, model, states, actions, evaluation)
     summary = _summarise(specs, runs)
-    report = {"preset": preset, "seeds": seeds, "rnode": rnode, "runs": rows, "summary": summary,
+    report = {"preset": preset, "seeds": seeds, "rnode": rnode, "mixing": mixing, "runs": rows, "summary": summary,
               "specs": [asdict(s) for s in specs]}
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(report, f, indent=2, default=str)

@@ -10,7 +10,7 @@ import torch
 
 import cgp_gpytorch as cg
 
-__all__ = ["ModelSpec", "train_policy", "MODEL_CLASSES"]
+__all__ = ["ModelSpec", "train_policy", "MODEL_CLASSES", "with_model_options"]
 
 MODEL_CLASSES = {
     "GP": cg.ExactGPPolicy,
@@ -32,6 +32,26 @@ class ModelSpec:
     def __post_init__(self):
         if self.kind not in MODEL_CLASSES:
             raise ValueError(f"`kind` must be one of {sorted(MODEL_CLASSES)}, got {self.kind!r}.")
+
+
+def with_model_options(specs, *, rnode: float | None = None, mixing: str | None = None) -> list[ModelSpec]:
+    """``specs`` with command-line model options added to the constructor arguments that take
+    them: ``rnode`` (λ >= 0) for the flow models, ``mixing`` (``"constant"``/``"state"``) for the
+    OMGP-based models. ``None`` leaves a spec as it is."""
+    if rnode is not None and (isinstance(rnode, bool) or not isinstance(rnode, (int, float)) or rnode < 0):
+        raise ValueError(f"`rnode` must be None or a float >= 0, got {rnode!r}.")
+    if mixing is not None and mixing not in ("constant", "state"):
+        raise ValueError(f"`mixing` must be None, 'constant' or 'state', got {mixing!r}.")
+    out = []
+    for spec in specs:
+        extra = {}
+        if rnode is not None and spec.kind in ("NGGP", "CGP-Flow"):
+            extra["rnode"] = float(rnode)
+        if mixing is not None and spec.kind in ("OMGP", "CGP-Flow"):
+            extra["mixing"] = mixing
+        out.append(ModelSpec(spec.name, spec.kind, {**spec.model_kwargs, **extra}, spec.fit_kwargs)
+                   if extra else spec)
+    return out
 
 
 def train_policy(spec: ModelSpec, states, actions, *, seed: int, progress: bool = True,

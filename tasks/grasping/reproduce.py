@@ -63,6 +63,7 @@ from ..evaluation import (
     chi2_test,
     mean_and_spread,
     wilson_interval,
+    with_model_options,
 )
 from .dataset import make_dataset, sample_states, save_dataset
 from .env import ACTION_HIGH, ACTION_LOW
@@ -169,7 +170,7 @@ def _check_count(name: str, value, minimum: int = 1) -> int:
     return int(value)
 
 
-def _select_specs(preset: str, models, batch_size, rnode) -> list[ModelSpec]:
+def _select_specs(preset: str, models, batch_size, rnode, mixing=None) -> list[ModelSpec]:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     specs = list(PRESETS[preset]["models"])
@@ -184,12 +185,7 @@ def _select_specs(preset: str, models, batch_size, rnode) -> list[ModelSpec]:
     if batch_size is not None:
         size = _check_count("batch_size", batch_size, minimum=0)
         specs = [_with_batch(s, size) for s in specs]
-    if rnode is not None:
-        if isinstance(rnode, bool) or not isinstance(rnode, (int, float)) or rnode < 0:
-            raise ValueError(f"`rnode` must be None or a float >= 0, got {rnode!r}.")
-        specs = [replace(s, model_kwargs={**s.model_kwargs, "rnode": float(rnode)})
-                 if s.kind in ("NGGP", "CGP-Flow") else s for s in specs]
-    return specs
+    return with_model_options(specs, rnode=rnode, mixing=mixing)
 
 
 def _with_batch(spec: ModelSpec, size: int) -> ModelSpec:
@@ -295,8 +291,8 @@ def _job(job: dict) -> dict:
 def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/grasping",
               models: list[str] | None = None, batch_size: int | None = None,
               executions: int | None = None, scaling: str | None = None,
-              rnode: float | None = None, workers: int = 0, progress: bool = True,
-              figures: bool = True) -> dict:
+              rnode: float | None = None, mixing: str | None = None, workers: int = 0,
+              progress: bool = True, figures: bool = True) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
     demonstrations and ``fig14_grasps.png`` under ``out``; print the table.
 
@@ -311,12 +307,14 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :param scaling: override the units the models learn in: ``"task"`` or ``"standardize"``
         (see :mod:`tasks.grasping.policy`).
     :param rnode: RNODE weight for the flow models.
+    :param mixing: ``"constant"`` or ``"state"`` mixing weights for the OMGP-based models
+        (``None``: the preset's, constant).
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
     :returns: the report written to ``results.json``.
     """
-    specs = _select_specs(preset, models, batch_size, rnode)
+    specs = _select_specs(preset, models, batch_size, rnode, mixing)
     seeds = _check_count("seeds", seeds)
     config = dict(PRESETS[preset])
     if executions is not None:
@@ -353,6 +351,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     rows = [r["run"] for r in results]
     summary = _summarise(specs, rows)
     report = {"preset": preset, "seeds": seeds, "batch_size": batch_size, "rnode": rnode,
+              "mixing": mixing,
               "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),

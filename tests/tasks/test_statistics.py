@@ -86,3 +86,20 @@ def test_mean_and_spread():
 def test_bad_arguments(call, name):
     with pytest.raises(ValueError, match=name):
         call()
+
+
+def test_with_model_options_sets_the_right_kinds():
+    from tasks.evaluation import ModelSpec, with_model_options
+
+    specs = [ModelSpec("GP", "GP"), ModelSpec("OMGP", "OMGP", {"num_modes": 3}),
+             ModelSpec("NGGP", "NGGP"), ModelSpec("CGP", "CGP-Flow", {"num_modes": 2})]
+    out = with_model_options(specs, rnode=0.1, mixing="state")
+    assert out[0] is specs[0]
+    assert out[1].model_kwargs == {"num_modes": 3, "mixing": "state"}
+    assert out[2].model_kwargs == {"rnode": 0.1}
+    assert out[3].model_kwargs == {"num_modes": 2, "rnode": 0.1, "mixing": "state"}
+    assert with_model_options(specs) == specs
+    with pytest.raises(ValueError, match="mixing"):
+        with_model_options(specs, mixing="gated")
+    with pytest.raises(ValueError, match="rnode"):
+        with_model_options(specs, rnode=-1.0)
