@@ -133,5 +133,17 @@ class OMGPBase(Module):
         variational = {id(p) for p in self.strategy.base_strategy._variational_distribution.parameters()}
         return [p for p in self.parameters() if p.requires_grad and id(p) not in variational]
 
+    @torch.no_grad()
+    def mixing_matrix(self, x: torch.Tensor) -> torch.Tensor:
+        """Π at standardised inputs ``x`` ``[n, Dx]``: ``[n, M]`` (constant rows without a gate)."""
+        return self.strategy.mixing_matrix(x).expand(x.shape[0], -1)
+
+    @torch.no_grad()
+    def average_mixing_weights(self, x: torch.Tensor) -> torch.Tensor:
+        """Π ``[M]``: the constant weights, or the gate's averaged over ``x`` ``[n, Dx]``."""
+        if self.strategy.gating is None:
+            return self.strategy.mixing_weights
+        return self.strategy.mixing_matrix(x).mean(0)
+
     def latent(self, x: torch.Tensor) -> MixtureOfGPs:
         return MixtureOfGPs(self.strategy.predictive(x), self.strategy.mixing_matrix(x))

@@ -83,17 +83,12 @@ class SparseOMGP(PolicyModel):
     def mixing_weights(self) -> torch.Tensor:
         """Π: ``[M]`` (with ``mixing="state"``: the gate's weights averaged over the training
         states; :meth:`mixing_matrix` gives them per state)."""
-        strategy = self.base.strategy
-        if strategy.gating is None:
-            return strategy.mixing_weights
-        with torch.no_grad():
-            return strategy.mixing_matrix(self.train_inputs).mean(0)
+        return self.base.average_mixing_weights(self.train_inputs)
 
     def mixing_matrix(self, x) -> torch.Tensor:
         """Π at user-unit states ``x`` ``[n, Dx]``: ``[n, M]``."""
         x = self._check_x(x)
-        with torch.no_grad():
-            return self.base.strategy.mixing_matrix(self.x_transform(x)).expand(x.shape[0], -1)
+        return self.base.mixing_matrix(self.x_transform(x))
 
     def e_step(self, *, max_iters: int = 100, tol: float = 1e-6) -> list[float]:
         return self.base.e_step(self.train_inputs, self.train_targets, max_iters=max_iters, tol=tol)
