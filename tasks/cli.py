@@ -62,7 +62,8 @@ def _reproduce(args) -> int:
 
         reproduce_grasping(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
                            batch_size=args.batch_size, executions=args.executions,
-                           rnode=args.rnode, mixing=args.mixing, progress=not args.quiet)
+                           rnode=args.rnode, mixing=args.mixing, rounds=args.rounds,
+                           progress=not args.quiet)
         return 0
     from tasks.ball_shooting.reproduce import reproduce
 
@@ -95,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--batch-size", type=int, default=None,
                         help="grasping: M-step mini-batch size (0 = full batch)")
     shared.add_argument("--executions", type=int, default=None, help="grasping: test executions per model")
+    shared.add_argument("--rounds", type=int, default=None, help="grasping: EM rounds of the OMGP-based models")
     swipe = rep.add_argument_group("object-swiping study")
     swipe.add_argument("--trainings", type=int, default=None, help="trainings per cell (default: the preset's)")
     swipe.add_argument("--workers", type=int, default=None, help="parallel processes (0 = serial)")

@@ -170,7 +170,7 @@ def _check_count(name: str, value, minimum: int = 1) -> int:
     return int(value)
 
 
-def _select_specs(preset: str, models, batch_size, rnode, mixing=None) -> list[ModelSpec]:
+def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=None) -> list[ModelSpec]:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     specs = list(PRESETS[preset]["models"])
@@ -185,6 +185,10 @@ def _select_specs(preset: str, models, batch_size, rnode, mixing=None) -> list[M
     if batch_size is not None:
         size = _check_count("batch_size", batch_size, minimum=0)
         specs = [_with_batch(s, size) for s in specs]
+    if rounds is not None:
+        count = _check_count("rounds", rounds)
+        specs = [replace(s, fit_kwargs={**s.fit_kwargs, "rounds": count})
+                 if MODEL_CLASSES[s.kind].training_procedure == "em" else s for s in specs]
     return with_model_options(specs, rnode=rnode, mixing=mixing)
 
 
@@ -291,8 +295,9 @@ def _job(job: dict) -> dict:
 def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/grasping",
               models: list[str] | None = None, batch_size: int | None = None,
               executions: int | None = None, scaling: str | None = None,
-              rnode: float | None = None, mixing: str | None = None, workers: int = 0,
-              progress: bool = True, figures: bool = True) -> dict:
+              rnode: float | None = None, mixing: str | None = None,
+              rounds: int | None = None, workers: int = 0, progress: bool = True,
+              figures: bool = True) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
     demonstrations and ``fig14_grasps.png`` under ``out``; print the table.
 
@@ -309,12 +314,13 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :param rnode: RNODE weight for the flow models.
     :param mixing: ``"constant"`` or ``"state"`` mixing weights for the OMGP-based models
         (``None``: the preset's, constant).
+    :param rounds: EM rounds of the OMGP-based models (``None``: the preset's).
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
     :returns: the report written to ``results.json``.
     """
-    specs = _select_specs(preset, models, batch_size, rnode, mixing)
+    specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds)
     seeds = _check_count("seeds", seeds)
     config = dict(PRESETS[preset])
     if executions is not None:
@@ -351,7 +357,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     rows = [r["run"] for r in results]
     summary = _summarise(specs, rows)
     report = {"preset": preset, "seeds": seeds, "batch_size": batch_size, "rnode": rnode,
-              "mixing": mixing,
+              "mixing": mixing, "rounds": rounds,
               "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),

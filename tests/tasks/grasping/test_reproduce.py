@@ -136,3 +136,17 @@ def test_parallel_workers_give_the_serial_counts(tmp_path):
                              for r in csv.DictReader(f)])
 
     np.testing.assert_allclose(actions("serial"), actions("parallel"), atol=1e-3)
+
+
+def test_rounds_and_mixing_overrides():
+    from tasks.grasping.reproduce import _select_specs
+
+    specs = _select_specs("quick", ["OMGP (M=4)", "NGGP", "CGP-Flow (M=3)"], None, None, "state", 7)
+    by_name = {s.name: s for s in specs}
+    assert by_name["OMGP (M=4)"].fit_kwargs["rounds"] == 7
+    assert by_name["CGP-Flow (M=3)"].fit_kwargs["rounds"] == 7
+    assert "rounds" not in by_name["NGGP"].fit_kwargs
+    assert by_name["CGP-Flow (M=3)"].model_kwargs["mixing"] == "state"
+    assert "mixing" not in by_name["NGGP"].model_kwargs
+    with pytest.raises(ValueError, match="rounds"):
+        _select_specs("quick", None, None, None, None, 0)
