@@ -63,7 +63,7 @@ def _reproduce(args) -> int:
         reproduce_grasping(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
                            batch_size=args.batch_size, executions=args.executions,
                            rnode=args.rnode, mixing=args.mixing, rounds=args.rounds,
-                           progress=not args.quiet)
+                           workers=args.workers or 0, progress=not args.quiet)
         return 0
     from tasks.ball_shooting.reproduce import reproduce
 
@@ -99,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--rounds", type=int, default=None, help="grasping: EM rounds of the OMGP-based models")
     swipe = rep.add_argument_group("object-swiping study")
     swipe.add_argument("--trainings", type=int, default=None, help="trainings per cell (default: the preset's)")
-    swipe.add_argument("--workers", type=int, default=None, help="parallel processes (0 = serial)")
+    swipe.add_argument("--workers", type=int, default=None,
+                       help="parallel processes (0 = serial); also grasping's (model, seed) trainings")
     swipe.add_argument("--ray", default=None, help="address of an existing Ray cluster")
     swipe.add_argument("--context", default="spawn", choices=["spawn", "forkserver"])
     swipe.add_argument("--encoding", default="mask", choices=["mask", "one_hot", "index"],
