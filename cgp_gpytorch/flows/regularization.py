@@ -28,11 +28,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .solvers import _rms  # the root mean square that both norms (and dopri5's default) use
+
 __all__ = ["RNODE", "CoreStateNorm", "CoreColumnsNorm"]
 
 
-def _rms(x: Tensor) -> Tensor:
-    return x.abs().pow(2).mean().sqrt()
 
 
 @dataclass(frozen=True)

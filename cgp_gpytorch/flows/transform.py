@@ -65,10 +65,6 @@ def _check_positive(value, name: str) -> float:
     return value
 
 
-def _rms_norm(x: Tensor) -> Tensor:
-    return x.pow(2).mean().sqrt()
-
-
 class ConditionalODEFlow(nn.Module):
     """Invertible conditional CNF :math:`l \\mapsto y` with its log-determinant.
 
@@ -98,8 +94,8 @@ class ConditionalODEFlow(nn.Module):
         end-point integrators of :mod:`cgp_gpytorch.flows.solvers` — the same method and step-size
         controller as torchdiffeq, without its interpolation and tuple bookkeeping (measured here:
         the same NFE, about 1.1x faster per training solve and 2-3x per one-state sample; it also
-        never steps past the end time, which torchdiffeq sometimes does by several units) — and everything else with
-        torchdiffeq; ``"torchdiffeq"`` always uses torchdiffeq.
+        never steps past the end time, which torchdiffeq sometimes does by several units) — and
+        everything else with torchdiffeq; ``"torchdiffeq"`` always uses torchdiffeq.
 
     Attributes: ``dynamics``, ``odefunc`` (:class:`CNFODEFunc`), ``nfe_forward``,
     ``nfe_backward`` (see :class:`CNFODEFunc` for what they count).
@@ -397,11 +393,13 @@ class ConditionalODEFlow(nn.Module):
         )
 
     def _integrate_flat(self, f, y0: Tensor, t0: float, t1: float, rtol: float, atol: float,
-                        norm) -> Tensor:
-        """End point of ``dy/dt = f(t, y)`` by the built-in integrator of ``self.method``."""
+                        norm=None) -> Tensor:
+        """End point of ``dy/dt = f(t, y)`` by the built-in integrator of ``self.method``
+        (``norm``: dopri5's error norm, default the RMS over the whole state)."""
         if self.method == "dopri5":
-            return dopri5(f, y0, t0, t1, rtol=rtol, atol=atol, norm=norm,
-                          max_num_steps=self.max_num_steps)
+            extra = {} if norm is None else {"norm": norm}
+            return dopri5(f, y0, t0, t1, rtol=rtol, atol=atol, max_num_steps=self.max_num_steps,
+                          **extra)
         return rk4(f, y0, t0, t1, step_size=self.step_size)
 
     def _failure(self, err: Exception, direction: str, rtol: float, atol: float) -> SolverError:
@@ -498,7 +496,7 @@ class ConditionalODEFlow(nn.Module):
 
         try:
             if self._uses_builtin():
-                z = self._integrate_flat(func, x, 0.0, self.t1, rtol, atol, _rms_norm)
+                z = self._integrate_flat(func, x, 0.0, self.t1, rtol, atol)
             else:
                 t = torch.tensor([0.0, self.t1], dtype=x.dtype, device=x.device)
                 options = ({"max_num_steps": self.max_num_steps}

@@ -24,7 +24,7 @@ from ..variational import _omgp_math as om
 from ..variational.gating import make_gating
 from ._kernels import default_kernel
 
-__all__ = ["OMGPComponents", "OMGPBase"]
+__all__ = ["OMGPComponents", "OMGPBase", "OMGPAssignments"]
 
 INITIALISATIONS = ("sequential", "uniform", "random")
 INIT_LENGTHSCALE_FACTOR = 2.0
@@ -147,3 +147,22 @@ class OMGPBase(Module):
 
     def latent(self, x: torch.Tensor) -> MixtureOfGPs:
         return MixtureOfGPs(self.strategy.predictive(x), self.strategy.mixing_matrix(x))
+
+
+class OMGPAssignments:
+    """The assignment accessors of a policy model with an OMGP ``base`` (SparseOMGP, CGPFlow)."""
+
+    @property
+    def responsibilities(self) -> torch.Tensor:
+        """q(Z): ``[N, M]``, rows sum to one."""
+        return self.base.strategy.responsibilities
+
+    @property
+    def mixing_weights(self) -> torch.Tensor:
+        """Π: ``[M]`` (with ``mixing="state"``: the gate's weights averaged over the training
+        states; :meth:`mixing_matrix` gives them per state)."""
+        return self.base.average_mixing_weights(self.train_inputs)
+
+    def mixing_matrix(self, x) -> torch.Tensor:
+        """Π at user-unit states ``x`` ``[n, Dx]``: ``[n, M]``."""
+        return self.base.mixing_matrix(self.x_transform(self._check_x(x)))

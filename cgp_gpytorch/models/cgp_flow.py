@@ -10,14 +10,14 @@ from .._validation import check_positive_float
 from ..distributions import MixtureOfGPs
 from ..likelihoods import FlowLikelihood
 from ._flow_head import FlowHead, flow_arguments
-from ._omgp_base import OMGPBase
+from ._omgp_base import OMGPAssignments, OMGPBase
 from .base import PolicyModel
 from .omgp import omgp_base_arguments
 
 __all__ = ["CGPFlow"]
 
 
-class CGPFlow(PolicyModel):
+class CGPFlow(OMGPAssignments, PolicyModel):
     r"""CGP-Flow policy: latents :math:`\mathbf L = \phi^{-1}(\mathbf Y; h(\mathbf X))` follow a
     sparse OMGP with M components.
 
@@ -91,22 +91,6 @@ class CGPFlow(PolicyModel):
         with torch.no_grad():
             latents, _ = self.head.inverse(self.train_targets, self.train_x)
         self.base.initialize(self.train_inputs, latents, init, seed=self.seed)
-
-    @property
-    def responsibilities(self) -> torch.Tensor:
-        """q(Z): ``[N, M]``."""
-        return self.base.strategy.responsibilities
-
-    @property
-    def mixing_weights(self) -> torch.Tensor:
-        """Π: ``[M]`` (with ``mixing="state"``: the gate's weights averaged over the training
-        states; :meth:`mixing_matrix` gives them per state)."""
-        return self.base.average_mixing_weights(self.train_inputs)
-
-    def mixing_matrix(self, x) -> torch.Tensor:
-        """Π at user-unit states ``x`` ``[n, Dx]``: ``[n, M]``."""
-        x = self._check_x(x)
-        return self.base.mixing_matrix(self.x_transform(x))
 
     @torch.no_grad()
     def e_step(self, *, max_iters: int = 100, tol: float = 1e-6) -> list[float]:

@@ -6,13 +6,13 @@ import torch
 
 from .._validation import check_positive_float, check_positive_int
 from ..distributions import MixtureOfGPs
-from ._omgp_base import INITIALISATIONS, OMGPBase
+from ._omgp_base import INITIALISATIONS, OMGPAssignments, OMGPBase
 from .base import PolicyModel
 
 __all__ = ["SparseOMGP"]
 
 
-class SparseOMGP(PolicyModel):
+class SparseOMGP(OMGPAssignments, PolicyModel):
     r"""Sparse OMGP policy: M sparse GPs over the state, each demonstration owned by one of them.
 
     The predictive is the Gaussian mixture of the paper's Eq. (B.4). Trained by the EM-like loop:
@@ -73,22 +73,6 @@ class SparseOMGP(PolicyModel):
     @property
     def likelihood(self):
         return self.base.likelihood
-
-    @property
-    def responsibilities(self) -> torch.Tensor:
-        """q(Z): ``[N, M]``, rows sum to one."""
-        return self.base.strategy.responsibilities
-
-    @property
-    def mixing_weights(self) -> torch.Tensor:
-        """Π: ``[M]`` (with ``mixing="state"``: the gate's weights averaged over the training
-        states; :meth:`mixing_matrix` gives them per state)."""
-        return self.base.average_mixing_weights(self.train_inputs)
-
-    def mixing_matrix(self, x) -> torch.Tensor:
-        """Π at user-unit states ``x`` ``[n, Dx]``: ``[n, M]``."""
-        x = self._check_x(x)
-        return self.base.mixing_matrix(self.x_transform(x))
 
     def e_step(self, *, max_iters: int = 100, tol: float = 1e-6) -> list[float]:
         return self.base.e_step(self.train_inputs, self.train_targets, max_iters=max_iters, tol=tol)

@@ -124,23 +124,13 @@ def candidate_grasps(state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return grasps, yaw_ok, dist
 
 
-def _check_radius(value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"exclusion_radius_cm must be a number, got {value!r}") from None
-    if not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"exclusion_radius_cm must be finite and >= 0, got {value!r}")
-    return v
-
-
 def modes(state, exclusion_radius_cm: float = EXCLUSION_RADIUS_CM, *, return_legs: bool = False):
     """The noise-free candidate grasps the expert chooses from at ``state``.
 
     :returns: ``[M, 4]`` grasps (x, y, z cm; yaw deg) in leg order, M in 1..4; with
         ``return_legs`` also their leg indices ``[M]``.
     """
-    t = _check_radius(exclusion_radius_cm)
+    t = check_nonnegative("exclusion_radius_cm", exclusion_radius_cm)
     grasps, yaw_ok, dist = candidate_grasps(state)
     keep = yaw_ok & (dist >= t)
     legs = np.nonzero(keep)[0]
@@ -162,7 +152,7 @@ def mode_count_probabilities(exclusion_radius_cm: float = EXCLUSION_RADIUS_CM) -
     fraction ``p_both`` of chair rotations; the obstacle removes one leg with probability
     ``w / 90`` (both pairs) or ``w / 180`` (one pair), w = the window width in degrees (< 90).
     """
-    t = _check_radius(exclusion_radius_cm)
+    t = check_nonnegative("exclusion_radius_cm", exclusion_radius_cm)
     lo, hi = CHAIR_ROT_RANGE_DEG
     y = YAW_LIMIT_DEG
     # legs 0/2 need yaw c - 45, legs 1/3 need c + 45 (c in [-45, 45))
@@ -199,7 +189,7 @@ class Expert:
         noise_yaw_deg: float = 1.0,
         seed: int | None = None,
     ):
-        self.exclusion_radius_cm = _check_radius(exclusion_radius_cm)
+        self.exclusion_radius_cm = check_nonnegative("exclusion_radius_cm", exclusion_radius_cm)
         self.noise_xy_cm = check_nonnegative("noise_xy_cm", noise_xy_cm)
         self.noise_z_cm = check_nonnegative("noise_z_cm", noise_z_cm)
         self.noise_yaw_deg = check_nonnegative("noise_yaw_deg", noise_yaw_deg)

@@ -26,6 +26,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..checks import check_nonnegative
+
 __all__ = [
     "N_OBJECTS",
     "N_SUBSETS",
@@ -42,19 +44,9 @@ ENCODINGS = {"mask": N_OBJECTS, "one_hot": N_SUBSETS, "index": 1}
 _BITS = 2 ** np.arange(N_OBJECTS)
 
 
-def _check_threshold(threshold_cm) -> float:
-    try:
-        t = float(threshold_cm)
-    except (TypeError, ValueError):
-        raise ValueError(f"threshold_cm must be a number, got {threshold_cm!r}") from None
-    if not (np.isfinite(t) and t >= 0):
-        raise ValueError(f"threshold_cm must be finite and >= 0, got {threshold_cm!r}")
-    return t
-
-
 def remaining_mask(states, threshold_cm: float = 1e-3) -> torch.Tensor:
     """Bool ``[..., 5]``: which objects of ``states`` (``[..., 10]``, tensor or array) remain."""
-    t = _check_threshold(threshold_cm)
+    t = check_nonnegative("threshold_cm", threshold_cm)
     s = torch.as_tensor(states)
     if s.ndim == 0 or s.shape[-1] != 2 * N_OBJECTS:
         raise ValueError(f"states must have shape [..., 10], got {tuple(s.shape)}")
@@ -113,7 +105,7 @@ class RemainingObjectsCondition(torch.nn.Module):
         if encoding not in ENCODINGS:
             raise ValueError(f"encoding must be one of {sorted(ENCODINGS)}, got {encoding!r}")
         self.encoding = encoding
-        self.threshold_cm = _check_threshold(threshold_cm)
+        self.threshold_cm = check_nonnegative("threshold_cm", threshold_cm)
         self.out_dim = ENCODINGS[encoding]
         self.register_buffer("_bits", torch.as_tensor(_BITS, dtype=torch.int64), persistent=False)
 

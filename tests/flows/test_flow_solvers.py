@@ -34,7 +34,8 @@ def test_dopri5_reaches_the_closed_form_to_tolerance(t0, t1, tol):
     target = y0 * _exact(torch.ones(1, 3, dtype=torch.float64), rate, t1)
     err = ((y - target).abs() / (tol + tol * target.abs())).max()
     assert err < 50  # global error a small multiple of the local tolerance
-    assert err > 0 or tol < 1e-6  # not trivially exact
+    loose = dopri5(_linear(rate), start, t0, t1, rtol=1e-2, atol=1e-2)
+    assert (loose - target).abs().max() > (y - target).abs().max()  # tolerance controls the error
 
 
 def test_dopri5_needs_about_as_many_evaluations_as_torchdiffeq():
