@@ -79,9 +79,10 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
 
     def objective(self, batch: torch.Tensor | None = None) -> torch.Tensor:
         """J_base on the training data (the collapsed bound; see ``OMGPBase.bound`` for ``batch``)."""
-        x, y = self.train_inputs, self.train_targets
-        if batch is not None:
-            x, y = x[batch], y[batch]
+        if batch is None:
+            x, y = self.train_inputs, self.train_targets
+        else:
+            x, y = self.x_transform(self.train_x[batch]), self.y_transform(self.train_y[batch])
         return self.base.bound(x, y, batch=batch)
 
     def parameter_groups(self, lr: float) -> list[dict]:

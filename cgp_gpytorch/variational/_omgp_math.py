@@ -47,8 +47,11 @@ from dataclasses import dataclass
 import torch
 
 from .._linalg import psd_cholesky
+from ._collapsed_core import collapsed_core, whitened_data_core
+from ._rbf_statistics import rbf_weighted_statistics
 
-__all__ = ["KernelTerms", "kernel_terms", "kernel_matrices", "posterior_terms", "collapsed_bound",
+__all__ = ["KernelTerms", "kernel_terms", "kernel_matrices", "weighted_statistics", "posterior_terms",
+           "collapsed_bound", "uncollapsed_data_term",
            "predictive_moments", "whitened_kl",
            "expected_log_likelihood", "assignment_kl"]
 
@@ -154,39 +157,82 @@ def kernel_matrices(kernel, inducing_points: torch.Tensor, x: torch.Tensor):
             kernel(xb, diag=True))
 
 
-def collapsed_bound(k_uu: torch.Tensor, k_uf: torch.Tensor, k_ff_diag: torch.Tensor,
-                    responsibilities: torch.Tensor, mixing_weights: torch.Tensor, y: torch.Tensor,
-                    noise: torch.Tensor, jitter: float) -> torch.Tensor:
+def weighted_statistics(kernel, inducing_points: torch.Tensor, x: torch.Tensor,
+                        responsibilities: torch.Tensor, y: torch.Tensor):
+    r"""What the collapsed bound needs of a batch-[M] kernel: ``K_uu`` ``[M, P, P]``,
+    :math:`\mathbf K_{\bar XX}\mathrm{diag}(\mathbf r_m)\mathbf K_{X\bar X}` ``[M, P, P]``,
+    :math:`\mathbf K_{\bar XX}\mathrm{diag}(\mathbf r_m)\mathbf Y` ``[M, P, D]`` and
+    ``diag K_ff`` ``[M, N]``, for responsibilities ``[N, M]`` and targets ``[N, D]``.
+
+    The default scaled RBF goes through the fused statistics of :mod:`._rbf_statistics` (same
+    values, hand-written backward: the M-step's hot path); any other kernel through autograd."""
+    hyper = scaled_rbf_hyperparameters(kernel)
+    r = responsibilities.mT  # [M, N]
+    if hyper is not None:
+        lengthscale, outputscale = hyper
+        k_uu = scaled_rbf(lengthscale, outputscale, inducing_points, inducing_points)
+        stat, c = rbf_weighted_statistics(lengthscale, outputscale, inducing_points, x, r, y)
+        k_ff_diag = outputscale.unsqueeze(-1).expand(outputscale.shape[0], x.shape[-2])
+        return k_uu, stat, c, k_ff_diag
+    k_uu, k_uf, k_ff_diag = kernel_matrices(kernel, inducing_points, x)
+    kr = k_uf * r.unsqueeze(-2)
+    return k_uu, kr @ k_uf.mT, kr @ y, k_ff_diag
+
+
+def collapsed_bound(k_uu: torch.Tensor, weighted_cov: torch.Tensor, weighted_targets: torch.Tensor,
+                    k_ff_diag: torch.Tensor, responsibilities: torch.Tensor,
+                    mixing_weights: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
+                    jitter: float) -> torch.Tensor:
     r"""The collapsed sparse OMGP bound :math:`J^*` (a scalar); see the module docstring.
 
-    Evaluated through the unwhitened statistics :math:`\mathbf S_m = \mathbf K_{\bar XX}\mathbf B_m
-    \mathbf K_{X\bar X}` ``[M, P, P]`` and :math:`\mathbf c_m = \mathbf K_{\bar XX}\mathbf B_m\mathbf Y`
-    ``[M, P, D]``, which needs no ``[P, N]`` triangular solve (the M-step's hot path):
-    :math:`\log|\tilde{\mathbf Q}| = \log|\mathbf K + \mathbf S| - \log|\mathbf K|`,
+    Takes the statistics of :func:`weighted_statistics` (``weighted_cov`` =
+    :math:`\mathbf K_{\bar XX}\mathrm{diag}(\mathbf r_m)\mathbf K_{X\bar X}`, ``weighted_targets`` =
+    :math:`\mathbf K_{\bar XX}\mathrm{diag}(\mathbf r_m)\mathbf Y`) and works in the unwhitened
+    :math:`\mathbf S_m = \mathbf K_{\bar XX}\mathbf B_m\mathbf K_{X\bar X}` and
+    :math:`\mathbf c_m = \mathbf K_{\bar XX}\mathbf B_m\mathbf Y`, which needs no ``[P, N]``
+    triangular solve: :math:`\log|\tilde{\mathbf Q}| = \log|\mathbf K + \mathbf S| - \log|\mathbf K|`,
     :math:`\|\mathbf v\|^2 = \mathbf c^\top(\mathbf K + \mathbf S)^{-1}\mathbf c` and
     :math:`\sum_n B_n\lambda_n = \sum_n B_n k_{nn} - \operatorname{tr}(\mathbf K^{-1}\mathbf S)`.
     """
     d = y.shape[-1]
     r = responsibilities
-    k_uu = k_uu + jitter * torch.eye(k_uu.shape[-1], dtype=k_uu.dtype, device=k_uu.device)
-    chol_uu = psd_cholesky(k_uu, jitter=0.0, what="The inducing-point covariance K_uu")
     b = r.mT / noise  # [M, N]
-    # S = W Wᵀ with W = K_uf B^½: one [M, P, N] product instead of K_uf B and K_uf, so the
-    # backward pass reaches K_uf along one path (B^½ = r^½ / σ, finite-gradient at r = 0)
-    sqrt_b = r.mT.sqrt() / noise.sqrt()  # [M, N]
-    w = k_uf * sqrt_b.unsqueeze(-2)  # [M, P, N]
-    stat = w @ w.mT  # [M, P, P]
-    # L Lᵀ rather than k_uu: if the factorisation had to add jitter, Q must see the same jitter
-    chol_q = psd_cholesky(chol_uu @ chol_uu.mT + stat, jitter=0.0, what="K_uu + K_uf B K_fu")
-    v = torch.linalg.solve_triangular(chol_q, w @ (sqrt_b.unsqueeze(-1) * y), upper=False)
-    log_det = (chol_q.diagonal(dim1=-2, dim2=-1).log().sum()
-               - chol_uu.diagonal(dim1=-2, dim2=-1).log().sum())
-    trace = (b * k_ff_diag).sum() - torch.cholesky_solve(stat, chol_uu).diagonal(
-        dim1=-2, dim2=-1).sum()
-    fit = (b * y.square().sum(-1)).sum() - v.square().sum()
+    log_det, quad, tr_k_inv_s = collapsed_core(k_uu, weighted_cov / noise, weighted_targets / noise,
+                                               jitter).unbind()
+    fit = (b * y.square().sum(-1)).sum() - quad
+    trace = (b * k_ff_diag).sum() - tr_k_inv_s
     normaliser = r.sum() * torch.log(2 * math.pi * noise)
-    return (-d * log_det - 0.5 * d * normaliser - 0.5 * fit - 0.5 * d * trace
+    return (-0.5 * d * log_det - 0.5 * d * normaliser - 0.5 * fit - 0.5 * d * trace
             - assignment_kl(r, mixing_weights)).reshape(())
+
+
+def uncollapsed_data_term(k_uu: torch.Tensor, weighted_cov: torch.Tensor,
+                          weighted_targets: torch.Tensor, k_ff_diag: torch.Tensor,
+                          responsibilities: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
+                          whitened_mean: torch.Tensor, whitened_chol: torch.Tensor,
+                          jitter: float) -> torch.Tensor:
+    r""":math:`\sum_{nm} r_{nm}\,\mathbb E_{q(f^{(m)}_n)}\log\mathcal N(\mathbf y_n\mid\mathbf f^{(m)}_n,
+    \sigma^2\mathbf I)` (a scalar) for a fixed whitened q(f̄) (mean ``[M, P, D]``, covariance
+    Cholesky ``[M, P, P]``), from the statistics of :func:`weighted_statistics`.
+
+    With :math:`\tilde{\mathbf S} = \mathbf L^{-1}\mathbf K_{\bar XX}\mathbf R\mathbf K_{X\bar X}\mathbf L^{-\top}`
+    and :math:`\tilde{\mathbf c} = \mathbf L^{-1}\mathbf K_{\bar XX}\mathbf R\mathbf Y` per component,
+    the per-point moments of :func:`predictive_moments` sum to
+    :math:`\sum_n r_n\|\mathbf y_n - \mathbf m^\top\tilde{\mathbf a}_n\|^2 = \sum_n r_n\|\mathbf y_n\|^2
+    - 2\operatorname{tr}(\mathbf m^\top\tilde{\mathbf c}) + \operatorname{tr}(\mathbf m^\top\tilde{\mathbf S}\mathbf m)` and
+    :math:`\sum_n r_n v_n = \sum_n r_n k_{nn} - \operatorname{tr}\tilde{\mathbf S}
+    + \operatorname{tr}(\mathbf C^\top\tilde{\mathbf S}\mathbf C)`, so a mini-batch costs the
+    ``[M, P, B]`` kernel and two products, not a ``[P, B]`` triangular solve per component
+    (the ``[P, P]`` algebra and its backward are :func:`._collapsed_core.whitened_data_core`).
+    """
+    d = y.shape[-1]
+    r = responsibilities
+    coupled_residual, coupled_variance = whitened_data_core(
+        k_uu, weighted_cov, weighted_targets, whitened_mean, whitened_chol, jitter).unbind()
+    residual = (r * y.square().sum(-1, keepdim=True)).sum() + coupled_residual
+    variance = (r.mT * k_ff_diag).sum() + coupled_variance
+    return (-0.5 * d * r.sum() * torch.log(2 * math.pi * noise)
+            - 0.5 * (residual + d * variance) / noise).reshape(())
 
 
 def predictive_moments(kt: KernelTerms, whitened_mean: torch.Tensor, whitened_chol: torch.Tensor

@@ -10,6 +10,7 @@ from linear_operator.operators import DiagLinearOperator
 
 from .. import settings
 from .._validation import check_positive_int
+from .._linalg import flush_negligible
 from . import _omgp_math as om
 
 __all__ = ["OMGPVariationalStrategy"]
@@ -159,9 +160,10 @@ class OMGPVariationalStrategy(Module):
 
     def collapsed_bound(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """:math:`J^*` with q(f̄) at its optimum for the current q(Z) (the M-step objective)."""
-        k_uu, k_uf, k_ff_diag = om.kernel_matrices(self.model.covar_module, self.inducing_points, x)
-        return om.collapsed_bound(k_uu, k_uf, k_ff_diag, self.responsibilities,
-                                  self.mixing_matrix(x), y, noise, self.jitter)
+        stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x,
+                                       self.responsibilities, y)
+        return om.collapsed_bound(*stats, self.responsibilities, self.mixing_matrix(x), y, noise,
+                                  self.jitter)
 
     def elbo(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
              batch: torch.Tensor | None = None) -> torch.Tensor:
@@ -172,16 +174,19 @@ class OMGPVariationalStrategy(Module):
         :math:`\frac NB\sum_{n\in b}\big[\sum_m r_{nm}\,\mathbb E\log\mathcal N - \mathrm{KL}(q(z_n)\|p(z_n))\big]
         - \mathrm{KL}(q(\bar f)\|p(\bar f))`. (The collapsed bound couples all points and cannot
         be mini-batched; this one is a sum over points for a fixed whitened q(f̄).)
+
+        q(f̄) enters as a constant (detached): the E-step sets it in closed form and the M-step
+        does not optimise it, so its gradient would be wasted work.
         """
         r = self.responsibilities
         scale = 1.0
         if batch is not None:
             r = r[batch]
             scale = self.responsibilities.shape[0] / batch.shape[0]
-        kt = self.kernel_terms(x)
-        mean, chol = self.whitened_inducing_distribution()
-        ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
-        data = (r * ell).sum() - om.assignment_kl(r, self.mixing_matrix(x))
+        mean, chol = (t.detach() for t in self.whitened_inducing_distribution())
+        stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x, r, y)
+        data = (om.uncollapsed_data_term(*stats, r, y, noise, mean, chol, self.jitter)
+                - om.assignment_kl(r, self.mixing_matrix(x)))
         return scale * data - om.whitened_kl(mean, chol)
 
     # ------------------------------------------------------------------ E-step
@@ -248,4 +253,4 @@ class OMGPVariationalStrategy(Module):
 
 def _softmax_with_prior(ell: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     logits = ell + weights.clamp_min(1e-300).log()
-    return torch.softmax(logits, dim=-1)
+    return flush_negligible(torch.softmax(logits, dim=-1))  # no subnormal q(Z): see negligible()

@@ -1,0 +1,116 @@
+r"""The weighted cross-covariance statistics of the collapsed sparse OMGP bound, fused for the
+default scaled RBF kernel, with a hand-written backward pass.
+
+For one component m (batch ``[M]``), inducing inputs :math:`\bar{\mathbf x}_p` ``[P, Dx]``, data
+:math:`\mathbf x_n` ``[N, Dx]``, weights :math:`w_n` ``[N]`` and targets :math:`\mathbf y_n` ``[N, D]``:
+
+.. math::
+    K_{pn} = s\exp\!\big(-\tfrac12\textstyle\sum_d (\bar x_{pd} - x_{nd})^2/\ell_d^2\big),\qquad
+    \mathbf S = \mathbf K\,\mathrm{diag}(\mathbf w)\,\mathbf K^\top\ \ ``[P, P]``,\qquad
+    \mathbf c = \mathbf K\,\mathrm{diag}(\mathbf w)\,\mathbf Y\ \ ``[P, D]``.
+
+These are the only places the ``[M, P, N]`` matrix enters the bound, and the M-step's cost is
+passes over it. Autograd through :func:`~._omgp_math.scaled_rbf` and two products makes about
+twenty such passes per step (each elementwise op and its backward); here the backward is
+
+.. math::
+    \mathbf E = \big((\mathbf G_S + \mathbf G_S^\top)\,\mathbf K + \mathbf G_c\mathbf Y^\top\big)
+    \odot \mathbf K\,\mathrm{diag}(\mathbf w) = \frac{\partial J}{\partial \mathbf K}\odot\mathbf K,
+
+one product and one multiply, after which every parameter's gradient is a reduction of
+:math:`\mathbf E` against :math:`[\mathbf x, \mathbf x^{\odot 2}, 1]` (one more product):
+:math:`\partial J/\partial\bar x_{pd} = (\sum_n E_{pn}x_{nd} - \bar x_{pd}\sum_n E_{pn})/\ell_d^2`,
+:math:`\partial J/\partial\ell_d = \sum_{pn}E_{pn}(\bar x_{pd}-x_{nd})^2/\ell_d^3`,
+:math:`\partial J/\partial s = \sum_{pn}E_{pn}/s`. The targets' gradient (the flow's latents in
+CGP-Flow) is :math:`\sum_m \mathrm{diag}(\mathbf w)\mathbf K^\top\mathbf G_c`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .._linalg import flush_negligible, negligible
+
+__all__ = ["rbf_weighted_statistics"]
+
+
+def rbf_weighted_statistics(lengthscale: torch.Tensor, outputscale: torch.Tensor,
+                            inducing_points: torch.Tensor, x: torch.Tensor, weights: torch.Tensor,
+                            y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""``(S [M, P, P], c [M, P, D])`` for ``lengthscale`` ``[M, 1, Dx]`` (or ``[M, 1, 1]``),
+    ``outputscale`` ``[M]``, ``inducing_points`` ``[M, P, Dx]``, ``x`` ``[N, Dx]``, ``weights``
+    ``[M, N]`` and ``y`` ``[N, D]``; differentiable in all of them (see the module docstring)."""
+    return _RBFWeightedStatistics.apply(lengthscale, outputscale, inducing_points, x, weights, y)
+
+
+def _cross_kernel_into(out, lengthscale, outputscale, z, x):
+    """Write ``K`` ``[M, P, N]`` (the values of :func:`~._omgp_math.scaled_rbf`) into ``out``."""
+    scale = lengthscale * math.sqrt(2.0)
+    zs, xs = z / scale, x / scale  # [M, P, Dx], [M, N, Dx]
+    log_s = outputscale.log()[:, None, None]
+    # K is floored at s·negligible: a product K_pn w_n K_qn of three tiny factors would be
+    # subnormal, which costs a microcode assist per operation (see _linalg.negligible)
+    max_half_sq = -math.log(negligible(z.dtype))
+    if z.shape[-1] == 1:  # log K = log s - (z - x)² / 2ℓ²: four passes over the [M, P, N] block
+        torch.sub(zs, xs.mT, out=out)
+        out.clamp_(-math.sqrt(max_half_sq), math.sqrt(max_half_sq))
+        torch.addcmul(log_s, out, out, value=-1.0, out=out)
+    else:  # the expanded square, clamped like GPyTorch's sq_dist
+        torch.baddbmm(zs.square().sum(-1, keepdim=True) + xs.square().sum(-1).unsqueeze(-2),
+                      zs, xs.mT, alpha=-2.0, out=out)
+        out.clamp_(0.0, max_half_sq).neg_().add_(log_s)
+    return out.exp_()
+
+
+class _RBFWeightedStatistics(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, lengthscale, outputscale, z, x, weights, y):
+        m, p, n, d = z.shape[0], z.shape[-2], x.shape[-2], y.shape[-1]
+        # K and Yᵀ in one buffer, so that one product gives both statistics,
+        # K diag(w) [K; Yᵀ]ᵀ = [S | c], and one product the backward's ∂J/∂K
+        k_aug = torch.empty(m, p + d, n, dtype=z.dtype, device=z.device)
+        k_aug[:, p:].copy_(y.mT)
+        k = _cross_kernel_into(k_aug[:, :p], lengthscale, outputscale, z, x)
+        kw = k * flush_negligible(weights).unsqueeze(-2)  # [M, P, N]
+        sc = kw @ k_aug.mT  # [M, P, P + D]
+        ctx.save_for_backward(lengthscale, outputscale, z, x, weights, y, k_aug, kw)
+        return sc[..., :p], sc[..., p:]
+
+    @staticmethod
+    def backward(ctx, g_stat, g_c):
+        lengthscale, outputscale, z, x, weights, y, k_aug, kw = ctx.saved_tensors
+        need_ls, need_os, need_z, need_x, need_w, need_y = ctx.needs_input_grad
+        p = z.shape[-2]
+        g_stat = torch.zeros_like(kw[..., :p]) if g_stat is None else g_stat
+        g_c = torch.zeros(*kw.shape[:-1], y.shape[-1], dtype=kw.dtype, device=kw.device) \
+            if g_c is None else g_c
+        grads = [None] * 6
+        if need_ls or need_os or need_z or need_x:
+            # E = ∂J/∂K ⊙ K, with ∂J/∂K = ((G_S + G_Sᵀ) K + G_c Yᵀ) diag(w)
+            e = torch.cat([g_stat + g_stat.mT, g_c], dim=-1) @ k_aug
+            e.mul_(kw)
+            inv_sq = lengthscale.reciprocal().square()  # [M, 1, Dx]
+            x_aug = torch.cat([x, x.square(), torch.ones_like(x[..., :1])], dim=-1)  # [N, 2Dx+1]
+            red = e @ x_aug  # [M, P, 2Dx+1]
+            dx = x.shape[-1]
+            ex, ex2, erow = red[..., :dx], red[..., dx:2 * dx], red[..., 2 * dx:]
+            if need_z:
+                grads[2] = (ex - z * erow) * inv_sq
+            if need_ls:
+                sq = z.square() * erow - 2.0 * z * ex + ex2  # Σ_n E_pn (z_pd - x_nd)²
+                grads[0] = (sq.sum(-2, keepdim=True) * inv_sq / lengthscale).sum_to_size(
+                    lengthscale.shape)
+            if need_os:
+                grads[1] = erow.sum((-2, -1)) / outputscale
+            if need_x:
+                col = e.sum(-2).unsqueeze(-1)  # [M, N, 1]
+                grads[3] = ((e.mT @ (z * inv_sq)) - x * col * inv_sq).sum(0)
+        if need_w:
+            # ∂S/∂w_n = k_n k_nᵀ, ∂c/∂w_n = k_n y_nᵀ
+            k = k_aug[..., :p, :]
+            grads[4] = (k * (torch.cat([g_stat, g_c], dim=-1) @ k_aug)).sum(-2)
+        if need_y:
+            grads[5] = (kw.mT @ g_c).sum(0)
+        return tuple(grads)

@@ -1,0 +1,177 @@
+"""The hand-written backward passes of the M-step's hot path, checked against autograd.
+
+``_rbf_statistics`` (the [M, P, N] kernel statistics) and ``_collapsed_core`` (the [P, P] algebra
+of the collapsed and the mini-batch bounds) replace autograd with closed-form gradients; each is
+compared with finite differences (gradcheck) and with the plain autograd formula it replaces, and
+the whole bound with the generic-kernel path that does not use them.
+"""
+
+import copy
+
+import gpytorch
+import pytest
+import torch
+
+import cgp_gpytorch as cg
+from cgp_gpytorch._linalg import negligible
+from cgp_gpytorch.variational import _omgp_math as om
+from cgp_gpytorch.variational._collapsed_core import collapsed_core, whitened_data_core
+from cgp_gpytorch.variational._rbf_statistics import rbf_weighted_statistics
+from tests.conftest import crossing_lines
+
+F64 = torch.float64
+
+
+@pytest.mark.parametrize("num_inputs,ard", [(1, True), (2, True), (3, False)])
+def test_rbf_statistics_values_and_gradients(num_inputs, ard):
+    torch.manual_seed(num_inputs)
+    m, p, n, d = 2, 4, 7, 3
+    lengthscale = (torch.rand(m, 1, num_inputs if ard else 1, dtype=F64) + 0.5).requires_grad_()
+    outputscale = (torch.rand(m, dtype=F64) + 0.5).requires_grad_()
+    z = torch.randn(m, p, num_inputs, dtype=F64, requires_grad=True)
+    x = torch.randn(n, num_inputs, dtype=F64, requires_grad=True)
+    w = torch.rand(m, n, dtype=F64, requires_grad=True)
+    y = torch.randn(n, d, dtype=F64, requires_grad=True)
+    inputs = (lengthscale, outputscale, z, x, w, y)
+    assert torch.autograd.gradcheck(rbf_weighted_statistics, inputs)
+
+    stat, c = rbf_weighted_statistics(*inputs)
+    k = om.scaled_rbf(lengthscale, outputscale, z, x)
+    kw = k * w.unsqueeze(-2)
+    torch.testing.assert_close(stat, kw @ k.mT, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(c, kw @ y, rtol=1e-12, atol=1e-14)
+
+
+def _spd(m, p, seed):
+    gen = torch.Generator().manual_seed(seed)
+    a = torch.randn(m, p, p, generator=gen, dtype=F64)
+    return a, torch.randn(m, p, 2 * p, generator=gen, dtype=F64)
+
+
+def test_collapsed_core_matches_finite_differences_and_direct_formula():
+    m, p, d = 2, 5, 3
+    a, b = _spd(m, p, 0)
+    c = torch.randn(m, p, d, dtype=F64)
+
+    def core(a, b, c):  # K and S from unconstrained factors, so gradcheck stays in the SPD cone
+        return collapsed_core(a @ a.mT + 0.5 * torch.eye(p, dtype=F64), b @ b.mT, c, 1e-6)
+
+    args = tuple(t.clone().requires_grad_() for t in (a, b, c))
+    assert torch.autograd.gradcheck(core, args)
+
+    k = a @ a.mT + (0.5 + 1e-6) * torch.eye(p, dtype=F64)
+    s = b @ b.mT
+    sigma = k + s
+    expected = torch.stack([torch.logdet(sigma).sum() - torch.logdet(k).sum(),
+                            (c * torch.linalg.solve(sigma, c)).sum(),
+                            torch.linalg.solve(k, s).diagonal(dim1=-2, dim2=-1).sum()])
+    torch.testing.assert_close(core(a, b, c), expected, rtol=1e-10, atol=1e-10)
+
+
+def test_whitened_data_core_matches_finite_differences_and_direct_formula():
+    m, p, d = 2, 5, 3
+    a, b = _spd(m, p, 1)
+    c = torch.randn(m, p, d, dtype=F64)
+    mean = torch.randn(m, p, d, dtype=F64)
+    chol_q = torch.randn(m, p, p, dtype=F64).tril()
+
+    def core(a, b, c):
+        return whitened_data_core(a @ a.mT + 0.5 * torch.eye(p, dtype=F64), b @ b.mT, c, mean,
+                                  chol_q, 1e-6)
+
+    args = tuple(t.clone().requires_grad_() for t in (a, b, c))
+    assert torch.autograd.gradcheck(core, args)
+
+    chol = torch.linalg.cholesky(a @ a.mT + (0.5 + 1e-6) * torch.eye(p, dtype=F64))
+    half = torch.linalg.solve_triangular(chol, b @ b.mT, upper=False)
+    s_tilde = torch.linalg.solve_triangular(chol, half.mT, upper=False)
+    c_tilde = torch.linalg.solve_triangular(chol, c, upper=False)
+    expected = torch.stack([
+        -2 * (mean * c_tilde).sum() + (mean * (s_tilde @ mean)).sum(),
+        (chol_q * (s_tilde @ chol_q)).sum() - s_tilde.diagonal(dim1=-2, dim2=-1).sum()])
+    torch.testing.assert_close(core(a, b, c), expected, rtol=1e-10, atol=1e-10)
+
+
+def _trained_state(seed=0):
+    """A fitted state moved off the E-step's optimum, with a well-conditioned K_uu (cond ≈ 1e2:
+    round-off then stays far below the tolerances; at cond 1e10 the two paths differ by 1e-8)."""
+    x, y, _ = crossing_lines(n=60, seed=seed)
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=6)
+    cg.fit(model, rounds=1, m_steps=5, progress=False)
+    with torch.no_grad():
+        model.base.gp.covar_module.base_kernel.lengthscale = torch.tensor([[[0.3]], [[0.45]]], dtype=F64)
+        model.likelihood.noise = torch.tensor(0.05, dtype=F64)
+    return model
+
+
+def _grads(value, model):
+    params = model.base.hyperparameters()
+    return torch.autograd.grad(value, params, allow_unused=True, retain_graph=True)
+
+
+def test_minibatch_bound_equals_the_per_point_formula():
+    """The mini-batch bound from statistics = Σ_n r_nm E log N summed per point (the E-step's
+    formula), in value and in every hyperparameter's gradient, for a q(f̄) that is not optimal."""
+    model = _trained_state()
+    strategy = model.base.strategy
+    batch = torch.arange(0, 60, 3)
+    x, y = model.train_inputs[batch], model.train_targets[batch]
+    noise = model.likelihood.noise
+    fused = strategy.elbo(x, y, noise, batch=batch)
+
+    r = strategy.responsibilities[batch]
+    mean, chol = (t.detach() for t in strategy.whitened_inducing_distribution())
+    ell = om.expected_log_likelihood(strategy.kernel_terms(x), mean, chol, y, noise)
+    per_point = (60 / 20) * ((r * ell).sum() - om.assignment_kl(r, strategy.mixing_matrix(x))) \
+        - om.whitened_kl(mean, chol)
+    torch.testing.assert_close(fused, per_point, rtol=1e-10, atol=1e-9)
+    for a, b in zip(_grads(fused, model), _grads(per_point, model), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-9)
+
+
+class _SameScaleKernel(gpytorch.kernels.ScaleKernel):
+    """A ScaleKernel by another name: routes the bound through the generic (autograd) path."""
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_fused_bound_equals_the_generic_kernel_path(batched):
+    model = _trained_state(seed=1)
+    batch = torch.arange(1, 60, 2) if batched else None
+    fused = model.objective(batch=batch)
+    g_fused = _grads(fused, model)
+
+    generic = copy.deepcopy(model)
+    old = generic.base.gp.covar_module
+    kernel = _SameScaleKernel(old.base_kernel, batch_shape=old.batch_shape).to(F64)
+    kernel.raw_outputscale = old.raw_outputscale
+    generic.base.gp.covar_module = kernel
+    assert om.scaled_rbf_hyperparameters(kernel) is None
+    reference = generic.objective(batch=batch)
+    torch.testing.assert_close(fused, reference, rtol=1e-10, atol=1e-9)
+    for a, b in zip(g_fused, _grads(reference, generic), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-9)
+
+
+def test_subnormal_responsibilities_are_flushed():
+    """q(Z) never holds subnormal numbers (x86 computes with them ~100× slower), and tiny
+    weights contribute to the statistics exactly what zeros do."""
+    x, y, _ = crossing_lines(n=80, seed=2)
+    model = cg.SparseOMGP(x, y, num_modes=3, num_inducing=12)
+    model.e_step()
+    r = model.responsibilities
+    assert bool(((r == 0) | (r >= negligible(F64))).all())
+
+    strategy = model.base.strategy
+    ls, os_ = om.scaled_rbf_hyperparameters(strategy.model.covar_module)
+    w = torch.rand(3, 80, dtype=F64)
+    w_tiny = w.clone()
+    w_tiny[:, ::7] = 1e-320
+    w_zero = w.clone()
+    w_zero[:, ::7] = 0.0
+    with torch.no_grad():
+        tiny = rbf_weighted_statistics(ls, os_, strategy.inducing_points, model.train_inputs,
+                                       w_tiny, model.train_targets)
+        zero = rbf_weighted_statistics(ls, os_, strategy.inducing_points, model.train_inputs,
+                                       w_zero, model.train_targets)
+    for a, b in zip(tiny, zero, strict=True):
+        assert torch.equal(a, b)
