@@ -110,7 +110,7 @@ class OMGPBase(Module):
         else:
             resp = torch.full((x.shape[0], m), 1.0 / m, dtype=x.dtype, device=x.device)
         strategy.responsibilities.copy_(resp)
-        strategy.update_mixing_weights()
+        strategy.update_mixing_weights(x)
         strategy.update_inducing_distribution(x, targets, self.likelihood.noise)
 
     def e_step(self, x: torch.Tensor, targets: torch.Tensor, *, max_iters: int = 100,
@@ -132,6 +132,18 @@ class OMGPBase(Module):
         E-step sets in closed form."""
         variational = {id(p) for p in self.strategy.base_strategy._variational_distribution.parameters()}
         return [p for p in self.parameters() if p.requires_grad and id(p) not in variational]
+
+    def parameter_groups(self, lr: float) -> list[dict]:
+        """Optimiser groups for the M-step: the hyperparameters at ``lr``, a gate's parameters at
+        ``lr`` times its ``lr_ratio`` (see :class:`~cgp_gpytorch.variational.gating.StateGating`)."""
+        gating = self.strategy.gating
+        if gating is None:
+            return [{"params": self.hyperparameters(), "lr": lr}]
+        gate = {id(p) for p in gating.parameters()}
+        params = self.hyperparameters()
+        return [{"params": [p for p in params if id(p) not in gate], "lr": lr},
+                {"params": [p for p in params if id(p) in gate],
+                 "lr": lr * getattr(gating, "lr_ratio", 1.0)}]
 
     @torch.no_grad()
     def mixing_matrix(self, x: torch.Tensor) -> torch.Tensor:

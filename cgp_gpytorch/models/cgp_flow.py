@@ -111,7 +111,7 @@ class CGPFlow(OMGPAssignments, PolicyModel):
 
     def parameter_groups(self, lr: float) -> list[dict]:
         return [{"params": list(self.head.parameters()), "lr": lr},
-                {"params": self.base.hyperparameters(), "lr": lr * self.base_lr_ratio}]
+                *self.base.parameter_groups(lr * self.base_lr_ratio)]
 
     def latent(self, x: torch.Tensor) -> MixtureOfGPs:
         """The OMGP's q(f^{(m)}(x)) on the latent space, at standardised states ``[n, Dx]``."""

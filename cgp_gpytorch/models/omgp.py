@@ -34,8 +34,9 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
         paper's update); α > 1 keeps a component that loses its data alive (see
         :class:`~cgp_gpytorch.variational.OMGPVariationalStrategy`).
     :param mixing: ``"constant"`` (Π the same at every state, the paper's setting) or ``"state"``:
-        Π(x) = softmax of a small MLP of the state (:class:`~cgp_gpytorch.variational.gating.StateGating`),
-        fitted in the M-step, for policies whose number of modes changes with the state.
+        Π(x) = softmax of a small MLP of the state (:class:`~cgp_gpytorch.variational.gating.StateGating`;
+        its bias fitted in the E-step like the constant Π, the rest in the M-step at 10 % of the
+        learning rate), for policies whose number of modes changes with the state.
     :param init: q(Z) initialisation: ``"sequential"`` (deterministic, default), ``"uniform"``,
         ``"random"`` (seeded by ``seed``).
     :param jitter: Cholesky jitter for K_uu (default by dtype).
@@ -86,7 +87,7 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
         return self.base.bound(x, y, batch=batch)
 
     def parameter_groups(self, lr: float) -> list[dict]:
-        return [{"params": self.base.hyperparameters(), "lr": lr}]
+        return self.base.parameter_groups(lr)
 
     def latent(self, x: torch.Tensor) -> MixtureOfGPs:
         """q(f^{(m)}(x)) for every component, with Π, at standardised inputs ``[n, Dx]``."""

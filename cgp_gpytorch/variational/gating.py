@@ -4,7 +4,9 @@ The OMGP's prior over assignments is an :math:`N \\times M` matrix :math:`\\Pi` 
 :math:`p(\\mathbf Z)`), usually taken constant over the inputs. Where the number of modes changes
 with the state, a constant :math:`\\Pi` keeps giving a component its share at states where its
 branch has ended (that mass is wasted) and under-weights a branch that exists only in a small
-region. A gate lets the weights follow the state; the OMGP strategy fits it in the M-step.
+region. A gate lets the weights follow the state. The OMGP strategy fits its output bias (the
+constant part of the logits) in the E-step, the way the paper's constant Π is updated there, and
+the whole gate in the M-step.
 """
 
 from __future__ import annotations
@@ -23,13 +25,23 @@ class StateGating(nn.Module):
     :param num_inputs: Dx (the strategy's inputs are standardised states).
     :param num_modes: M.
     :param hidden_dims: hidden widths.
+    :param lr_ratio: the gate's M-step learning rate relative to the base's (default 0.1; 0
+        leaves the state dependence at zero, which is exactly the paper's constant Π).
 
-    The last layer starts at zero, so :math:`\\Pi(\\mathbf x) = 1/M` everywhere until the M-step
-    has seen the responsibilities.
+    The last layer starts at zero, so :math:`\\Pi(\\mathbf x) = 1/M` everywhere until the E-step
+    has seen the responsibilities. Why the slower rate: a gate fitted at the base's rate follows
+    the current q(Z) so closely that it becomes as sharp as q(Z) and the E-step can no longer move
+    a point to another component (ball-shooting OMGP, M = 3, two seeds: 37 % success at ratio 1
+    against 92–95 % at 0.1 and 82–83 % for the constant Π).
     """
 
-    def __init__(self, num_inputs: int, num_modes: int, hidden_dims: Sequence[int] = (32, 32)):
+    def __init__(self, num_inputs: int, num_modes: int, hidden_dims: Sequence[int] = (32, 32),
+                 lr_ratio: float = 0.1):
         super().__init__()
+        if not (isinstance(lr_ratio, (int, float)) and not isinstance(lr_ratio, bool)
+                and 0.0 <= float(lr_ratio) < float("inf")):
+            raise ValueError(f"`lr_ratio` must be a finite float >= 0, got {lr_ratio!r}.")
+        self.lr_ratio = float(lr_ratio)
         dims = (int(num_inputs), *(int(h) for h in hidden_dims))
         layers: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:], strict=True):
@@ -42,6 +54,11 @@ class StateGating(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         param = next(self.parameters())
         return self.net(x.to(param.dtype))
+
+    @property
+    def output_bias(self) -> nn.Parameter:
+        """The last layer's bias ``[M]``: the state-independent part of the logits."""
+        return self.net[-1].bias
 
 
 def make_gating(mixing: str, num_inputs: int, num_modes: int, dtype: torch.dtype) -> nn.Module | None:

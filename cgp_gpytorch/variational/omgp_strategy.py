@@ -207,7 +207,7 @@ class OMGPVariationalStrategy(Module):
         mean, chol = self.whitened_inducing_distribution()
         ell = om.expected_log_likelihood(kt, mean, chol, y, noise)
         self.responsibilities.copy_(_softmax_with_prior(ell, self.mixing_matrix(x)))
-        self.update_mixing_weights()
+        self.update_mixing_weights(x)
 
     def mixing_matrix(self, x: torch.Tensor) -> torch.Tensor:
         r"""The prior :math:`\Pi` at inputs ``x`` ``[n, Dx]``: ``[n, M]`` with a gate, else the
@@ -226,12 +226,40 @@ class OMGPVariationalStrategy(Module):
         return weights
 
     @torch.no_grad()
-    def update_mixing_weights(self) -> None:
-        """Π ← its optimum given q(Z) (MAP under the Dirichlet prior), if ``learn_mixing_weights``."""
-        if not self.learn_mixing_weights or self.gating is not None:
+    def update_mixing_weights(self, x: torch.Tensor | None = None) -> None:
+        """Π ← its optimum given q(Z) (MAP under the Dirichlet prior), if ``learn_mixing_weights``.
+
+        With a gate (and its inputs ``x``), the gate's output bias b — the constant part of the
+        logits — is moved towards its optimum instead: the condition
+        :math:`\sum_n \Pi_m(\mathbf x_n) = \sum_n r_{nm}` is solved by iterative scaling,
+        :math:`b_m \leftarrow b_m + \log\bar r_m - \log\overline{\Pi_m(\mathbf x)}` (a fresh gate
+        then reaches the constant update's Π in one step), and the result is kept only if it
+        raises :math:`\sum_{nm} r_{nm}\log\Pi_m(\mathbf x_n)`, so the E-step stays monotone.
+        Without this the weights could follow q(Z) only once per M-step, and EM settled where a
+        uniform Π leads it (ball-shooting OMGP: 37 % success against the constant Π's 82 %).
+        """
+        if not self.learn_mixing_weights:
             return
-        counts = self.responsibilities.sum(0) + (self.mixing_concentration - 1.0)
-        self.mixing_weights.copy_(counts / counts.sum())
+        if self.gating is None:
+            counts = self.responsibilities.sum(0) + (self.mixing_concentration - 1.0)
+            self.mixing_weights.copy_(counts / counts.sum())
+            return
+        bias = getattr(self.gating, "output_bias", None)
+        if x is None or bias is None:
+            return
+        r = self.responsibilities
+
+        def fit() -> torch.Tensor:
+            return (r * self.mixing_matrix(x).clamp_min(1e-300).log()).sum()
+
+        start, best = bias.detach().clone(), fit()
+        logits = self.gating(x) - bias  # the state-dependent part, fixed here
+        target = r.mean(0).clamp_min(1e-12).log()
+        for _ in range(GATE_BIAS_ITERATIONS):
+            average = torch.softmax(logits + bias, dim=-1).mean(0)
+            bias.add_(target - average.clamp_min(1e-300).log())
+        if not fit() > best:
+            bias.copy_(start)
 
     @torch.no_grad()
     def e_step(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor, *,
@@ -249,6 +277,9 @@ class OMGPVariationalStrategy(Module):
             if abs(bounds[-1] - bounds[-2]) <= tol * (1.0 + abs(bounds[-1])):
                 break
         return bounds
+
+
+GATE_BIAS_ITERATIONS = 20  # iterative-scaling sweeps per E-step update (each a softmax on [N, M])
 
 
 def _softmax_with_prior(ell: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

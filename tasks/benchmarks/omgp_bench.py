@@ -44,7 +44,7 @@ def main():
 
     def step_time(batch_size):
         m = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
-        opt = torch.optim.Adam(m.parameter_groups(2e-3))
+        opt = torch.optim.Adam(m.parameter_groups(2e-3), fused=True)  # as cg.fit uses
         gen = torch.Generator().manual_seed(0)
 
         def one():
@@ -59,12 +59,22 @@ def main():
     for bs in (None, 256):
         print(f"M-step Adam step, batch={bs or 'full'}: {1e3 * step_time(bs):.1f} ms")
 
+    x_test, y_test = make_data(n=1000, seed=1)
     for bs in (None, 256):
+        fitted = []
+
         def fit_once(bs=bs):
             m = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
             cg.fit(m, rounds=rounds, batch_size=bs, progress=False)
+            fitted.append(m)
         med, all_t = median_time(fit_once, args.repeats)
-        print(f"fit ({rounds} rounds), batch={bs or 'full'}: median {med:.1f} s  (runs: {[round(t, 1) for t in all_t]})")
+        # the same quality either way? the full collapsed bound and held-out log density
+        with torch.no_grad():
+            bound = float(fitted[-1].objective()) / x.shape[0]
+            test_ll = float(fitted[-1].predict(x_test).log_prob(y_test).mean())
+        print(f"fit ({rounds} rounds), batch={bs or 'full'}: median {med:.1f} s  "
+              f"(runs: {[round(t, 1) for t in all_t]}); bound/N {bound:.4f}, "
+              f"held-out log p(a|s) {test_ll:.4f}")
 
     model = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
     model.eval()

@@ -17,13 +17,20 @@ def _ending_branch(n=120, seed=0):
     return x, y
 
 
-def test_a_fresh_gate_is_the_uniform_constant_prior():
+def test_a_fresh_gate_is_the_constant_prior():
+    """A new gate has no state dependence: uniform if Π is not learned, else the constant
+    model's Π (its bias is fitted from the initial q(Z)); the bounds are then the same."""
     x, y, _ = crossing_lines(n=50, seed=1)
-    gated = cg.SparseOMGP(x, y, num_modes=3, num_inducing=10, mixing="state")
+    fixed = cg.SparseOMGP(x, y, num_modes=3, num_inducing=10, mixing="state",
+                          learn_mixing_weights=False)
     uniform = cg.SparseOMGP(x, y, num_modes=3, num_inducing=10, learn_mixing_weights=False)
-    torch.testing.assert_close(gated.mixing_matrix(x), torch.full((50, 3), 1 / 3, dtype=torch.float64))
+    torch.testing.assert_close(fixed.mixing_matrix(x), torch.full((50, 3), 1 / 3, dtype=torch.float64))
+    gated = cg.SparseOMGP(x, y, num_modes=3, num_inducing=10, mixing="state")
+    constant = cg.SparseOMGP(x, y, num_modes=3, num_inducing=10)
+    torch.testing.assert_close(gated.mixing_matrix(x), constant.mixing_weights.expand(50, -1))
     with torch.no_grad():
-        assert float(gated.objective()) == pytest.approx(float(uniform.objective()), rel=1e-10)
+        assert float(fixed.objective()) == pytest.approx(float(uniform.objective()), rel=1e-10)
+        assert float(gated.objective()) == pytest.approx(float(constant.objective()), rel=1e-10)
 
 
 def test_e_step_never_decreases_the_bound_with_a_gate():
@@ -78,3 +85,37 @@ def test_gating_errors():
     model.base.strategy.gating = StateGating(1, 3).double()  # wrong number of modes
     with pytest.raises(ValueError, match="gating"):
         model.objective()
+
+
+def test_the_e_step_fits_a_fresh_gates_bias_as_it_fits_the_constant_weights():
+    """With the state dependence still zero, the gate's bias update is the constant Π's
+    closed-form update: same E-step, same bounds, Π(x) = Π at every state."""
+    x, y = _ending_branch(n=60, seed=4)  # branch sizes ≈ 3 : 1
+    constant = cg.SparseOMGP(x, y, num_modes=2, num_inducing=12, init="random")
+    gated = cg.SparseOMGP(x, y, num_modes=2, num_inducing=12, init="random", mixing="state")
+    b_constant = constant.e_step(max_iters=30, tol=0.0)
+    b_gated = gated.e_step(max_iters=30, tol=0.0)
+    common = min(len(b_gated), len(b_constant))  # both stop once a sweep changes nothing
+    assert common > 5
+    assert b_gated[:common] == pytest.approx(b_constant[:common], rel=1e-9, abs=1e-9)
+    expected = constant.mixing_weights.expand(60, -1)
+    assert float(constant.mixing_weights.min()) < 0.4  # Π moved away from uniform
+    torch.testing.assert_close(gated.mixing_matrix(x), expected, rtol=1e-8, atol=1e-10)
+
+
+def test_a_gate_at_learning_rate_ratio_zero_is_the_paper_model():
+    x, y = _ending_branch(n=80)
+    constant = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10)
+    gated = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10, mixing="state")
+    gated.base.strategy.gating.lr_ratio = 0.0
+    for model in (constant, gated):
+        cg.fit(model, rounds=2, m_steps=20, lr=0.02, progress=False)
+    with torch.no_grad():
+        assert float(gated.objective()) == pytest.approx(float(constant.objective()), rel=1e-8)
+    # and at the default ratio the gate does learn the state dependence
+    learning = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10, mixing="state")
+    cg.fit(learning, rounds=2, m_steps=20, lr=0.02, progress=False)
+    pi = learning.mixing_matrix(torch.tensor([[-1.5], [1.5]], dtype=torch.float64))
+    assert float((pi[0] - pi[1]).abs().max()) > 0.05
+    with pytest.raises(ValueError, match="lr_ratio"):
+        StateGating(1, 2, lr_ratio=-1.0)
