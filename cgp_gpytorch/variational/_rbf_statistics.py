@@ -1,5 +1,5 @@
-r"""The weighted cross-covariance statistics of the collapsed sparse OMGP bound, fused for the
-default scaled RBF kernel, with a hand-written backward pass.
+r"""The weighted cross-covariance statistics of the sparse OMGP bounds (collapsed and mini-batch),
+fused for the default scaled RBF kernel, with a hand-written backward pass.
 
 For one component m (batch ``[M]``), inducing inputs :math:`\bar{\mathbf x}_p` ``[P, Dx]``, data
 :math:`\mathbf x_n` ``[N, Dx]``, weights :math:`w_n` ``[N]`` and targets :math:`\mathbf y_n` ``[N, D]``:

@@ -3,7 +3,14 @@
     python -m tasks.benchmarks.omgp_bench [--repeats 3] [--quick]
 
 Prints medians over repeats (the machines are shared and noisy). Shape: N = 2000, M = 3, P = 50,
-D = 4, Dx = 1, float64, one torch thread.
+D = 4, Dx = 1, float64, one torch thread. Each fit is followed by its full collapsed bound per
+point and its held-out log density (1000 fresh points), so that full-batch and mini-batch
+M-steps are compared on what they reach as well as on time.
+
+Where the full-batch step's time goes (measured): two ``[M, P, N] x [M, N, P + D]`` float64
+products, one forward and one backward (≈ 0.6 ms each here at ≈ 55 GFLOP/s), a handful of
+elementwise passes over the 2.4 MB kernel block, the ``[P, P]`` algebra and the optimiser. At
+5000 steps the products alone are ≈ 6 s.
 """
 
 from __future__ import annotations
