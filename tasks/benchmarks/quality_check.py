@@ -3,7 +3,7 @@ changes with the state (4 branches for s < 1, then 3, 2, 1; `cg.datasets.changin
 
     python -m tasks.benchmarks.quality_check [--seeds 3] [--n 200] [--steps-scale 1.0]
         [--mixing-concentration 20] [--mixing constant|state] [--only NAME ...]
-        [--first-seed 0]
+        [--first-seed 0] [--oracle-init]
 
 Reports, per model (median over seeds): held-out NLL per point, and *sample precision* — the
 fraction of actions sampled at held-out states that land within 3 noise-σ of a branch that is
@@ -11,7 +11,10 @@ active at that state (an action between branches, or on an ended branch, is a mi
 NLL is also printed per unit interval of the state (4, 3, 2 and 1 active branches), which is where
 the models differ. ``--mixing-concentration α`` gives the OMGP-based models a Dirichlet(α) prior
 on their mixing weights (1: none, the paper's update); ``--mixing state`` lets their mixing weights
-depend on the state (a gate, see ``cgp_gpytorch.variational.StateGating``).
+depend on the state (a gate, see ``cgp_gpytorch.variational.StateGating``). ``--oracle-init``
+(a diagnostic) starts the OMGP-based models with M >= 4 from q(Z) = the true branch labels instead
+of the library's initialisation, which separates the data-association problem from what the model
+can represent.
 """
 
 from __future__ import annotations
@@ -36,6 +39,17 @@ def sample_precision(model, x_test: torch.Tensor, num: int = 20) -> float:
     for mean, active in branches:
         hits |= ((samples - mean).abs() < 3 * NOISE) & active
     return float(hits.double().mean())
+
+
+def oracle_initialise(model, branch: torch.Tensor) -> None:
+    """q(Z) ← one-hot of the true branch (component b owns branch b) for an OMGP-based model
+    with at least as many components as branches; other models are left as they are."""
+    base = getattr(model, "base", None)
+    if base is None or base.num_modes < int(branch.max()) + 1:
+        return
+    with torch.no_grad():
+        model.responsibilities.copy_(torch.nn.functional.one_hot(branch, base.num_modes).to(model.dtype))
+        base.strategy.update_mixing_weights(model.train_inputs)
 
 
 def models(scale: float, flow: dict, alpha: float = 1.0, mixing: str = "constant"):
@@ -73,12 +87,14 @@ def main():
     parser.add_argument("--mixing-concentration", type=float, default=1.0)
     parser.add_argument("--mixing", default="constant", choices=["constant", "state"],
                         help="the OMGP-based models' mixing weights: constant or a state gate")
+    parser.add_argument("--oracle-init", action="store_true",
+                        help="start q(Z) at the true branch labels (M >= 4 models; a diagnostic)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     flow = {"hidden_dims": (args.width,) * 3, "rtol": args.rtol, "atol": args.rtol}
     results: dict[str, list[tuple[float, float, float]]] = {}
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        x, y, _ = changing_modality(n=args.n, noise=NOISE, seed=seed)
+        x, y, branch = changing_modality(n=args.n, noise=NOISE, seed=seed)
         xt, yt, _ = changing_modality(n=500, noise=NOISE, seed=1000 + seed)
         for name, (build, fit_kwargs) in models(args.steps_scale, flow, args.mixing_concentration,
                                                 args.mixing).items():
@@ -86,6 +102,8 @@ def main():
                 continue
             start = time.perf_counter()
             model = build(x, y, seed)
+            if args.oracle_init:
+                oracle_initialise(model, branch)
             cg.fit(model, progress=False, **fit_kwargs)
             seconds = time.perf_counter() - start
             with torch.no_grad():
