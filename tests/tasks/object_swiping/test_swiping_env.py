@@ -140,3 +140,23 @@ def test_render_rgb_array():
     assert np.all(full == (220, 50, 50), axis=-1).sum() > 100 and red.sum() == 0
     assert green.sum() > 100
     assert ObjectSwipingEnv().render() is None
+
+
+def test_batched_random_score_equals_the_environment_driven_one():
+    """The benchmark's batched random-action score = the Gymnasium environment's episodes fed
+    the same actions."""
+    from tasks.object_swiping.benchmark import random_action_score
+
+    episodes = 6
+    mean, se = random_action_score(episodes, seed=3)
+    rng = np.random.default_rng(3)
+    draws = [rng.uniform(-10, 10, (episodes, 2)) for _ in range(5)]
+    scores = []
+    for e in range(episodes):
+        env = ObjectSwipingEnv()
+        env.reset(seed=0)
+        for k in range(5):
+            _, _, _, _, info = env.step(draws[k][e])
+        scores.append(info["score"])
+    assert mean == pytest.approx(float(np.mean(scores)), abs=1e-12)
+    assert se > 0
