@@ -175,3 +175,28 @@ def test_subnormal_responsibilities_are_flushed():
                                        w_zero, model.train_targets)
     for a, b in zip(tiny, zero, strict=True):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_cgp_flow_objective_gradients_match_the_generic_path(batched):
+    """CGP-Flow's latents enter the fused statistics as targets: the flow's gradients through them
+    equal those of the generic-kernel path, full batch and mini-batch."""
+    x, y, _ = crossing_lines(n=40, seed=3)
+    model = cg.CGPFlow(x, y, num_modes=2, num_inducing=6, hidden_dims=(8,), rtol=1e-6, atol=1e-6)
+    with torch.no_grad():
+        for p in model.head.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    generic = copy.deepcopy(model)
+    old = generic.base.gp.covar_module
+    kernel = _SameScaleKernel(old.base_kernel, batch_shape=old.batch_shape).to(F64)
+    kernel.raw_outputscale = old.raw_outputscale
+    generic.base.gp.covar_module = kernel
+    batch = torch.arange(0, 40, 2) if batched else None
+    values, grads = [], []
+    for m in (model, generic):
+        value = m.objective(batch=batch)
+        values.append(value)
+        grads.append(torch.autograd.grad(value, list(m.head.parameters())))
+    torch.testing.assert_close(values[0], values[1], rtol=1e-9, atol=1e-8)
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-8)
