@@ -9,8 +9,8 @@ from gpytorch.variational import CholeskyVariationalDistribution, VariationalStr
 from linear_operator.operators import DiagLinearOperator
 
 from .. import settings
-from .._validation import check_positive_int
 from .._linalg import flush_negligible
+from .._validation import check_positive_int
 from . import _omgp_math as om
 
 __all__ = ["OMGPVariationalStrategy"]
@@ -227,7 +227,7 @@ class OMGPVariationalStrategy(Module):
 
     @torch.no_grad()
     def update_mixing_weights(self, x: torch.Tensor | None = None) -> None:
-        """Π ← its optimum given q(Z) (MAP under the Dirichlet prior), if ``learn_mixing_weights``.
+        r"""Π ← its optimum given q(Z) (MAP under the Dirichlet prior), if ``learn_mixing_weights``.
 
         With a gate (and its inputs ``x``), the gate's output bias b — the constant part of the
         logits — is moved towards its optimum instead: the condition

@@ -70,7 +70,7 @@ def main():
     for bs in (None, 256):
         fitted = []
 
-        def fit_once(bs=bs):
+        def fit_once(bs=bs, fitted=fitted):
             m = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
             cg.fit(m, rounds=rounds, batch_size=bs, progress=False)
             fitted.append(m)
