@@ -141,9 +141,10 @@ class OMGPBase(Module):
             return [{"params": self.hyperparameters(), "lr": lr}]
         gate = {id(p) for p in gating.parameters()}
         params = self.hyperparameters()
-        return [{"params": [p for p in params if id(p) not in gate], "lr": lr},
-                {"params": [p for p in params if id(p) in gate],
-                 "lr": lr * getattr(gating, "lr_ratio", 1.0)}]
+        groups = [{"params": [p for p in params if id(p) not in gate], "lr": lr},
+                  {"params": [p for p in params if id(p) in gate],
+                   "lr": lr * getattr(gating, "lr_ratio", 1.0)}]
+        return [g for g in groups if g["params"]]  # e.g. a gate the user froze
 
     @torch.no_grad()
     def mixing_matrix(self, x: torch.Tensor) -> torch.Tensor:

@@ -89,8 +89,7 @@ def whitened_data_core(k_uu: torch.Tensor, stat: torch.Tensor, targets: torch.Te
     triangle of :math:`\mathbf L^\top\bar{\mathbf L}` with its diagonal halved, plus
     :math:`\mathbf K^{-1}\mathbf S\mathbf K^{-1}` from the trace.
     """
-    return _WhitenedDataCore.apply(k_uu, stat, targets, whitened_mean.detach(),
-                                   whitened_chol.detach(), jitter)
+    return _WhitenedDataCore.apply(k_uu, stat, targets, whitened_mean, whitened_chol, jitter)
 
 
 class _WhitenedDataCore(torch.autograd.Function):

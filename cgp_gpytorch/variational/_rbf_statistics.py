@@ -83,9 +83,7 @@ class _RBFWeightedStatistics(torch.autograd.Function):
         lengthscale, outputscale, z, x, weights, y, k_aug, kw = ctx.saved_tensors
         need_ls, need_os, need_z, need_x, need_w, need_y = ctx.needs_input_grad
         p = z.shape[-2]
-        g_stat = torch.zeros_like(kw[..., :p]) if g_stat is None else g_stat
-        g_c = torch.zeros(*kw.shape[:-1], y.shape[-1], dtype=kw.dtype, device=kw.device) \
-            if g_c is None else g_c
+        # (an unused output arrives as zeros: autograd materialises them for Functions)
         grads = [None] * 6
         if need_ls or need_os or need_z or need_x:
             # E = ∂J/∂K ⊙ K, with ∂J/∂K = ((G_S + G_Sᵀ) K + G_c Yᵀ) diag(w)

@@ -249,8 +249,8 @@ class OMGPVariationalStrategy(Module):
             return
         r = self.responsibilities
 
-        def fit() -> torch.Tensor:
-            return (r * self.mixing_matrix(x).clamp_min(1e-300).log()).sum()
+        def fit() -> torch.Tensor:  # Σ r log Π(x) up to q(Z)'s entropy, fixed here
+            return -om.assignment_kl(r, self.mixing_matrix(x))
 
         start, best = bias.detach().clone(), fit()
         logits = self.gating(x) - bias  # the state-dependent part, fixed here

@@ -200,3 +200,33 @@ def test_cgp_flow_objective_gradients_match_the_generic_path(batched):
     torch.testing.assert_close(values[0], values[1], rtol=1e-9, atol=1e-8)
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-8)
+
+
+@pytest.mark.parametrize("used", ["stat", "targets"])
+def test_rbf_statistics_backward_when_one_output_is_unused_and_the_batch_is_small(used):
+    """Fewer points than inducing inputs (a small mini-batch) and only one statistic in the
+    loss: the gradients still equal autograd's through the plain formula."""
+    torch.manual_seed(5)
+    m, p, n, d = 2, 6, 3, 2
+    lengthscale = (torch.rand(m, 1, 1, dtype=F64) + 0.5).requires_grad_()
+    outputscale = (torch.rand(m, dtype=F64) + 0.5).requires_grad_()
+    z = torch.randn(m, p, 1, dtype=F64, requires_grad=True)
+    x = torch.randn(n, 1, dtype=F64)
+    w = torch.rand(m, n, dtype=F64)
+    y = torch.randn(n, d, dtype=F64, requires_grad=True)
+    pick = 0 if used == "stat" else 1
+
+    def loss(*params):
+        return rbf_weighted_statistics(*params[:3], x, w, params[3])[pick].square().sum()
+
+    def reference(*params):
+        k = om.scaled_rbf(*params[:3], x)
+        kw = k * w.unsqueeze(-2)
+        return (kw @ k.mT if pick == 0 else kw @ params[3]).square().sum()
+
+    params = (lengthscale, outputscale, z, y)
+    got = torch.autograd.grad(loss(*params), params, allow_unused=True, materialize_grads=True)
+    want = torch.autograd.grad(reference(*params), params, allow_unused=True,
+                               materialize_grads=True)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
