@@ -1,10 +1,51 @@
 """The deterministic initialisation separates crossing branches without restarts."""
 
+import itertools
+
 import torch
 
 import cgp_gpytorch as cg
+from cgp_gpytorch.datasets import changing_modality
 from cgp_gpytorch.variational import initial_inducing_points, principal_order
+from cgp_gpytorch.variational.initialization import kmeans_1d
 from tests.conftest import association_accuracy, crossing_lines
+
+
+def _sum_of_squares(values, labels):
+    return sum(float((values[labels == c] - values[labels == c].mean()).square().sum())
+               for c in labels.unique())
+
+
+def test_kmeans_1d_is_the_global_optimum():
+    """Against every labelling of a few points: the dynamic programme finds the least sum of squares."""
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(40):
+        n = int(torch.randint(1, 7, (1,), generator=gen))
+        k = int(torch.randint(1, 4, (1,), generator=gen))
+        values = torch.randn(n, generator=gen, dtype=torch.float64)
+        labels = kmeans_1d(values, k)
+        assert labels.shape == (n,) and int(labels.max()) < k
+        best = min(_sum_of_squares(values, torch.tensor(p))
+                   for p in itertools.product(range(min(k, n)), repeat=n))
+        assert abs(_sum_of_squares(values, labels) - best) < 1e-9
+
+
+def test_kmeans_1d_gives_small_groups_their_own_cluster():
+    """Four separated groups of sizes 5, 2, 2, 1 (Lloyd's algorithm from the quantiles puts two
+    centres in the large group and merges the small ones)."""
+    values = torch.tensor([1.5, 1.52, 1.49, 1.51, 1.5, 0.8, 0.82, -0.8, -0.78, -1.5], dtype=torch.float64)
+    labels = kmeans_1d(values, 4)
+    assert labels.tolist() == [3, 3, 3, 3, 3, 2, 2, 1, 1, 0]
+
+
+def test_four_branches_are_not_merged_at_initialisation():
+    """Where four branches are active (x < 1), each component holds one branch right after the
+    initialisation (seeds where the quantile-started k-means merged the two lower branches)."""
+    for seed in (0, 1):
+        x, y, branch = changing_modality(n=200, noise=0.05, seed=seed)
+        model = cg.SparseOMGP(x, y, num_modes=4, seed=seed)
+        early = x[:, 0] < 1
+        assert association_accuracy(model.responsibilities[early], branch[early]) > 0.95, seed
 
 
 def test_crossing_lines_separated_from_default_initialisation():
