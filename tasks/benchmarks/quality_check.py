@@ -3,7 +3,7 @@ changes with the state (4 branches for s < 1, then 3, 2, 1; `cg.datasets.changin
 
     python -m tasks.benchmarks.quality_check [--seeds 3] [--n 200] [--steps-scale 1.0]
         [--mixing-concentration 20] [--mixing constant|state] [--only NAME ...]
-        [--first-seed 0] [--oracle-init]
+        [--first-seed 0] [--oracle-init] [--rnode 0.1]
 
 Reports, per model (median over seeds): held-out NLL per point, and *sample precision* — the
 fraction of actions sampled at held-out states that land within 3 noise-σ of a branch that is
@@ -14,7 +14,7 @@ on their mixing weights (1: none, the paper's update); ``--mixing state`` lets t
 depend on the state (a gate, see ``cgp_gpytorch.variational.StateGating``). ``--oracle-init``
 (a diagnostic) starts the OMGP-based models with M >= 4 from q(Z) = the true branch labels instead
 of the library's initialisation, which separates the data-association problem from what the model
-can represent.
+can represent. ``--rnode λ`` trains both flows (NGGP, CGP-Flow) with RNODE regularisation.
 """
 
 from __future__ import annotations
@@ -87,11 +87,13 @@ def main():
     parser.add_argument("--mixing-concentration", type=float, default=1.0)
     parser.add_argument("--mixing", default="constant", choices=["constant", "state"],
                         help="the OMGP-based models' mixing weights: constant or a state gate")
+    parser.add_argument("--rnode", type=float, default=None,
+                        help="RNODE weight λ for the flows of NGGP and CGP-Flow (default: none)")
     parser.add_argument("--oracle-init", action="store_true",
                         help="start q(Z) at the true branch labels (M >= 4 models; a diagnostic)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    flow = {"hidden_dims": (args.width,) * 3, "rtol": args.rtol, "atol": args.rtol}
+    flow = {"hidden_dims": (args.width,) * 3, "rtol": args.rtol, "atol": args.rtol, "rnode": args.rnode}
     results: dict[str, list[tuple[float, float, float]]] = {}
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         x, y, branch = changing_modality(n=args.n, noise=NOISE, seed=seed)
