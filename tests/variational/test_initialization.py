@@ -33,9 +33,13 @@ def test_kmeans_1d_is_the_global_optimum():
 def test_kmeans_1d_gives_small_groups_their_own_cluster():
     """Four separated groups of sizes 5, 2, 2, 1 (Lloyd's algorithm from the quantiles puts two
     centres in the large group and merges the small ones)."""
-    values = torch.tensor([1.5, 1.52, 1.49, 1.51, 1.5, 0.8, 0.82, -0.8, -0.78, -1.5], dtype=torch.float64)
-    labels = kmeans_1d(values, 4)
-    assert labels.tolist() == [3, 3, 3, 3, 3, 2, 2, 1, 1, 0]
+    groups = [[1.5, 1.52, 1.49, 1.51, 1.5], [0.8, 0.82], [-0.8, -0.78], [-1.5]]
+    values = torch.tensor([v for g in groups for v in g], dtype=torch.float64)
+    labels = kmeans_1d(values, 4).split([len(g) for g in groups])
+    assert all(len(g.unique()) == 1 for g in labels)  # no group is split
+    firsts = [int(g[0]) for g in labels]
+    assert len(set(firsts)) == 4  # no two groups share a cluster
+    assert firsts == sorted(firsts, reverse=True)  # labels count up from the lowest values
 
 
 def test_four_branches_are_not_merged_at_initialisation():
