@@ -23,6 +23,15 @@ one product and one multiply, after which every parameter's gradient is a reduct
 :math:`\partial J/\partial\ell_d = \sum_{pn}E_{pn}(\bar x_{pd}-x_{nd})^2/\ell_d^3`,
 :math:`\partial J/\partial s = \sum_{pn}E_{pn}/s`. The targets' gradient (the flow's latents in
 CGP-Flow) is :math:`\sum_m \mathrm{diag}(\mathbf w)\mathbf K^\top\mathbf G_c`.
+
+Points a component does not own are skipped. After a few EM rounds most responsibilities
+:math:`r_{nm}` of well-separated modes underflow to exactly zero (or below
+:func:`~cgp_gpytorch._linalg.negligible`, which is flushed to zero anyway), and their columns of
+:math:`\mathbf K` add exact zeros to S and c. So each component's statistics are taken over its
+own points only, gathered to ``[M, N_max, ·]`` (N_max the largest count; the shorter rows are
+padded with zero-weight points); the result is the same sum without its zero terms, and the
+M-step's passes over the big block shrink by N / N_max (1.7× on the OMGP benchmark after one
+round).
 """
 
 from __future__ import annotations
@@ -36,19 +45,42 @@ from .._linalg import flush_negligible, negligible
 __all__ = ["rbf_weighted_statistics"]
 
 
+#: Skip zero-weight points only when the largest component keeps at most this share of them
+#: (the gather and the padding cost about one pass over the data).
+_COMPACT_BELOW = 0.8
+
+
 def rbf_weighted_statistics(lengthscale: torch.Tensor, outputscale: torch.Tensor,
                             inducing_points: torch.Tensor, x: torch.Tensor, weights: torch.Tensor,
                             y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     r"""``(S [M, P, P], c [M, P, D])`` for ``lengthscale`` ``[M, 1, Dx]`` (or ``[M, 1, 1]``),
     ``outputscale`` ``[M]``, ``inducing_points`` ``[M, P, Dx]``, ``x`` ``[N, Dx]``, ``weights``
     ``[M, N]`` and ``y`` ``[N, D]``; differentiable in all of them (see the module docstring)."""
+    order = _owned_points(weights)
+    if order is not None:  # each component over its own points (exact: only zero terms go)
+        x, y = x[order], y[order]  # [M, N_max, Dx], [M, N_max, D]
+        weights = weights.gather(-1, order)
     return _RBFWeightedStatistics.apply(lengthscale, outputscale, inducing_points, x, weights, y)
+
+
+def _owned_points(weights: torch.Tensor) -> torch.Tensor | None:
+    """``[M, N_max]`` indices of each component's points of non-negligible weight first (then
+    zero-weight padding), or ``None`` when that would not save enough to pay for the gather,
+    or when the weights need a gradient (∂S/∂w_n = k_n k_nᵀ is not zero where w_n is)."""
+    if weights.requires_grad:
+        return None
+    owned = weights.detach().abs() >= negligible(weights.dtype)  # [M, N]
+    n_max = int(owned.sum(-1).max())
+    if n_max > _COMPACT_BELOW * weights.shape[-1]:
+        return None
+    # a stable sort keeps the points in their order: the sums are taken in the same sequence
+    return torch.argsort(owned.to(torch.int8), dim=-1, descending=True, stable=True)[:, :max(n_max, 1)]
 
 
 def _cross_kernel_into(out, lengthscale, outputscale, z, x):
     """Write ``K`` ``[M, P, N]`` (the values of :func:`~._omgp_math.scaled_rbf`) into ``out``."""
     scale = lengthscale * math.sqrt(2.0)
-    zs, xs = z / scale, x / scale  # [M, P, Dx], [M, N, Dx]
+    zs, xs = z / scale, x / scale  # [M, P, Dx], [M, N, Dx] (x shared [N, Dx] or per component)
     log_s = outputscale.log()[:, None, None]
     # K is floored at s·negligible: a product K_pn w_n K_qn of three tiny factors would be
     # subnormal, which costs a microcode assist per operation (see _linalg.negligible)
@@ -90,7 +122,7 @@ class _RBFWeightedStatistics(torch.autograd.Function):
             e = torch.cat([g_stat + g_stat.mT, g_c], dim=-1) @ k_aug
             e.mul_(kw)
             inv_sq = lengthscale.reciprocal().square()  # [M, 1, Dx]
-            x_aug = torch.cat([x, x.square(), torch.ones_like(x[..., :1])], dim=-1)  # [N, 2Dx+1]
+            x_aug = torch.cat([x, x.square(), torch.ones_like(x[..., :1])], dim=-1)  # [(M,) N, 2Dx+1]
             red = e @ x_aug  # [M, P, 2Dx+1]
             dx = x.shape[-1]
             ex, ex2, erow = red[..., :dx], red[..., dx:2 * dx], red[..., 2 * dx:]
@@ -104,11 +136,16 @@ class _RBFWeightedStatistics(torch.autograd.Function):
                 grads[1] = erow.sum((-2, -1)) / outputscale
             if need_x:
                 col = e.sum(-2).unsqueeze(-1)  # [M, N, 1]
-                grads[3] = ((e.mT @ (z * inv_sq)) - x * col * inv_sq).sum(0)
+                grads[3] = _reduce_shared((e.mT @ (z * inv_sq)) - x * col * inv_sq, x)
         if need_w:
             # ∂S/∂w_n = k_n k_nᵀ, ∂c/∂w_n = k_n y_nᵀ
             k = k_aug[..., :p, :]
             grads[4] = (k * (torch.cat([g_stat, g_c], dim=-1) @ k_aug)).sum(-2)
         if need_y:
-            grads[5] = (kw.mT @ g_c).sum(0)
+            grads[5] = _reduce_shared(kw.mT @ g_c, y)
         return tuple(grads)
+
+
+def _reduce_shared(grad: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """A per-component gradient ``[M, N, ·]`` summed over M if ``value`` was shared ``[N, ·]``."""
+    return grad.sum(0) if value.dim() == 2 else grad

@@ -1,6 +1,6 @@
 """Benchmark of the sparse OMGP: fit time at the paper's schedule and prediction time.
 
-    python -m tasks.benchmarks.omgp_bench [--repeats 3] [--quick]
+    python -m tasks.benchmarks.omgp_bench [--repeats 3] [--quick] [--compare-skipping]
 
 Prints medians over repeats (the machines are shared and noisy). Shape: N = 2000, M = 3, P = 50,
 D = 4, Dx = 1, float64, one torch thread. Each fit is followed by its full collapsed bound per
@@ -10,16 +10,21 @@ M-steps are compared on what they reach as well as on time.
 Where the full-batch step's time goes (measured): two ``[M, P, N] x [M, N, P + D]`` float64
 products, one forward and one backward (≈ 0.6 ms each here at ≈ 55 GFLOP/s), a handful of
 elementwise passes over the 2.4 MB kernel block, the ``[P, P]`` algebra and the optimiser. At
-5000 steps the products alone are ≈ 6 s.
+5000 steps the products alone are ≈ 6 s. Points a component does not own (zero
+responsibility) are skipped in those passes (``cgp_gpytorch.variational._rbf_statistics``);
+``--compare-skipping`` also times full-batch fits without that, alternating in one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
+import time
 
 import torch
 
 import cgp_gpytorch as cg
+from cgp_gpytorch.variational import _rbf_statistics as rbf_statistics
 from tasks.evaluation.timing import median_and_runs as median_time
 
 
@@ -38,8 +43,11 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="1 EM round instead of 10")
+    parser.add_argument("--compare-skipping", action="store_true",
+                        help="also time full-batch fits that do not skip zero-weight points")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    compact_below = rbf_statistics._COMPACT_BELOW
     x, y = make_data()
     rounds = 1 if args.quick else 10
     print(f"N={x.shape[0]} M=3 P=50 D={y.shape[1]}, {rounds} rounds x 500 M-steps, repeats={args.repeats}")
@@ -67,19 +75,26 @@ def main():
         print(f"M-step Adam step, batch={bs or 'full'}: {1e3 * step_time(bs):.1f} ms")
 
     x_test, y_test = make_data(n=1000, seed=1)
-    for bs in (None, 256):
-        fitted = []
-
-        def fit_once(bs=bs, fitted=fitted):
+    variants = [(None, True), (256, True)] + ([(None, False)] if args.compare_skipping else [])
+    times = {v: [] for v in variants}
+    fitted = {}
+    for _ in range(args.repeats):  # variants alternate, so that load drifts hit them alike
+        for bs, skipping in variants:
+            rbf_statistics._COMPACT_BELOW = compact_below if skipping else -1.0
             m = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
+            t0 = time.perf_counter()
             cg.fit(m, rounds=rounds, batch_size=bs, progress=False)
-            fitted.append(m)
-        med, all_t = median_time(fit_once, args.repeats)
+            times[(bs, skipping)].append(time.perf_counter() - t0)
+            fitted[(bs, skipping)] = m
+    rbf_statistics._COMPACT_BELOW = compact_below
+    for bs, skipping in variants:
+        m, all_t = fitted[(bs, skipping)], times[(bs, skipping)]
         # the same quality either way? the full collapsed bound and held-out log density
         with torch.no_grad():
-            bound = float(fitted[-1].objective()) / x.shape[0]
-            test_ll = float(fitted[-1].predict(x_test).log_prob(y_test).mean())
-        print(f"fit ({rounds} rounds), batch={bs or 'full'}: median {med:.1f} s  "
+            bound = float(m.objective()) / x.shape[0]
+            test_ll = float(m.predict(x_test).log_prob(y_test).mean())
+        label = f"batch={bs or 'full'}" + ("" if skipping else ", all points")
+        print(f"fit ({rounds} rounds), {label}: median {statistics.median(all_t):.1f} s  "
               f"(runs: {[round(t, 1) for t in all_t]}); bound/N {bound:.4f}, "
               f"held-out log p(a|s) {test_ll:.4f}")
 

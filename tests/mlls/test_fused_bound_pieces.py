@@ -42,6 +42,46 @@ def test_rbf_statistics_values_and_gradients(num_inputs, ard):
     torch.testing.assert_close(c, kw @ y, rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.parametrize("num_inputs", [1, 2])
+def test_rbf_statistics_skip_the_points_a_component_does_not_own(num_inputs):
+    """Zero weights (a component's q(Z) after EM) take the compacted path: values and every
+    gradient equal the plain formula over all points, and finite differences."""
+    from cgp_gpytorch.variational._rbf_statistics import _owned_points
+
+    gen = torch.Generator().manual_seed(10 + num_inputs)
+    m, p, n, d = 3, 4, 30, 2
+    lengthscale = (torch.rand(m, 1, num_inputs, generator=gen, dtype=F64) + 0.5).requires_grad_()
+    outputscale = (torch.rand(m, generator=gen, dtype=F64) + 0.5).requires_grad_()
+    z = torch.randn(m, p, num_inputs, generator=gen, dtype=F64, requires_grad=True)
+    x = torch.randn(n, num_inputs, generator=gen, dtype=F64, requires_grad=True)
+    y = torch.randn(n, d, generator=gen, dtype=F64, requires_grad=True)
+    owner = torch.arange(n) % m  # each point owned by one component, plus a few shared
+    w = torch.zeros(m, n, dtype=F64)
+    w[owner, torch.arange(n)] = torch.rand(n, generator=gen, dtype=F64) + 0.1
+    w[:, :3] = 0.5
+    w[2] = 0.0  # an empty component
+    order = _owned_points(w)
+    assert order is not None and order.shape == (m, 12)  # 10 own + 2 shared; 30 in all
+    params = (lengthscale, outputscale, z, x, y)
+
+    def fused(ls, os_, z, x, y):
+        return rbf_weighted_statistics(ls, os_, z, x, w, y)
+
+    def plain(ls, os_, z, x, y):
+        kw = om.scaled_rbf(ls, os_, z, x) * w.unsqueeze(-2)
+        return kw @ om.scaled_rbf(ls, os_, z, x).mT, kw @ y
+
+    assert torch.autograd.gradcheck(fused, params)
+    got, want = fused(*params), plain(*params)
+    probe = [torch.randn(t.shape, generator=gen, dtype=F64) for t in want]
+    g_got = torch.autograd.grad(sum((a * b).sum() for a, b in zip(got, probe, strict=True)), params)
+    g_want = torch.autograd.grad(sum((a * b).sum() for a, b in zip(want, probe, strict=True)), params)
+    for a, b in zip((*got, *g_got), (*want, *g_want), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
+    assert _owned_points(w.clone().requires_grad_()) is None  # ∂/∂w needs every point
+    assert _owned_points(torch.ones(m, n, dtype=F64)) is None  # nothing to skip
+
+
 def _spd(m, p, seed):
     gen = torch.Generator().manual_seed(seed)
     a = torch.randn(m, p, p, generator=gen, dtype=F64)
