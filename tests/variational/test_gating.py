@@ -119,3 +119,20 @@ def test_a_gate_at_learning_rate_ratio_zero_is_the_paper_model():
     assert float((pi[0] - pi[1]).abs().max()) > 0.05
     with pytest.raises(ValueError, match="lr_ratio"):
         StateGating(1, 2, lr_ratio=-1.0)
+
+
+def test_models_with_a_gate_built_alike_are_alike():
+    """The gate's hidden layers are initialised from the model's ``seed`` (the same model twice,
+    the same fit), and building one leaves the caller's global generator where it was."""
+    x, y = _ending_branch(n=40)
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    a, b = (cg.SparseOMGP(x, y, num_modes=2, num_inducing=8, mixing="state", seed=3)
+            for _ in range(2))
+    assert torch.equal(torch.random.get_rng_state(), before)
+    for key, value in a.state_dict().items():
+        assert torch.equal(value, b.state_dict()[key]), key
+    other = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8, mixing="state", seed=4)
+    assert not torch.equal(other.base.strategy.gating.net[0].weight, a.base.strategy.gating.net[0].weight)
+    histories = [cg.fit(m, rounds=2, m_steps=5, progress=False).objective for m in (a, b)]
+    assert histories[0] == histories[1]
