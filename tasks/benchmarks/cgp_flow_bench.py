@@ -9,7 +9,8 @@ forward/backward NFE per M-step, the held-out NLL under dopri5, and the time to 
 at one state (median of 50). ``--scale 0.1`` runs a tenth of the schedule for a quick look.
 ``--method rk4 --step-size 0.25`` trains with fixed RK4 steps (only with RNODE, as the flow
 requires); the held-out NLL and the action are then measured with dopri5 at 1e-5 all the same, and
-the gap between the RK4 and the dopri5 map of the training data is printed.
+the gap between the RK4 and the dopri5 map of the training data is printed, with the test NLL
+and the one-action time under the training solver itself.
 """
 
 from __future__ import annotations
@@ -41,6 +42,11 @@ def run(rnode, scale, seed, method="dopri5", step_size=None):
     flow = model.head.flow
     if method != "dopri5":
         print(f"  {method} vs dopri5 on the training data: {model.fixed_step_validation}")
+        with torch.no_grad():
+            nll_fixed = -float(model.predict(xt).log_prob(yt).mean())
+        act_fixed = action_latency(model, [[2.0]], repeats=50)
+        print(f"  with the training solver ({method}): test NLL {nll_fixed:.3f}, "
+              f"one action {1e3 * act_fixed:.2f} ms", flush=True)
         flow.method, flow.step_size = "dopri5", None  # measure the honest density and action
     with torch.no_grad():
         nll = -float(model.predict(xt).log_prob(yt).mean())
