@@ -73,8 +73,12 @@ def _owned_points(weights: torch.Tensor) -> torch.Tensor | None:
     n_max = int(owned.sum(-1).max())
     if n_max > _COMPACT_BELOW * weights.shape[-1]:
         return None
-    # a stable sort keeps the points in their order: the sums are taken in the same sequence
-    return torch.argsort(owned.to(torch.int8), dim=-1, descending=True, stable=True)[:, :max(n_max, 1)]
+    # a stable partition (owned points first, each part in data order) from two running counts:
+    # a tenth of the cost of a stable sort, which this call would pay at every M-step
+    count = owned.sum(-1, keepdim=True)
+    slot = torch.where(owned, owned.cumsum(-1) - 1, (~owned).cumsum(-1) - 1 + count)
+    index = torch.arange(owned.shape[-1], device=owned.device).expand_as(slot)
+    return torch.empty_like(slot).scatter_(-1, slot, index)[:, :max(n_max, 1)]
 
 
 def _cross_kernel_into(out, lengthscale, outputscale, z, x):
