@@ -29,9 +29,10 @@ Points a component does not own are skipped. After a few EM rounds most responsi
 :func:`~cgp_gpytorch._linalg.negligible`, which is flushed to zero anyway), and their columns of
 :math:`\mathbf K` add exact zeros to S and c. So each component's statistics are taken over its
 own points only, gathered to ``[M, N_max, ·]`` (N_max the largest count; the shorter rows are
-padded with zero-weight points); the result is the same sum without its zero terms, and the
-M-step's passes over the big block shrink by N / N_max (1.7× on the OMGP benchmark after one
-round).
+padded with zero-weight points); the result is the same sum without its zero terms (up to
+the order of summation), and the M-step's passes over the big block shrink by N / N_max (one
+full-batch M-step of the OMGP benchmark after two EM rounds: 1.75× faster). Not done when the
+weights need a gradient: ∂S/∂w_n is not zero where w_n is.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ __all__ = ["rbf_weighted_statistics"]
 
 
 #: Skip zero-weight points only when the largest component keeps at most this share of them
-#: (the gather and the padding cost about one pass over the data).
+#: (near N the gather costs about what it saves; the value is a guess, not tuned).
 _COMPACT_BELOW = 0.8
 
 
@@ -57,7 +58,7 @@ def rbf_weighted_statistics(lengthscale: torch.Tensor, outputscale: torch.Tensor
     ``outputscale`` ``[M]``, ``inducing_points`` ``[M, P, Dx]``, ``x`` ``[N, Dx]``, ``weights``
     ``[M, N]`` and ``y`` ``[N, D]``; differentiable in all of them (see the module docstring)."""
     order = _owned_points(weights)
-    if order is not None:  # each component over its own points (exact: only zero terms go)
+    if order is not None:  # each component over its own points (only zero terms go)
         x, y = x[order], y[order]  # [M, N_max, Dx], [M, N_max, D]
         weights = weights.gather(-1, order)
     return _RBFWeightedStatistics.apply(lengthscale, outputscale, inducing_points, x, weights, y)
@@ -73,12 +74,8 @@ def _owned_points(weights: torch.Tensor) -> torch.Tensor | None:
     n_max = int(owned.sum(-1).max())
     if n_max > _COMPACT_BELOW * weights.shape[-1]:
         return None
-    # a stable partition (owned points first, each part in data order) from two running counts:
-    # a tenth of the cost of a stable sort, which this call would pay at every M-step
-    count = owned.sum(-1, keepdim=True)
-    slot = torch.where(owned, owned.cumsum(-1) - 1, (~owned).cumsum(-1) - 1 + count)
-    index = torch.arange(owned.shape[-1], device=owned.device).expand_as(slot)
-    return torch.empty_like(slot).scatter_(-1, slot, index)[:, :max(n_max, 1)]
+    # a stable sort keeps each part in data order (≈ 0.3 ms for [3, 2000] here, every M-step)
+    return torch.argsort(owned.to(torch.int8), dim=-1, descending=True, stable=True)[:, :max(n_max, 1)]
 
 
 def _cross_kernel_into(out, lengthscale, outputscale, z, x):
