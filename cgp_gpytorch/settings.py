@@ -11,7 +11,8 @@ from __future__ import annotations
 import threading
 from contextlib import contextmanager
 
-__all__ = ["cholesky_jitter", "ode_tolerance", "trace_estimator", "max_jitter_tries"]
+__all__ = ["cholesky_jitter", "ode_tolerance", "trace_estimator", "max_jitter_tries",
+           "skip_unowned_points"]
 
 _state = threading.local()
 
@@ -68,6 +69,15 @@ class max_jitter_tries(_Setting):
 
     name = "max_jitter_tries"
     default = 4
+
+
+class skip_unowned_points(_Setting):
+    """Whether the OMGP statistics skip the points a component does not own (zero
+    responsibility; default True). The sums are the same without their zero terms; ``False``
+    takes every point, e.g. to time the difference (``tasks.benchmarks.omgp_bench``)."""
+
+    name = "skip_unowned_points"
+    default = True
 
 
 class trace_estimator(_Setting):

@@ -32,7 +32,8 @@ own points only, gathered to ``[M, N_max, ·]`` (N_max the largest count; the sh
 padded with zero-weight points); the result is the same sum without its zero terms (up to
 the order of summation), and the M-step's passes over the big block shrink by N / N_max (one
 full-batch M-step of the OMGP benchmark after two EM rounds: 1.75× faster). Not done when the
-weights need a gradient: ∂S/∂w_n is not zero where w_n is.
+weights need a gradient (∂S/∂w_n is not zero where w_n is), nor inside
+``cg.settings.skip_unowned_points(False)``.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ import math
 
 import torch
 
+from .. import settings
 from .._linalg import flush_negligible, negligible
 
 __all__ = ["rbf_weighted_statistics"]
@@ -68,7 +70,7 @@ def _owned_points(weights: torch.Tensor) -> torch.Tensor | None:
     """``[M, N_max]`` indices of each component's points of non-negligible weight first (then
     zero-weight padding), or ``None`` when that would not save enough to pay for the gather,
     or when the weights need a gradient (∂S/∂w_n = k_n k_nᵀ is not zero where w_n is)."""
-    if weights.requires_grad:
+    if weights.requires_grad or not settings.skip_unowned_points.value():
         return None
     owned = weights.detach().abs() >= negligible(weights.dtype)  # [M, N]
     n_max = int(owned.sum(-1).max())

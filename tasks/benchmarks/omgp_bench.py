@@ -11,7 +11,7 @@ Where the full-batch step's time goes (measured): two ``[M, P, N] x [M, N, P + D
 products, one forward and one backward (≈ 0.6 ms each here at ≈ 55 GFLOP/s), a handful of
 elementwise passes over the 2.4 MB kernel block, the ``[P, P]`` algebra and the optimiser. At
 5000 steps the products alone are ≈ 6 s. Points a component does not own (zero
-responsibility) are skipped in those passes (``cgp_gpytorch.variational._rbf_statistics``);
+responsibility) are skipped in those passes (``cg.settings.skip_unowned_points``);
 ``--compare-skipping`` also times full-batch fits without that, alternating in one run.
 """
 
@@ -24,7 +24,6 @@ import time
 import torch
 
 import cgp_gpytorch as cg
-from cgp_gpytorch.variational import _rbf_statistics as rbf_statistics
 from tasks.evaluation.timing import median_and_runs as median_time
 
 
@@ -47,7 +46,6 @@ def main():
                         help="also time full-batch fits that do not skip zero-weight points")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    compact_below = rbf_statistics._COMPACT_BELOW
     x, y = make_data()
     rounds = 1 if args.quick else 10
     print(f"N={x.shape[0]} M=3 P=50 D={y.shape[1]}, {rounds} rounds x 500 M-steps, repeats={args.repeats}")
@@ -80,13 +78,12 @@ def main():
     fitted = {}
     for _ in range(args.repeats):  # variants alternate, so that load drifts hit them alike
         for bs, skipping in variants:
-            rbf_statistics._COMPACT_BELOW = compact_below if skipping else -1.0
             m = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
             t0 = time.perf_counter()
-            cg.fit(m, rounds=rounds, batch_size=bs, progress=False)
+            with cg.settings.skip_unowned_points(skipping):
+                cg.fit(m, rounds=rounds, batch_size=bs, progress=False)
             times[(bs, skipping)].append(time.perf_counter() - t0)
             fitted[(bs, skipping)] = m
-    rbf_statistics._COMPACT_BELOW = compact_below
     for bs, skipping in variants:
         m, all_t = fitted[(bs, skipping)], times[(bs, skipping)]
         # the same quality either way? the full collapsed bound and held-out log density

@@ -80,6 +80,8 @@ def test_rbf_statistics_skip_the_points_a_component_does_not_own(num_inputs):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
     assert _owned_points(w.clone().requires_grad_()) is None  # ∂/∂w needs every point
     assert _owned_points(torch.ones(m, n, dtype=F64)) is None  # nothing to skip
+    with cg.settings.skip_unowned_points(False):
+        assert _owned_points(w) is None
 
 
 def _spd(m, p, seed):
