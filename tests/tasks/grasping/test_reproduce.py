@@ -150,3 +150,9 @@ def test_rounds_and_mixing_overrides():
     assert "mixing" not in by_name["NGGP"].model_kwargs
     with pytest.raises(ValueError, match="rounds"):
         _select_specs("quick", None, None, None, None, 0)
+    spread = {s.name: s for s in _select_specs("paper", None, None, None, None, 50, 100)}
+    assert spread["CGP-Flow (M=3)"].fit_kwargs["m_steps"] == 100
+    assert spread["CGP-Flow (M=3)"].fit_kwargs["rounds"] == 50
+    assert "m_steps" not in spread["NGGP"].fit_kwargs
+    with pytest.raises(ValueError, match="m_steps"):
+        _select_specs("quick", None, None, None, None, None, 0)
