@@ -62,8 +62,11 @@ class CGPFlow(OMGPAssignments, PolicyModel):
                  max_num_steps: int = 10_000, step_size: float | None = None,
                  flow_dtype: torch.dtype = torch.float32, **kwargs):
         super().__init__(train_x, train_y, **kwargs)
-        base_kwargs = omgp_base_arguments(self, num_modes, num_inducing, inducing_points,
-                                          lengthscale, outputscale, noise_std, init)
+        base_kwargs = omgp_base_arguments(
+            self, num_modes, num_inducing, inducing_points, lengthscale, outputscale, noise_std, init,
+            learn_inducing_locations=learn_inducing_locations,
+            learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
+            mixing=mixing, jitter=jitter)
         self.base_lr_ratio = check_positive_float("base_lr_ratio", base_lr_ratio)
         flow_kwargs = flow_arguments(hidden_dims, activation, method, rtol, atol, trace, adjoint,
                                      rnode, max_num_steps, step_size)
@@ -78,11 +81,7 @@ class CGPFlow(OMGPAssignments, PolicyModel):
                        atol=atol, trace=trace, adjoint=adjoint, rnode=rnode,
                        max_num_steps=max_num_steps, step_size=step_size)
         torch.manual_seed(self.seed)
-        self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform,
-                             learn_inducing_locations=learn_inducing_locations,
-                             learn_mixing_weights=learn_mixing_weights,
-                             mixing_concentration=mixing_concentration, mixing=mixing,
-                             jitter=jitter, **base_kwargs)
+        self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform, **base_kwargs)
         self.base.to(device=self.device, dtype=self.dtype)
         self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
                              **flow_kwargs).to(device=self.device)

@@ -55,8 +55,11 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
                  mixing: str = "constant", init: str = "sequential",
                  jitter: float | None = None, **kwargs):
         super().__init__(train_x, train_y, **kwargs)
-        base_kwargs = omgp_base_arguments(self, num_modes, num_inducing, inducing_points,
-                                          lengthscale, outputscale, noise_std, init)
+        base_kwargs = omgp_base_arguments(
+            self, num_modes, num_inducing, inducing_points, lengthscale, outputscale, noise_std, init,
+            learn_inducing_locations=learn_inducing_locations,
+            learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
+            mixing=mixing, jitter=jitter)
         self._remember(num_modes=base_kwargs["num_modes"], num_inducing=base_kwargs["num_inducing"],
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
@@ -67,11 +70,7 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
         # models built alike are alike, and without touching the caller's global generator
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
-            self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform,
-                                 learn_inducing_locations=learn_inducing_locations,
-                                 learn_mixing_weights=learn_mixing_weights,
-                                 mixing_concentration=mixing_concentration, mixing=mixing,
-                                 jitter=jitter, **base_kwargs)
+            self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform, **base_kwargs)
         self.to(device=self.device, dtype=self.dtype)
         self.base.initialize(self.train_inputs, self.train_targets, init, seed=self.seed)
 
@@ -105,8 +104,10 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
 
 
 def omgp_base_arguments(model: PolicyModel, num_modes, num_inducing, inducing_points,
-                        lengthscale, outputscale, noise_std, init) -> dict:
-    """Validate the OMGP-base arguments of a model (shared by SparseOMGP and CGPFlow).
+                        lengthscale, outputscale, noise_std, init, **options) -> dict:
+    """Validate the OMGP-base arguments of a model (shared by SparseOMGP and CGPFlow): the
+    keyword arguments of :class:`OMGPBase` after its three positional ones, ``options``
+    (``learn_inducing_locations``, ``mixing``, ...) passed through.
 
     ``num_modes="auto"`` fits the Dirichlet-process OMGP (:func:`cgp_gpytorch.dp.choose_num_modes`)
     to the training data and uses its effective number of modes; the choice is kept in
@@ -141,5 +142,5 @@ def omgp_base_arguments(model: PolicyModel, num_modes, num_inducing, inducing_po
         "num_modes": num_modes, "num_inducing": num_inducing, "inducing_points": inducing,
         "lengthscale": check_positive_float("lengthscale", lengthscale),
         "outputscale": check_positive_float("outputscale", outputscale),
-        "noise_std": check_positive_float("noise_std", noise_std),
+        "noise_std": check_positive_float("noise_std", noise_std), **options,
     }

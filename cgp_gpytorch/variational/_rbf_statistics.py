@@ -72,7 +72,7 @@ def _owned_points(weights: torch.Tensor) -> torch.Tensor | None:
     or when the weights need a gradient (∂S/∂w_n = k_n k_nᵀ is not zero where w_n is)."""
     if weights.requires_grad or not settings.skip_unowned_points.value():
         return None
-    owned = weights.detach().abs() >= negligible(weights.dtype)  # [M, N]
+    owned = weights.abs() >= negligible(weights.dtype)  # [M, N]
     n_max = int(owned.sum(-1).max())
     if n_max > _COMPACT_BELOW * weights.shape[-1]:
         return None
