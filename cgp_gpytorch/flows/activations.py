@@ -55,7 +55,8 @@ class Activation(nn.Module):
         name = self.name
         if name == "silu":
             s = torch.sigmoid(x)
-            return x * s, s * (1.0 + x * (1.0 - s))
+            y = x * s
+            return y, torch.addcmul(s, y, 1.0 - s)  # s (1 + x (1 - s)) in fewer operations
         if name == "tanh":
             y = torch.tanh(x)
             return y, 1.0 - y * y

@@ -19,11 +19,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .activations import Activation, get_activation
 
-__all__ = ["ConcatSquashLinear", "ConditionalDynamics", "time_context"]
+__all__ = ["ConcatSquashLinear", "ConditionalDynamics", "BoundDynamics"]
 
 
 def _check_int(value, name: str, minimum: int) -> int:
@@ -34,19 +35,12 @@ def _check_int(value, name: str, minimum: int) -> int:
     return value
 
 
-def time_context(t: Tensor | float, x: Tensor, context: Tensor | None) -> Tensor:
-    """Build :math:`z = [t, c]` for every row of ``x``.
-
-    :param t: a scalar time (0-d tensor or float).
-    :param x: the state, ``[..., D]`` (only its leading shape, dtype and device are used).
-    :param context: ``[..., H]`` with the same leading shape as ``x``, or ``None`` for ``H = 0``.
-    :returns: ``[..., 1 + H]``.
-    """
-    t = torch.as_tensor(t, dtype=x.dtype, device=x.device).reshape(*([1] * (x.dim() - 1)), 1)
-    t = t.expand(*x.shape[:-1], 1)
-    if context is None or context.shape[-1] == 0:
-        return t
-    return torch.cat([t, context], dim=-1)
+def _affine_in_time(const: Tensor, slope: Tensor, t: Tensor | float) -> Tensor:
+    """:math:`c + t\\,w` in one operation for a plain time; by tensor arithmetic for a time that
+    requires grad (so that, e.g., torchdiffeq's adjoint can differentiate in it)."""
+    if isinstance(t, Tensor) and t.requires_grad:
+        return const + t * slope
+    return torch.add(const, slope, alpha=float(t))
 
 
 class ConcatSquashLinear(nn.Module):
@@ -73,18 +67,36 @@ class ConcatSquashLinear(nn.Module):
         self.hyper_gate = nn.Linear(1 + context_dim, out_dim)
         self.hyper_bias = nn.Linear(1 + context_dim, out_dim, bias=False)
 
-    def gate_and_shift(self, z: Tensor) -> tuple[Tensor, Tensor]:
-        """:math:`(\\mathrm{sigmoid}(G z + g),\\ B z)` for ``z = [t, c]`` of shape ``[..., 1 + H]``."""
-        return torch.sigmoid(self.hyper_gate(z)), self.hyper_bias(z)
+    def condition_terms(self, context: Tensor | None) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+        """The gate's and shift's pre-activations split into their constant and time parts,
 
-    def forward_tc(self, x: Tensor, z: Tensor) -> Tensor:
-        """The layer for a precomputed ``z = [t, c]`` (see :func:`time_context`)."""
-        gate, shift = self.gate_and_shift(z)
-        return self.linear(x) * gate + shift
+        .. math::
+
+            G z + g = (G_c c + g) + t\\,G_t, \\qquad B z = B_c c + t\\,B_t,
+
+        returned as ``(G_c c + g, G_t, B_c c, B_t)``: ``[..., out]`` (``[out]`` and ``None``
+        without a condition), ``[out]``, ``[..., out]``, ``[out]``. Within one ODE solve the
+        condition is fixed, so these are computed once per solve (with autograd, the gradients
+        of all evaluations then flow back through one product with the condition).
+        """
+        g_w, b_w = self.hyper_gate.weight, self.hyper_bias.weight
+        if context is None or context.shape[-1] == 0:
+            return self.hyper_gate.bias, g_w[:, 0], None, b_w[:, 0]
+        return (F.linear(context, g_w[:, 1:], self.hyper_gate.bias), g_w[:, 0],
+                F.linear(context, b_w[:, 1:]), b_w[:, 0])
+
+    @staticmethod
+    def gate_and_shift(terms, t: Tensor | float) -> tuple[Tensor, Tensor]:
+        """:math:`(\\mathrm{sigmoid}(G z + g),\\ B z)` at time ``t`` from :meth:`condition_terms`."""
+        gate_c, gate_t, shift_c, shift_t = terms
+        gate = torch.sigmoid(_affine_in_time(gate_c, gate_t, t))
+        shift = shift_t * t if shift_c is None else _affine_in_time(shift_c, shift_t, t)
+        return gate, shift
 
     def forward(self, t: Tensor | float, x: Tensor, context: Tensor | None = None) -> Tensor:
         """:param t: scalar time. :param x: ``[..., in_dim]``. :param context: ``[..., H]``."""
-        return self.forward_tc(x, time_context(t, x, context))
+        gate, shift = self.gate_and_shift(self.condition_terms(context), t)
+        return torch.addcmul(shift, self.linear(x), gate)
 
     def extra_repr(self) -> str:
         return f"in_dim={self.in_dim}, out_dim={self.out_dim}, context_dim={self.context_dim}"
@@ -150,51 +162,17 @@ class ConditionalDynamics(nn.Module):
         """Whether :meth:`forward_with_tangents` runs the hand-written forward mode."""
         return isinstance(self.activation, Activation)
 
+    def bind(self, context: Tensor | None) -> BoundDynamics:
+        """The dynamics for one fixed condition ``context`` ``[..., H]`` (``None`` for H = 0):
+        a :class:`BoundDynamics` with the condition's share of every gate and shift computed
+        once. An ODE solve binds once and evaluates many times. Under autograd the bound terms
+        stay in the graph; the binding reads the weights as they are now, so bind again after
+        an optimiser step."""
+        return BoundDynamics(self, context)
+
     def forward(self, t: Tensor | float, l: Tensor, context: Tensor | None = None) -> Tensor:  # noqa: E741
         """:math:`g_\\beta(l, t, c)`, ``[..., D]``."""
-        z = time_context(t, l, context)
-        h = l
-        last = len(self.layers) - 1
-        for k, layer in enumerate(self.layers):
-            h = layer.forward_tc(h, z)
-            if k < last:
-                h = self.activation(h)
-        return h
-
-    @torch.no_grad()
-    def frozen(self, context: Tensor | None):
-        """A fast ``g(t, l)`` for one fixed ``context`` ``[N, H]``, for solves without gradients.
-
-        The condition's share of every gate and shift, :math:`G_c c + g` and :math:`B_c c`, is
-        computed once; an evaluation then costs five tensor operations per layer and no module
-        calls (about 3x cheaper for one state, where the overheads dominate). The closure reads
-        the weights as they are now: make a new one after changing them.
-        """
-        layers = []
-        for layer in self.layers:
-            g_w, b_w = layer.hyper_gate.weight, layer.hyper_bias.weight
-            if context is None or self.context_dim == 0:
-                gate_c = layer.hyper_gate.bias.unsqueeze(0)
-                shift_c = torch.zeros_like(gate_c)
-            else:
-                gate_c = torch.addmm(layer.hyper_gate.bias, context, g_w[:, 1:].t())
-                shift_c = context @ b_w[:, 1:].t()
-            layers.append((layer.linear.weight.t(), layer.linear.bias, gate_c, g_w[:, 0],
-                           shift_c, b_w[:, 0]))
-        activation, last = self.activation, len(layers) - 1
-
-        def g(t, l: Tensor) -> Tensor:  # noqa: E741
-            t = float(t)
-            h = l
-            for k, (w_t, bias, gate_c, gate_t, shift_c, shift_t) in enumerate(layers):
-                gate = torch.add(gate_c, gate_t, alpha=t).sigmoid_()
-                h = torch.addcmul(torch.add(shift_c, shift_t, alpha=t), torch.addmm(bias, h, w_t),
-                                  gate)
-                if k < last:
-                    h = activation(h)
-            return h
-
-        return g
+        return self.bind(context)(t, l)
 
     def forward_with_tangents(
         self,
@@ -220,25 +198,59 @@ class ConditionalDynamics(nn.Module):
         """
         if not self.has_analytic_tangents:
             return _func_tangents(self, t, l, context, tangents)
-        z = time_context(t, l, context)
-        h = l
-        u = tangents
-        last = len(self.layers) - 1
-        for k, layer in enumerate(self.layers):
-            gate, shift = layer.gate_and_shift(z)
-            h = layer.linear(h) * gate + shift
-            w_t = layer.linear.weight.t()  # [in, out]
-            if u is None:  # identity tangents: the first product is W^T itself
-                u = w_t * gate.unsqueeze(-2)
-            else:
-                u = torch.matmul(u, w_t) * gate.unsqueeze(-2)
-            if k < last:
-                h, dh = self.activation.value_and_derivative(h)
-                u = u * dh.unsqueeze(-2)
-        return h, u
+        return self.bind(context).with_tangents(t, l, tangents)
 
     def extra_repr(self) -> str:
         return f"dim={self.dim}, context_dim={self.context_dim}, hidden_dims={self.hidden_dims}"
+
+
+class BoundDynamics:
+    """:math:`g_\\beta(\\cdot, t, c)` of a :class:`ConditionalDynamics` for one fixed condition.
+
+    Made by :meth:`ConditionalDynamics.bind`. Each layer keeps :math:`(W, b, G_c c + g, G_t,
+    B_c c, B_t)` (see :meth:`ConcatSquashLinear.condition_terms`), so an evaluation is a few
+    tensor operations per layer and no module calls: an ODE solve of a small net on CPU is
+    bound by the per-operation overhead, not by arithmetic.
+
+    ``__call__(t, l)`` gives ``g`` ``[..., D]``; :meth:`with_tangents` gives ``(g, u)`` as
+    :meth:`ConditionalDynamics.forward_with_tangents` does (it needs one of the activations of
+    :mod:`~cgp_gpytorch.flows.activations`).
+    """
+
+    def __init__(self, dynamics: ConditionalDynamics, context: Tensor | None):
+        self.activation = dynamics.activation
+        self.layers = [(layer.linear.weight, layer.linear.bias, layer.condition_terms(context))
+                       for layer in dynamics.layers]
+
+    def __call__(self, t: Tensor | float, l: Tensor) -> Tensor:  # noqa: E741
+        h, last = l, len(self.layers) - 1
+        for k, (weight, bias, terms) in enumerate(self.layers):
+            gate, shift = ConcatSquashLinear.gate_and_shift(terms, t)
+            h = torch.addcmul(shift, F.linear(h, weight, bias), gate)
+            if k < last:
+                h = self.activation(h)
+        return h
+
+    def with_tangents(self, t: Tensor | float, l: Tensor,  # noqa: E741
+                      tangents: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(g [..., D], u [..., K, D])``: the dynamics and the Jacobian-vector products
+        :math:`u_k = (\\partial g/\\partial l)\\,v_k` of ``tangents`` ``[..., K, D]`` (``None``: the
+        standard basis), carried forward layer by layer: through layer :math:`k`,
+        :math:`u \\leftarrow (u W_k^\\top) \\odot \\mathrm{gate}_k \\odot \\sigma'(\\cdot)`, the
+        two elementwise factors multiplied first (they are ``[..., out]``, ``u`` is
+        ``[..., K, out]``)."""
+        h, u, last = l, tangents, len(self.layers) - 1
+        for k, (weight, bias, terms) in enumerate(self.layers):
+            gate, shift = ConcatSquashLinear.gate_and_shift(terms, t)
+            h = torch.addcmul(shift, F.linear(h, weight, bias), gate)
+            if k < last:
+                h, dh = self.activation.value_and_derivative(h)
+                gate = gate * dh
+            w_t = weight.t()  # [in, out]
+            # identity tangents: the first product is W^T itself
+            u = w_t * gate.unsqueeze(-2) if u is None else torch.matmul(u, w_t) * gate.unsqueeze(-2)
+        # without a condition the gates carry no batch dims; give u those of g
+        return h, u.expand(*h.shape[:-1], *u.shape[-2:])
 
 
 def _func_tangents(

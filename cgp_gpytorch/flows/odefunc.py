@@ -105,24 +105,28 @@ class CNFODEFunc(nn.Module):
 
     def trace_and_jacobian(
         self,
-        t: Tensor,
+        t: Tensor | float,
         x: Tensor,
         context: Tensor | None,
         trace: str = "exact",
         noise: Tensor | None = None,
+        bound=None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """The dynamics, the trace (estimate) and the Jacobian-vector products.
 
         :param t: scalar time. :param x: ``[N, D]``. :param context: ``[N, H]`` or None.
         :param trace: ``"exact"`` or ``"hutchinson"``.
         :param noise: ``[N, D]`` probes for ``"hutchinson"``.
+        :param bound: the dynamics already bound to ``context``
+            (:meth:`ConditionalDynamics.bind`), used instead of the module when given.
         :returns: ``g [N, D]``; ``trace [N]`` (:math:`\\operatorname{Tr} J` or
             :math:`\\varepsilon^\\top J \\varepsilon`); ``u [N, K, D]``, the columns :math:`J e_k`
             (``K = D``) or :math:`J\\varepsilon` (``K = 1``).
         """
         tangents = None if trace == "exact" else noise.unsqueeze(-2)
-        fwt = getattr(self.dynamics, "forward_with_tangents", None)
-        if fwt is not None:
+        if bound is not None:
+            g, u = bound.with_tangents(t, x, tangents)
+        elif (fwt := getattr(self.dynamics, "forward_with_tangents", None)) is not None:
             g, u = fwt(t, x, context, tangents)
         else:
             g, u = _func_tangents(self.dynamics, t, x, context, tangents)
@@ -139,9 +143,11 @@ class CNFODEFunc(nn.Module):
         context: Tensor | None = None,
         trace: str = "exact",
         noise: Tensor | None = None,
+        bound=None,
     ) -> tuple[Tensor, ...]:
-        """``(g, -trace[, rates])`` for ``state = (l, s[, r])``; not counted (see :meth:`solving`)."""
-        g, tr, u = self.trace_and_jacobian(t, state[0], context, trace, noise)
+        """``(g, -trace[, rates])`` for ``state = (l, s[, r])``; not counted (see :meth:`solving`).
+        ``bound``: see :meth:`trace_and_jacobian`."""
+        g, tr, u = self.trace_and_jacobian(t, state[0], context, trace, noise, bound)
         out: tuple[Tensor, ...] = (g, -tr)
         if self.kinetic or self.jacobian:
             rates = []
@@ -185,7 +191,14 @@ class CNFODEFunc(nn.Module):
 
 
 class BoundODEFunc:
-    """:class:`CNFODEFunc` bound to one solve's context, estimator and noise; counts its calls."""
+    """:class:`CNFODEFunc` bound to one solve's context, estimator and noise; counts its calls.
+
+    With backprop through the solver, dynamics that offer ``bind`` (as
+    :class:`ConditionalDynamics` does) are bound to the context once for the solve, so each
+    evaluation skips the condition's share of the net. The adjoint method evaluates the module
+    afresh each time instead: its backward pass differentiates every evaluation on its own,
+    after the forward solve ran without a graph.
+    """
 
     def __init__(self, func: CNFODEFunc, context, trace: str, noise, hook_backward: bool):
         self.func = func
@@ -194,25 +207,29 @@ class BoundODEFunc:
         self.noise = noise
         self.hook_backward = hook_backward
         self.in_solve = True
+        bind = getattr(func.dynamics, "bind", None)
+        analytic = getattr(func.dynamics, "has_analytic_tangents", False)
+        self.bound = bind(context) if (hook_backward and analytic and bind is not None) else None
 
     def _count_backward(self, grad: Tensor) -> None:
         self.func.nfe_backward += 1
 
     def trace_and_jacobian(self, t: Tensor, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """:meth:`CNFODEFunc.trace_and_jacobian` with this solve's settings (not counted)."""
-        return self.func.trace_and_jacobian(t, x, self.context, self.trace, self.noise)
+        return self.func.trace_and_jacobian(t, x, self.context, self.trace, self.noise, self.bound)
 
     def flat(self, t: float, y: Tensor) -> Tensor:
         """The augmented dynamics on a flat state ``y = [l, s, r]`` ``[N, D + 1 + R]`` (the form
         the built-in integrators of :mod:`cgp_gpytorch.flows.solvers` use); counted like
         :meth:`__call__`."""
         dim = y.shape[-1] - 1 - self.func.num_reg_states
-        t = torch.as_tensor(t, dtype=y.dtype, device=y.device)
+        if self.bound is None:  # a user's dynamics module may expect a tensor time
+            t = torch.as_tensor(t, dtype=y.dtype, device=y.device)
         out = self(t, (y[..., :dim],))
         return torch.cat([out[0], out[1].unsqueeze(-1), *out[2:]], dim=-1)
 
     def __call__(self, t: Tensor, state: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
-        out = self.func(t, state, self.context, self.trace, self.noise)
+        out = self.func(t, state, self.context, self.trace, self.noise, self.bound)
         if self.in_solve:
             self.func.nfe_forward += 1
             g = out[0]

@@ -482,14 +482,15 @@ class ConditionalODEFlow(nn.Module):
         if x.shape[0] == 0:
             return x.clone()
         dynamics = self.dynamics
-        fast = None
-        if not torch.is_grad_enabled() and isinstance(dynamics, ConditionalDynamics):
-            fast = dynamics.frozen(context)  # no module calls per evaluation
+        # bound once for the solve: no module calls per evaluation (not for the adjoint, which
+        # differentiates each evaluation afresh)
+        bound = dynamics.bind(context) if isinstance(dynamics, ConditionalDynamics) and not (
+            self.adjoint and torch.is_grad_enabled()) else None
 
         def func(t, state):
             self.odefunc.nfe_forward += 1
-            if fast is not None:
-                return fast(t, state)
+            if bound is not None:
+                return bound(t, state)
             if not isinstance(t, Tensor):
                 t = torch.as_tensor(t, dtype=state.dtype, device=state.device)
             return dynamics(t, state, context)

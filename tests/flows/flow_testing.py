@@ -25,3 +25,24 @@ def random_flow(dim: int, context_dim: int = 1, *, hidden=(16, 16), std=0.5, see
     torch.manual_seed(seed)
     flow = ConditionalODEFlow(dim, context_dim, hidden_dims=hidden, **kw).to(DT)
     return randomize_(flow, std=std, seed=seed)
+
+
+def record_evaluations(flow) -> list[int]:
+    """Patch ``flow``'s dynamics so that every evaluation with tangents (one per NFE of a solve
+    with the log-determinant) appends its batch size to the returned list."""
+    rows: list[int] = []
+    bind = flow.dynamics.bind
+
+    def recording_bind(context):  # a solve binds the dynamics once and evaluates them many times
+        bound = bind(context)
+        inner = bound.with_tangents
+
+        def recorded(t, state, tangents=None):
+            rows.append(state.shape[0])
+            return inner(t, state, tangents)
+
+        bound.with_tangents = recorded
+        return bound
+
+    flow.dynamics.bind = recording_bind
+    return rows

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from flow_testing import DT, random_flow, randomize_
+from flow_testing import DT, random_flow, randomize_, record_evaluations
 
 from cgp_gpytorch.flows import CNFODEFunc, ConditionalDynamics, sample_noise
 
@@ -124,14 +124,7 @@ def test_solving_rejects_bad_arguments():
 
 def test_nfe_counters_count_and_reset():
     flow = random_flow(2, hidden=(8,))
-    calls = []
-    inner = flow.dynamics.forward_with_tangents
-
-    def counted(t, state, context, tangents):
-        calls.append(state.shape[0])
-        return inner(t, state, context, tangents)
-
-    flow.dynamics.forward_with_tangents = counted
+    calls = record_evaluations(flow)
     x, c = torch.randn(6, 2, dtype=DT), torch.randn(6, 1, dtype=DT)
     with torch.no_grad():
         flow(x, c)
@@ -154,3 +147,39 @@ def test_nfe_backward_counts_adjoint_evaluations():
     assert flow.nfe_forward > 0 and flow.nfe_backward == 0
     (y.sum() + logdet.sum()).backward()
     assert flow.nfe_backward > 0
+
+
+@pytest.mark.parametrize("rnode", [False, True])
+def test_binding_the_dynamics_once_per_solve_keeps_the_gradients(monkeypatch, rnode):
+    """A solve binds the condition's share of the net once and reuses it in every evaluation;
+    the loss and the gradients (parameters and the condition itself) must equal those of
+    evaluating the module afresh each time."""
+    from cgp_gpytorch.flows import RNODE, odefunc
+
+    kwargs = {"regularization": RNODE(0.1, 0.1)} if rnode else {}
+    flow = random_flow(2, context_dim=3, hidden=(8, 8), **kwargs)
+    x = torch.randn(7, 2, dtype=DT)
+    c0 = torch.randn(7, 3, dtype=DT)
+
+    def loss_and_grads():
+        c = c0.clone().requires_grad_(True)
+        y, logdet = flow(x, c)
+        loss = (y ** 2).sum() + logdet.sum()
+        if rnode:
+            loss = loss + flow.regularization_loss().sum()
+        params = [c, *flow.parameters()]
+        return loss.detach(), torch.autograd.grad(loss, params)
+
+    loss_bound, grads_bound = loss_and_grads()
+    init = odefunc.BoundODEFunc.__init__
+
+    def unbound_init(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.bound = None
+
+    monkeypatch.setattr(odefunc.BoundODEFunc, "__init__", unbound_init)
+    loss_plain, grads_plain = loss_and_grads()
+    torch.testing.assert_close(loss_bound, loss_plain, rtol=1e-12, atol=1e-12)
+    assert grads_bound[0].abs().max() > 0  # the condition really gets a gradient
+    for a, b in zip(grads_bound, grads_plain, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

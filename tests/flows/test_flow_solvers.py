@@ -150,7 +150,7 @@ def test_flow_builtin_failure_is_a_solver_error():
 
 
 @pytest.mark.parametrize("context_dim", [0, 2])
-def test_frozen_dynamics_equal_the_module(context_dim):
+def test_bound_dynamics_equal_the_layer_stack(context_dim):
     from cgp_gpytorch.flows import ConditionalDynamics
 
     torch.manual_seed(1)
@@ -160,7 +160,17 @@ def test_frozen_dynamics_equal_the_module(context_dim):
             p.normal_(0.0, 0.5)
     l = torch.randn(5, 2, dtype=torch.float64)  # noqa: E741
     c = torch.randn(5, context_dim, dtype=torch.float64) if context_dim else None
-    g = dyn.frozen(c)
+
+    def stack(t):  # the ConcatSquash layers one by one (each checked against its formula)
+        h = l
+        for k, layer in enumerate(dyn.layers):
+            h = layer(torch.tensor(t, dtype=torch.float64), h, c)
+            h = dyn.activation(h) if k < len(dyn.layers) - 1 else h
+        return h
+
+    g = dyn.bind(c)
     for t in (0.0, 0.37, 1.0):
-        torch.testing.assert_close(g(t, l), dyn(torch.tensor(t, dtype=torch.float64), l, c),
-                                   rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(g(t, l), stack(t), rtol=1e-12, atol=1e-12)
+        value, tangents = g.with_tangents(t, l)
+        torch.testing.assert_close(value, stack(t), rtol=1e-12, atol=1e-12)
+        assert tangents.shape == (5, 2, 2)

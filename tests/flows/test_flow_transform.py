@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from flow_testing import DT, random_flow
+from flow_testing import DT, random_flow, record_evaluations
 from torch import nn
 
 from cgp_gpytorch import settings
@@ -90,14 +90,7 @@ def test_pushed_forward_density_integrates_to_one():
 
 def test_shapes_broadcast_and_one_batched_solve():
     flow = random_flow(2, context_dim=3)
-    rows = []
-    inner = flow.dynamics.forward_with_tangents
-
-    def counted(t, state, context, tangents):
-        rows.append(state.shape[0])
-        return inner(t, state, context, tangents)
-
-    flow.dynamics.forward_with_tangents = counted
+    rows = record_evaluations(flow)
     lat = torch.randn(4, 5, 2, dtype=DT)
     c = torch.randn(5, 3, dtype=DT)
     y, logdet = flow(lat, c)

@@ -88,15 +88,19 @@ def test_solver_failure_raises_typed_error_and_keeps_last_good_state(data):
 def test_nan_dynamics_raise_solver_error(data, monkeypatch):
     model = cg.NGGP(*data, **SMALL)
     dyn = model.head.flow.dynamics
-    real = dyn.forward
+    real_bind = dyn.bind
 
-    def poisoned(*args, **kwargs):
-        out = real(*args, **kwargs)
-        return out * float("nan") if isinstance(out, torch.Tensor) else tuple(o * float("nan") for o in out)
+    class Poisoned:  # every evaluation (solves bind the dynamics first) returns NaN
+        def __init__(self, bound):
+            self.bound = bound
 
-    monkeypatch.setattr(dyn, "forward", poisoned)
-    monkeypatch.setattr(dyn, "forward_with_tangents", lambda *a, **k: tuple(
-        o * float("nan") for o in type(dyn).forward_with_tangents(dyn, *a, **k)))
+        def __call__(self, t, l):  # noqa: E741
+            return self.bound(t, l) * float("nan")
+
+        def with_tangents(self, t, l, tangents=None):  # noqa: E741
+            return tuple(o * float("nan") for o in self.bound.with_tangents(t, l, tangents))
+
+    monkeypatch.setattr(dyn, "bind", lambda context: Poisoned(real_bind(context)))
     with pytest.raises(cg.SolverError):
         cg.fit(model, steps=3, progress=False)
 
