@@ -3,7 +3,8 @@
 * :class:`ConditionalODEFlow` — the invertible transform ``l -> y`` with its log-determinant;
 * :class:`ConditionalDynamics`, :class:`ConcatSquashLinear` — the dynamics net :math:`g_\\beta`;
 * :class:`CNFODEFunc` — the augmented ODE (trace estimators, NFE counters), bound to one solve
-  as a :class:`BoundODEFunc`;
+  as a :class:`BoundODEFunc`, whose evaluations are one autograd node each
+  (:mod:`~cgp_gpytorch.flows.fused`: the forward pass unrecorded, the backward by hand);
 * :class:`RNODE`, :class:`CoreStateNorm` — kinetic / Jacobian regularisation kept out of the
   solver's error control.
 """

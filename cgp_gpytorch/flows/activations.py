@@ -56,7 +56,8 @@ class Activation(nn.Module):
         if name == "silu":
             s = torch.sigmoid(x)
             y = x * s
-            return y, torch.addcmul(s, y, 1.0 - s)  # s (1 + x (1 - s)) in fewer operations
+            # s (1 + x (1 - s)) = (s + y) - y s: no scalar-minus-tensor, which costs a dtype cast
+            return y, torch.addcmul(s + y, y, s, value=-1.0)
         if name == "tanh":
             y = torch.tanh(x)
             return y, 1.0 - y * y
@@ -69,6 +70,28 @@ class Activation(nn.Module):
         # elu: alpha * (exp(x) - 1) for x <= 0, so the derivative there is y + alpha
         y = F.elu(x, alpha=self.alpha)
         return y, torch.where(x > 0, torch.ones_like(x), y + self.alpha)
+
+    def second_derivative(self, x: Tensor, y: Tensor, dy: Tensor) -> Tensor:
+        """:math:`\\sigma''(x)` given ``y`` :math:`= \\sigma(x)` and ``dy`` :math:`= \\sigma'(x)`
+        (for the hand-written backward pass of :mod:`~cgp_gpytorch.flows.fused`).
+
+        .. math::
+
+            \\mathrm{silu}'' = s(1 - s)(2 + x(1 - 2s)),\\quad \\tanh'' = -2\\,y\\,y',\\quad
+            \\mathrm{softplus}'' = \\beta\\,y'(1 - y'),\\quad
+            \\mathrm{elu}'' = y'\\,[x \\le 0],\\quad \\mathrm{relu}'' = 0.
+        """
+        name = self.name
+        if name == "silu":
+            s = torch.sigmoid(x)
+            return s * (1.0 - s) * (2.0 + x * (1.0 - 2.0 * s))
+        if name == "tanh":
+            return -2.0 * y * dy
+        if name == "relu":
+            return torch.zeros_like(x)
+        if name == "softplus":
+            return self.beta * dy * (1.0 - dy)  # 0 beyond the threshold, where dy = 1
+        return torch.where(x > 0, torch.zeros_like(x), dy)
 
     def forward(self, x: Tensor) -> Tensor:
         name = self.name

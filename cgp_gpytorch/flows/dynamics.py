@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .activations import Activation, get_activation
+from .fused import augmented_dynamics
 
 __all__ = ["ConcatSquashLinear", "ConditionalDynamics", "BoundDynamics"]
 
@@ -219,14 +220,20 @@ class BoundDynamics:
 
     def __init__(self, dynamics: ConditionalDynamics, context: Tensor | None):
         self.activation = dynamics.activation
-        self.layers = [(layer.linear.weight, layer.linear.bias, layer.condition_terms(context))
-                       for layer in dynamics.layers]
+        # W^T contiguous once per solve: the products below then need no transposes or copies
+        self.layers = [(layer.linear.weight.t().contiguous(), layer.linear.bias,
+                        layer.condition_terms(context)) for layer in dynamics.layers]
+
+    @staticmethod
+    def _affine(h: Tensor, w_t: Tensor, bias: Tensor) -> Tensor:
+        """:math:`h W^\\top + b` for ``h`` ``[..., in]``."""
+        return torch.addmm(bias, h, w_t) if h.dim() == 2 else torch.matmul(h, w_t) + bias
 
     def __call__(self, t: Tensor | float, l: Tensor) -> Tensor:  # noqa: E741
         h, last = l, len(self.layers) - 1
-        for k, (weight, bias, terms) in enumerate(self.layers):
+        for k, (w_t, bias, terms) in enumerate(self.layers):
             gate, shift = ConcatSquashLinear.gate_and_shift(terms, t)
-            h = torch.addcmul(shift, F.linear(h, weight, bias), gate)
+            h = torch.addcmul(shift, self._affine(h, w_t, bias), gate)
             if k < last:
                 h = self.activation(h)
         return h
@@ -240,17 +247,24 @@ class BoundDynamics:
         two elementwise factors multiplied first (they are ``[..., out]``, ``u`` is
         ``[..., K, out]``)."""
         h, u, last = l, tangents, len(self.layers) - 1
-        for k, (weight, bias, terms) in enumerate(self.layers):
+        for k, (w_t, bias, terms) in enumerate(self.layers):
             gate, shift = ConcatSquashLinear.gate_and_shift(terms, t)
-            h = torch.addcmul(shift, F.linear(h, weight, bias), gate)
+            h = torch.addcmul(shift, self._affine(h, w_t, bias), gate)
             if k < last:
                 h, dh = self.activation.value_and_derivative(h)
                 gate = gate * dh
-            w_t = weight.t()  # [in, out]
             # identity tangents: the first product is W^T itself
             u = w_t * gate.unsqueeze(-2) if u is None else torch.matmul(u, w_t) * gate.unsqueeze(-2)
         # without a condition the gates carry no batch dims; give u those of g
         return h, u.expand(*h.shape[:-1], *u.shape[-2:])
+
+    def augmented(self, t: Tensor | float, l: Tensor, noise: Tensor | None,  # noqa: E741
+                  kinetic: bool, jacobian: bool) -> Tensor:
+        """The flat augmented derivative ``[N, D + 1 + R]`` :math:`= [g,\\ -\\operatorname{tr},
+        \\ \\lVert g\\rVert^2,\\ \\lVert u\\rVert_F^2]` at ``l`` ``[N, D]`` (the regulariser
+        columns only if asked for; ``noise`` ``[N, D]``: Hutchinson's trace, ``None``: exact), as
+        one autograd node (:mod:`~cgp_gpytorch.flows.fused`; needs an analytic activation)."""
+        return augmented_dynamics(t, l, self.layers, self.activation, noise, kinetic, jacobian)
 
 
 def _func_tangents(

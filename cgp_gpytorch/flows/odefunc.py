@@ -143,11 +143,9 @@ class CNFODEFunc(nn.Module):
         context: Tensor | None = None,
         trace: str = "exact",
         noise: Tensor | None = None,
-        bound=None,
     ) -> tuple[Tensor, ...]:
-        """``(g, -trace[, rates])`` for ``state = (l, s[, r])``; not counted (see :meth:`solving`).
-        ``bound``: see :meth:`trace_and_jacobian`."""
-        g, tr, u = self.trace_and_jacobian(t, state[0], context, trace, noise, bound)
+        """``(g, -trace[, rates])`` for ``state = (l, s[, r])``; not counted (see :meth:`solving`)."""
+        g, tr, u = self.trace_and_jacobian(t, state[0], context, trace, noise)
         out: tuple[Tensor, ...] = (g, -tr)
         if self.kinetic or self.jacobian:
             rates = []
@@ -214,6 +212,23 @@ class BoundODEFunc:
     def _count_backward(self, grad: Tensor) -> None:
         self.func.nfe_backward += 1
 
+    def _count(self, out: Tensor) -> None:
+        """Count one evaluation whose (first) output is ``out``."""
+        if self.in_solve:
+            self.func.nfe_forward += 1
+            if self.hook_backward and out.requires_grad:
+                out.register_hook(self._count_backward)
+        else:
+            self.func.nfe_backward += 1
+
+    def _fused(self, t: Tensor | float, l: Tensor) -> Tensor:  # noqa: E741
+        """The flat augmented derivative ``[N, D + 1 + R]`` by the bound dynamics, as one
+        autograd node (:func:`~cgp_gpytorch.flows.fused.augmented_dynamics`); counted."""
+        noise = self.noise if self.trace == "hutchinson" else None
+        out = self.bound.augmented(t, l, noise, self.func.kinetic, self.func.jacobian)
+        self._count(out)
+        return out
+
     def trace_and_jacobian(self, t: Tensor, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """:meth:`CNFODEFunc.trace_and_jacobian` with this solve's settings (not counted)."""
         return self.func.trace_and_jacobian(t, x, self.context, self.trace, self.noise, self.bound)
@@ -223,18 +238,20 @@ class BoundODEFunc:
         the built-in integrators of :mod:`cgp_gpytorch.flows.solvers` use); counted like
         :meth:`__call__`."""
         dim = y.shape[-1] - 1 - self.func.num_reg_states
-        if self.bound is None:  # a user's dynamics module may expect a tensor time
-            t = torch.as_tensor(t, dtype=y.dtype, device=y.device)
+        if self.bound is not None:
+            return self._fused(t, y[..., :dim])
+        t = torch.as_tensor(t, dtype=y.dtype, device=y.device)  # a user's module may expect one
         out = self(t, (y[..., :dim],))
         return torch.cat([out[0], out[1].unsqueeze(-1), *out[2:]], dim=-1)
 
     def __call__(self, t: Tensor, state: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
-        out = self.func(t, state, self.context, self.trace, self.noise, self.bound)
-        if self.in_solve:
-            self.func.nfe_forward += 1
-            g = out[0]
-            if self.hook_backward and g.requires_grad:
-                g.register_hook(self._count_backward)
-        else:
-            self.func.nfe_backward += 1
+        # torchdiffeq's time carries the gradient of its step sizes, which flows into the stage
+        # combinations too; the fused node takes a plain time, so cut neither path alone
+        if self.bound is not None and not (isinstance(t, Tensor) and t.requires_grad):
+            dim = state[0].shape[-1]
+            out = self._fused(t, state[0])
+            rates = (out[..., dim + 1:],) if self.func.num_reg_states else ()
+            return (out[..., :dim], out[..., dim]) + rates
+        out = self.func(t, state, self.context, self.trace, self.noise)
+        self._count(out[0])
         return out

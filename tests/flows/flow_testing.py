@@ -28,20 +28,20 @@ def random_flow(dim: int, context_dim: int = 1, *, hidden=(16, 16), std=0.5, see
 
 
 def record_evaluations(flow) -> list[int]:
-    """Patch ``flow``'s dynamics so that every evaluation with tangents (one per NFE of a solve
-    with the log-determinant) appends its batch size to the returned list."""
+    """Patch ``flow``'s dynamics so that every evaluation of the augmented ODE (one per NFE of a
+    solve with the log-determinant) appends its batch size to the returned list."""
     rows: list[int] = []
     bind = flow.dynamics.bind
 
     def recording_bind(context):  # a solve binds the dynamics once and evaluates them many times
         bound = bind(context)
-        inner = bound.with_tangents
+        inner = bound.augmented
 
-        def recorded(t, state, tangents=None):
+        def recorded(t, state, *args):
             rows.append(state.shape[0])
-            return inner(t, state, tangents)
+            return inner(t, state, *args)
 
-        bound.with_tangents = recorded
+        bound.augmented = recorded
         return bound
 
     flow.dynamics.bind = recording_bind

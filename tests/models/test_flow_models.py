@@ -97,8 +97,8 @@ def test_nan_dynamics_raise_solver_error(data, monkeypatch):
         def __call__(self, t, l):  # noqa: E741
             return self.bound(t, l) * float("nan")
 
-        def with_tangents(self, t, l, tangents=None):  # noqa: E741
-            return tuple(o * float("nan") for o in self.bound.with_tangents(t, l, tangents))
+        def augmented(self, t, l, *args):  # noqa: E741
+            return self.bound.augmented(t, l, *args) * float("nan")
 
     monkeypatch.setattr(dyn, "bind", lambda context: Poisoned(real_bind(context)))
     with pytest.raises(cg.SolverError):
