@@ -82,9 +82,9 @@ class Activation(nn.Module):
             \\mathrm{elu}'' = y'\\,[x \\le 0],\\quad \\mathrm{relu}'' = 0.
         """
         name = self.name
-        if name == "silu":
+        if name == "silu":  # s (1 - s) (x - 2 y + 2), without scalar-minus-tensor casts
             s = torch.sigmoid(x)
-            return s * (1.0 - s) * (2.0 + x * (1.0 - 2.0 * s))
+            return torch.addcmul(s, s, s, value=-1.0) * torch.add(x, y, alpha=-2.0).add_(2.0)
         if name == "tanh":
             return -2.0 * y * dy
         if name == "relu":

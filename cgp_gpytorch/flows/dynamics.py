@@ -239,22 +239,33 @@ class BoundDynamics:
         return h
 
     def with_tangents(self, t: Tensor | float, l: Tensor,  # noqa: E741
-                      tangents: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                      tangents: Tensor | None = None, saved: list | None = None
+                      ) -> tuple[Tensor, Tensor]:
         """``(g [..., D], u [..., K, D])``: the dynamics and the Jacobian-vector products
         :math:`u_k = (\\partial g/\\partial l)\\,v_k` of ``tangents`` ``[..., K, D]`` (``None``: the
         standard basis), carried forward layer by layer: through layer :math:`k`,
-        :math:`u \\leftarrow (u W_k^\\top) \\odot \\mathrm{gate}_k \\odot \\sigma'(\\cdot)`, the
-        two elementwise factors multiplied first (they are ``[..., out]``, ``u`` is
-        ``[..., K, out]``)."""
+        :math:`u \\leftarrow (u W_k^\\top) \\odot m_k`, :math:`m_k = \\mathrm{gate}_k \\odot
+        \\sigma'(z_k)` (the two elementwise factors multiplied first: they are ``[..., out]``,
+        ``u`` is ``[..., K, out]``).
+
+        :param saved: if a list, each layer appends its intermediates
+            ``(h_in, a, gate, z, h_out, sigma'(z) or None, m, u_in or None, u_in W^T)``, which
+            is what the hand-written backward pass of :mod:`~cgp_gpytorch.flows.fused` reads.
+        """
         h, u, last = l, tangents, len(self.layers) - 1
         for k, (w_t, bias, terms) in enumerate(self.layers):
             gate, shift = ConcatSquashLinear.gate_and_shift(terms, t)
-            h = torch.addcmul(shift, self._affine(h, w_t, bias), gate)
+            a = self._affine(h, w_t, bias)
+            z = torch.addcmul(shift, a, gate)
             if k < last:
-                h, dh = self.activation.value_and_derivative(h)
-                gate = gate * dh
-            # identity tangents: the first product is W^T itself
-            u = w_t * gate.unsqueeze(-2) if u is None else torch.matmul(u, w_t) * gate.unsqueeze(-2)
+                y, d = self.activation.value_and_derivative(z)
+                m = gate * d
+            else:
+                y, d, m = z, None, gate
+            v = w_t if u is None else torch.matmul(u, w_t)  # identity tangents: W^T itself
+            if saved is not None:
+                saved.append((h, a, gate, z, y, d, m, u, v))
+            u, h = v * m.unsqueeze(-2), y
         # without a condition the gates carry no batch dims; give u those of g
         return h, u.expand(*h.shape[:-1], *u.shape[-2:])
 
@@ -264,7 +275,7 @@ class BoundDynamics:
         \\ \\lVert g\\rVert^2,\\ \\lVert u\\rVert_F^2]` at ``l`` ``[N, D]`` (the regulariser
         columns only if asked for; ``noise`` ``[N, D]``: Hutchinson's trace, ``None``: exact), as
         one autograd node (:mod:`~cgp_gpytorch.flows.fused`; needs an analytic activation)."""
-        return augmented_dynamics(t, l, self.layers, self.activation, noise, kinetic, jacobian)
+        return augmented_dynamics(self, t, l, noise, kinetic, jacobian)
 
 
 def _func_tangents(

@@ -38,28 +38,27 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .activations import Activation
-
 __all__ = ["augmented_dynamics"]
 
 _PER_LAYER = 6  # w_t, bias, gate_c, gate_t, shift_c (or None), shift_t
 
 
-def augmented_dynamics(t: float, l: Tensor, layers, activation: Activation,  # noqa: E741
-                       noise: Tensor | None, kinetic: bool, jacobian: bool) -> Tensor:
+def augmented_dynamics(bound, t: float, l: Tensor, noise: Tensor | None,  # noqa: E741
+                       kinetic: bool, jacobian: bool) -> Tensor:
     """The flat augmented derivative ``[N, D + 1 + R]`` at ``l`` ``[N, D]`` and time ``t``.
 
-    :param layers: ``[(w_t [in, out], bias [out], (gate_c, gate_t, shift_c, shift_t)), ...]`` as
-        :class:`~cgp_gpytorch.flows.dynamics.BoundDynamics` keeps them; ``gate_c`` is ``[N, out]``
-        or ``[out]``, ``shift_c`` ``[N, out]`` or ``None``.
+    :param bound: a :class:`~cgp_gpytorch.flows.dynamics.BoundDynamics` (its ``layers``
+        ``[(w_t [in, out], bias [out], (gate_c, gate_t, shift_c, shift_t)), ...]``, with
+        ``gate_c`` ``[N, out]`` or ``[out]`` and ``shift_c`` ``[N, out]`` or ``None``, and its
+        forward pass :meth:`~cgp_gpytorch.flows.dynamics.BoundDynamics.with_tangents`).
     :param noise: ``None`` for the exact trace, else the Hutchinson probes ``[N, D]``.
     :param kinetic: append :math:`\\lVert g\\rVert^2`. :param jacobian: append
         :math:`\\lVert u\\rVert_F^2`.
     """
     params: list[Tensor | None] = []
-    for w_t, bias, (gate_c, gate_t, shift_c, shift_t) in layers:
+    for w_t, bias, (gate_c, gate_t, shift_c, shift_t) in bound.layers:
         params += [w_t, bias, gate_c, gate_t, shift_c, shift_t]
-    return _AugmentedDynamics.apply(float(t), activation, bool(kinetic), bool(jacobian), l, noise,
+    return _AugmentedDynamics.apply(bound, float(t), bool(kinetic), bool(jacobian), l, noise,
                                     *params)
 
 
@@ -70,36 +69,16 @@ def _reduce_to(grad: Tensor, like: Tensor) -> Tensor:
 
 class _AugmentedDynamics(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, t, activation, kinetic, jacobian, l, noise, *params):  # noqa: E741
-        num_layers = len(params) // _PER_LAYER
-        last = num_layers - 1
-        h = l
-        u = None if noise is None else noise.unsqueeze(-2)  # [N, K, D]
-        saved = []
-        for k in range(num_layers):
-            w_t, bias, gate_c, gate_t, shift_c, shift_t = params[_PER_LAYER * k:_PER_LAYER * (k + 1)]
-            s = torch.add(gate_c, gate_t, alpha=t).sigmoid_()
-            a = torch.addmm(bias, h, w_t)
-            q = shift_t * t if shift_c is None else torch.add(shift_c, shift_t, alpha=t)
-            z = torch.addcmul(q, a, s)
-            if k < last:
-                y, d = activation.value_and_derivative(z)
-                m = s * d
-            else:
-                y, d, m = z, None, s
-            v = w_t if u is None else torch.matmul(u, w_t)  # [in, out] (identity u) or [N, K, out]
-            saved.append((h, a, s, z, y, d, m, u, v))
-            u = v * m.unsqueeze(-2)
-            h = y
-        n, dim = h.shape
-        u = u.expand(n, u.shape[-2], dim)
+    def forward(ctx, bound, t, kinetic, jacobian, l, noise, *params):  # noqa: E741
+        saved: list = []
+        h, u = bound.with_tangents(t, l, None if noise is None else noise.unsqueeze(-2), saved)
         tr = u.diagonal(dim1=-2, dim2=-1).sum(-1) if noise is None else (u[:, 0, :] * noise).sum(-1)
         columns = [h, tr.neg().unsqueeze(-1)]
         if kinetic:
             columns.append(h.pow(2).sum(-1, keepdim=True))
         if jacobian:
             columns.append(u.pow(2).sum((-2, -1)).unsqueeze(-1))
-        ctx.t, ctx.activation, ctx.kinetic, ctx.jacobian = t, activation, kinetic, jacobian
+        ctx.t, ctx.activation, ctx.kinetic, ctx.jacobian = t, bound.activation, kinetic, jacobian
         ctx.save_for_backward(l, noise, *params)  # the inputs, with their version checks
         ctx.layers, ctx.out = saved, (h, u)  # intermediates of this forward pass
         return torch.cat(columns, dim=-1)
@@ -149,7 +128,7 @@ class _AugmentedDynamics(torch.autograd.Function):
             # z = a s + q
             grad_a = grad_z * s
             grad_s = torch.addcmul(grad_s, grad_z, a)
-            grad_p = grad_s * s * (1.0 - s)  # through the sigmoid
+            grad_p = grad_s * torch.addcmul(s, s, s, value=-1.0)  # through the sigmoid: s (1 - s)
             base = _PER_LAYER * k
             grad_w = torch.addmm(grad_w, h.t(), grad_a)
             grads[base] = grad_w

@@ -45,7 +45,7 @@ def test_fused_dynamics_equal_the_autograd_path(activation, case):
     results = []
     for fused in (True, False):
         bound = dyn.bind(c)
-        out = (augmented_dynamics(0.37, lat, bound.layers, bound.activation, noise, rnode, rnode)
+        out = (augmented_dynamics(bound, 0.37, lat, noise, rnode, rnode)
                if fused else _reference(bound, 0.37, lat, noise, rnode, rnode))
         inputs = [lat, *dyn.parameters()] + ([c] if c is not None else [])
         grads = torch.autograd.grad((out * weights).sum(), inputs, allow_unused=True)
@@ -67,12 +67,13 @@ def test_fused_dynamics_pass_gradcheck(hutchinson):
     def f(lat, c, *ps):
         # per layer: linear.weight, linear.bias, hyper_gate.weight, hyper_gate.bias,
         # hyper_bias.weight (the registration order), bound as BoundDynamics binds them
-        layers = []
+        bound = dyn.bind(c)
+        bound.layers = []
         for i in range(0, len(ps), 5):
             w, b, gw, gb, bw = ps[i:i + 5]
             terms = (linear(c, gw[:, 1:], gb), gw[:, 0], linear(c, bw[:, 1:]), bw[:, 0])
-            layers.append((w.t().contiguous(), b, terms))
-        return augmented_dynamics(0.61, lat, layers, dyn.activation, noise, True, True)
+            bound.layers.append((w.t().contiguous(), b, terms))
+        return augmented_dynamics(bound, 0.61, lat, noise, True, True)
 
     ps = tuple(p.detach().clone().requires_grad_(True) for p in dyn.parameters())
     assert torch.autograd.gradcheck(f, (lat, c, *ps), eps=1e-6, atol=1e-6)
