@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, ClassVar
 
 import torch
@@ -52,6 +54,14 @@ class PolicyModel(Module):
         self.seed = int(seed)
         self._init_kwargs: dict[str, Any] = {"standardize": standardize, "seed": seed,
                                              "dtype": x.dtype}
+
+    @contextmanager
+    def _seeded(self) -> Iterator[None]:
+        """Draw the initial weights from the model's ``seed``: two models built alike are alike,
+        and the caller's global generator is left as it was."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            yield
 
     # ---------------------------------------------------------------- shapes and data
     @property

@@ -80,11 +80,12 @@ class CGPFlow(OMGPAssignments, PolicyModel):
                        hidden_dims=hidden_dims, activation=activation, method=method, rtol=rtol,
                        atol=atol, trace=trace, adjoint=adjoint, rnode=rnode,
                        max_num_steps=max_num_steps, step_size=step_size)
-        torch.manual_seed(self.seed)
-        self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform, **base_kwargs)
+        with self._seeded():  # the gate's and the flow's initial weights
+            self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform, **base_kwargs)
+            self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
+                                 **flow_kwargs)
         self.base.to(device=self.device, dtype=self.dtype)
-        self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
-                             **flow_kwargs).to(device=self.device)
+        self.head.to(device=self.device)
         self.likelihood = FlowLikelihood(self.base.likelihood, self.head)
         self.fixed_step_validation = None
         with torch.no_grad():

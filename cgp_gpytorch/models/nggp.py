@@ -63,13 +63,13 @@ class NGGP(PolicyModel):
                        activation=activation, method=method, rtol=rtol, atol=atol, trace=trace,
                        adjoint=adjoint, rnode=rnode, max_num_steps=max_num_steps,
                        step_size=step_size)
-        torch.manual_seed(self.seed)
-        self.gp = ExactGPCore(self.num_inputs, self.num_outputs, lengthscale=lengthscale,
-                              outputscale=outputscale, dtype=self.dtype)
-        self.gaussian = PolicyGaussianLikelihood(self.y_transform, noise_std=noise_std,
-                                                 num_noises=self.num_outputs)
-        self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
-                             **flow_kwargs)
+        with self._seeded():  # the flow's initial weights
+            self.gp = ExactGPCore(self.num_inputs, self.num_outputs, lengthscale=lengthscale,
+                                  outputscale=outputscale, dtype=self.dtype)
+            self.gaussian = PolicyGaussianLikelihood(self.y_transform, noise_std=noise_std,
+                                                     num_noises=self.num_outputs)
+            self.head = FlowHead(self.train_x, self.num_outputs, condition, flow_dtype=flow_dtype,
+                                 **flow_kwargs)
         self.likelihood = FlowLikelihood(self.gaussian, self.head)
         self.gp.to(device=self.device, dtype=self.dtype)
         self.gaussian.to(device=self.device, dtype=self.dtype)

@@ -66,10 +66,7 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
                        learn_mixing_weights=learn_mixing_weights,
                        mixing_concentration=mixing_concentration, mixing=mixing, init=init,
                        jitter=jitter)
-        # the state gate's hidden layers draw their initial weights: from `seed`, so that two
-        # models built alike are alike, and without touching the caller's global generator
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(self.seed)
+        with self._seeded():  # the state gate's hidden layers draw their initial weights
             self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform, **base_kwargs)
         self.to(device=self.device, dtype=self.dtype)
         self.base.initialize(self.train_inputs, self.train_targets, init, seed=self.seed)

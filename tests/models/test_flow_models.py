@@ -163,3 +163,18 @@ def test_fixed_step_training_is_validated_against_dopri5(data):
     adaptive = cg.CGPFlow(*data, num_modes=2, **SMALL)
     cg.fit(adaptive, rounds=1, m_steps=2, progress=False)
     assert adaptive.fixed_step_validation is None
+
+
+@pytest.mark.parametrize("kind", ["NGGP", "CGPFlow"])
+def test_flow_models_built_alike_are_alike_and_leave_the_global_generator(data, kind):
+    cls = getattr(cg, kind)
+    extra = {"num_modes": 2, "num_inducing": 12} if kind == "CGPFlow" else {}
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    a, b = (cls(*data, seed=5, **extra, **SMALL) for _ in range(2))
+    assert torch.equal(torch.random.get_rng_state(), before)  # the caller's stream is untouched
+    for key, value in a.state_dict().items():
+        assert torch.equal(value, b.state_dict()[key]), key
+    other = cls(*data, seed=6, **extra, **SMALL)
+    weight = "head.flow.odefunc.dynamics.layers.0.linear.weight"
+    assert not torch.equal(other.state_dict()[weight], a.state_dict()[weight])
