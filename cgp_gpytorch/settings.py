@@ -12,7 +12,7 @@ import threading
 from contextlib import contextmanager
 
 __all__ = ["cholesky_jitter", "ode_tolerance", "trace_estimator", "max_jitter_tries",
-           "skip_unowned_points"]
+           "skip_unowned_points", "fused_dynamics"]
 
 _state = threading.local()
 
@@ -77,6 +77,16 @@ class skip_unowned_points(_Setting):
     takes every point, e.g. to time the difference (``tasks.benchmarks.omgp_bench``)."""
 
     name = "skip_unowned_points"
+    default = True
+
+
+class fused_dynamics(_Setting):
+    """Whether each evaluation of a flow's augmented ODE is one autograd node with a
+    hand-written backward (:mod:`cgp_gpytorch.flows.fused`; default True). It is first-order
+    only: use ``False`` (the per-operation autograd path) for second derivatives through a
+    solve, or to time the difference."""
+
+    name = "fused_dynamics"
     default = True
 
 

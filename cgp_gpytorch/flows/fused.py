@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 __all__ = ["augmented_dynamics"]
 
@@ -84,6 +85,7 @@ class _AugmentedDynamics(torch.autograd.Function):
         return torch.cat(columns, dim=-1)
 
     @staticmethod
+    @once_differentiable  # a second derivative through the solve raises instead of going wrong
     def backward(ctx, grad_out):
         t, activation = ctx.t, ctx.activation
         _, noise, *params = ctx.saved_tensors

@@ -37,6 +37,7 @@ from contextlib import contextmanager
 import torch
 from torch import Tensor, nn
 
+from .. import settings
 from .dynamics import _func_tangents
 
 __all__ = ["CNFODEFunc", "BoundODEFunc", "TRACE_ESTIMATORS", "NOISE_TYPES", "sample_noise"]
@@ -207,7 +208,8 @@ class BoundODEFunc:
         self.in_solve = True
         bind = getattr(func.dynamics, "bind", None)
         analytic = getattr(func.dynamics, "has_analytic_tangents", False)
-        self.bound = bind(context) if (hook_backward and analytic and bind is not None) else None
+        fuse = hook_backward and analytic and bind is not None and settings.fused_dynamics.value()
+        self.bound = bind(context) if fuse else None
 
     def _count_backward(self, grad: Tensor) -> None:
         self.func.nfe_backward += 1

@@ -77,3 +77,11 @@ def test_fused_dynamics_pass_gradcheck(hutchinson):
 
     ps = tuple(p.detach().clone().requires_grad_(True) for p in dyn.parameters())
     assert torch.autograd.gradcheck(f, (lat, c, *ps), eps=1e-6, atol=1e-6)
+
+
+def test_a_second_derivative_through_the_fused_node_raises():
+    dyn, lat, c, _ = _problem("silu")
+    out = augmented_dynamics(dyn.bind(c), 0.2, lat, None, False, False)
+    (grad,) = torch.autograd.grad(out.sum(), lat, create_graph=True)
+    with pytest.raises(RuntimeError):
+        grad.sum().backward()

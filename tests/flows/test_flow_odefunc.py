@@ -150,11 +150,12 @@ def test_nfe_backward_counts_adjoint_evaluations():
 
 
 @pytest.mark.parametrize("rnode", [False, True])
-def test_binding_the_dynamics_once_per_solve_keeps_the_gradients(monkeypatch, rnode):
-    """A solve binds the condition's share of the net once and reuses it in every evaluation;
-    the loss and the gradients (parameters and the condition itself) must equal those of
-    evaluating the module afresh each time."""
-    from cgp_gpytorch.flows import RNODE, odefunc
+def test_fused_solves_keep_the_loss_and_the_gradients(rnode):
+    """A solve binds the condition's share of the net once and makes each evaluation one
+    autograd node with a hand-written backward; the loss and the gradients (parameters and the
+    condition itself) must equal those of the per-operation autograd path."""
+    from cgp_gpytorch import settings
+    from cgp_gpytorch.flows import RNODE
 
     kwargs = {"regularization": RNODE(0.1, 0.1)} if rnode else {}
     flow = random_flow(2, context_dim=3, hidden=(8, 8), **kwargs)
@@ -170,16 +171,10 @@ def test_binding_the_dynamics_once_per_solve_keeps_the_gradients(monkeypatch, rn
         params = [c, *flow.parameters()]
         return loss.detach(), torch.autograd.grad(loss, params)
 
-    loss_bound, grads_bound = loss_and_grads()
-    init = odefunc.BoundODEFunc.__init__
-
-    def unbound_init(self, *args, **kwargs):
-        init(self, *args, **kwargs)
-        self.bound = None
-
-    monkeypatch.setattr(odefunc.BoundODEFunc, "__init__", unbound_init)
-    loss_plain, grads_plain = loss_and_grads()
-    torch.testing.assert_close(loss_bound, loss_plain, rtol=1e-12, atol=1e-12)
-    assert grads_bound[0].abs().max() > 0  # the condition really gets a gradient
-    for a, b in zip(grads_bound, grads_plain, strict=True):
+    loss_fused, grads_fused = loss_and_grads()
+    with settings.fused_dynamics(False):
+        loss_plain, grads_plain = loss_and_grads()
+    torch.testing.assert_close(loss_fused, loss_plain, rtol=1e-12, atol=1e-12)
+    assert grads_fused[0].abs().max() > 0  # the condition really gets a gradient
+    for a, b in zip(grads_fused, grads_plain, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
