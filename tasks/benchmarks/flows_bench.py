@@ -14,6 +14,14 @@ Run from the repository root::
 3. Integrators on the same trained flow (section 1's RNODE flow): the built-in end-point dopri5
    (``integrator="auto"``) against torchdiffeq's (``integrator="torchdiffeq"``): training solve +
    backward at N = 100, and sampling one state (no trace, no gradients).
+4. Fused evaluations (``cgp_gpytorch.flows.fused``, the default) against the per-operation
+   autograd path (``cg.settings.fused_dynamics(False)``): a training solve + backward at the
+   three tasks' shapes (ball shooting N = 100, D = 1, 3x256, tol 1e-5; grasping mini-batch
+   N = 256, D = 4, 2x180, tol 1e-5; object swiping N = 250, D = 2, 3x8 with a 5-D condition,
+   tol 1e-4), the two alternating, medians.
+
+Section 2's library variant solves with fused evaluations, the other two per operation (their
+replacement trace is only seen by that path).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from cgp_gpytorch import settings  # noqa: E402
 from cgp_gpytorch.flows import RNODE, ConditionalODEFlow  # noqa: E402
 from cgp_gpytorch.flows.dynamics import _func_tangents  # noqa: E402
 
@@ -208,9 +217,10 @@ def bench_trace(repeats: int) -> None:
             with torch.no_grad(), func.solving(c) as f:
                 f.trace_and_jacobian(t, x)
 
-        def solve(flow=flow):
+        def solve(flow=flow, fused=name.endswith("(library)")):  # noqa: B008
             flow.zero_grad()
-            y, logdet = flow(x, c)
+            with settings.fused_dynamics(fused):
+                y, logdet = flow(x, c)
             (y.pow(2).sum() + logdet.sum()).backward()
 
         eval_grad(), eval_nograd()  # warm-up
@@ -232,16 +242,52 @@ def bench_trace(repeats: int) -> None:
     print("  (speed-ups relative to the autograd loop)")
 
 
+#: (name, N, D, condition dim, hidden dims, tolerance) of section 4
+TASK_SHAPES = (("ball shooting", 100, 1, 1, (256, 256, 256), 1e-5),
+               ("grasping", 256, 4, 2, (180, 180), 1e-5),
+               ("object swiping", 250, 2, 5, (8, 8, 8), 1e-4))
+
+
+def _timed_solve(flow: ConditionalODEFlow, y: torch.Tensor, c: torch.Tensor, fused: bool) -> float:
+    """Seconds of one training solve (y -> l with log-det) and its backward pass."""
+    flow.zero_grad()
+    flow.reset_nfe()
+    t0 = time.perf_counter()
+    with settings.fused_dynamics(fused):
+        lat, logdet = flow.inverse(y, c)
+    (lat.pow(2).sum() + logdet.sum()).backward()
+    return time.perf_counter() - t0
+
+
+def bench_fused(repeats: int) -> None:
+    print(f"== 4. fused evaluations vs per-operation autograd, training solve + backward, "
+          f"{repeats} alternating repeats")
+    for name, n, dim, cdim, hidden, tol in TASK_SHAPES:
+        torch.manual_seed(0)
+        flow = ConditionalODEFlow(dim, cdim, hidden, "silu", rtol=tol, atol=tol)
+        flow.dynamics.layers[-1].linear.reset_parameters()  # non-trivial dynamics
+        y, c = torch.randn(n, dim), torch.randn(n, cdim)
+        _timed_solve(flow, y, c, True), _timed_solve(flow, y, c, False)  # warm-up
+        times = {True: [], False: []}
+        for _ in range(repeats):
+            for fused in (True, False):
+                times[fused].append(_timed_solve(flow, y, c, fused))
+        fused, plain = (1e3 * statistics.median(times[k]) for k in (True, False))
+        print(f"  {name:15s} fused {fused:7.1f} ms  per-operation {plain:7.1f} ms  "
+              f"({plain / fused:4.2f}x, NFE {flow.nfe_forward} + {flow.nfe_backward})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--train-steps", type=int, default=150)
-    parser.add_argument("--only", type=int, nargs="*", default=None, help="sections to run (1 2 3)")
+    parser.add_argument("--only", type=int, nargs="*", default=None, help="sections to run (1 2 3 4)")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float32, CPU")
     sections = {1: lambda: bench_solves(args.repeats, args.train_steps),
                 2: lambda: bench_trace(args.repeats),
-                3: lambda: bench_integrators(args.repeats, args.train_steps)}
+                3: lambda: bench_integrators(args.repeats, args.train_steps),
+                4: lambda: bench_fused(args.repeats)}
     for number, run in sections.items():
         if args.only is None or number in args.only:
             run()
