@@ -192,11 +192,13 @@ class CNFODEFunc(nn.Module):
 class BoundODEFunc:
     """:class:`CNFODEFunc` bound to one solve's context, estimator and noise; counts its calls.
 
-    With backprop through the solver, dynamics that offer ``bind`` (as
-    :class:`ConditionalDynamics` does) are bound to the context once for the solve, so each
-    evaluation skips the condition's share of the net. The adjoint method evaluates the module
-    afresh each time instead: its backward pass differentiates every evaluation on its own,
-    after the forward solve ran without a graph.
+    With backprop through the solver, dynamics that offer ``bind`` with an analytic activation
+    (as :class:`ConditionalDynamics` does) are bound to the context once for the solve, so each
+    evaluation skips the condition's share of the net, and each evaluation is one autograd node
+    (:func:`~cgp_gpytorch.flows.fused.augmented_dynamics`; off with
+    ``cg.settings.fused_dynamics(False)``). The adjoint method evaluates the module afresh each
+    time instead: its backward pass differentiates every evaluation on its own, after the
+    forward solve ran without a graph.
     """
 
     def __init__(self, func: CNFODEFunc, context, trace: str, noise, hook_backward: bool):
