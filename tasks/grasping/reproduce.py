@@ -171,7 +171,7 @@ def _check_count(name: str, value, minimum: int = 1) -> int:
 
 
 def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=None,
-                  m_steps=None) -> list[ModelSpec]:
+                  m_steps=None, lr_decay=None) -> list[ModelSpec]:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     specs = list(PRESETS[preset]["models"])
@@ -186,10 +186,13 @@ def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=No
     if batch_size is not None:
         size = _check_count("batch_size", batch_size, minimum=0)
         specs = [_with_batch(s, size) for s in specs]
-    for key, value in (("rounds", rounds), ("m_steps", m_steps)):
+    if lr_decay is not None and (isinstance(lr_decay, bool) or not isinstance(lr_decay, (int, float))
+                                 or not 0.0 < lr_decay <= 1.0):
+        raise ValueError(f"`lr_decay` must be a float in (0, 1], got {lr_decay!r}.")
+    for key, value in (("rounds", rounds), ("m_steps", m_steps), ("lr_decay", lr_decay)):
         if value is not None:
-            count = _check_count(key, value)
-            specs = [replace(s, fit_kwargs={**s.fit_kwargs, key: count})
+            value = float(value) if key == "lr_decay" else _check_count(key, value)
+            specs = [replace(s, fit_kwargs={**s.fit_kwargs, key: value})
                      if MODEL_CLASSES[s.kind].training_procedure == "em" else s for s in specs]
     return with_model_options(specs, rnode=rnode, mixing=mixing)
 
@@ -298,7 +301,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               models: list[str] | None = None, batch_size: int | None = None,
               executions: int | None = None, scaling: str | None = None,
               rnode: float | None = None, mixing: str | None = None,
-              rounds: int | None = None, m_steps: int | None = None, workers: int = 0,
+              rounds: int | None = None, m_steps: int | None = None,
+              lr_decay: float | None = None, workers: int = 0,
               progress: bool = True,
               figures: bool = True) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
@@ -320,12 +324,15 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :param rounds: EM rounds of the OMGP-based models (``None``: the preset's).
     :param m_steps: Adam steps per EM round of the OMGP-based models (``None``: the preset's);
         with ``rounds``, the same total steps can be spread over more E-steps.
+    :param lr_decay: learning-rate factor per EM round of the OMGP-based models (``None``: the
+        preset's, 0.9); spreading the steps over k times more rounds keeps the paper's decay
+        per step with ``0.9 ** (1 / k)``.
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
     :returns: the report written to ``results.json``.
     """
-    specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps)
+    specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay)
     seeds = _check_count("seeds", seeds)
     config = dict(PRESETS[preset])
     if executions is not None:
@@ -362,7 +369,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     rows = [r["run"] for r in results]
     summary = _summarise(specs, rows)
     report = {"preset": preset, "seeds": seeds, "batch_size": batch_size, "rnode": rnode,
-              "mixing": mixing, "rounds": rounds, "m_steps": m_steps,
+              "mixing": mixing, "rounds": rounds, "m_steps": m_steps, "lr_decay": lr_decay,
               "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),

@@ -156,3 +156,9 @@ def test_rounds_and_mixing_overrides():
     assert "m_steps" not in spread["NGGP"].fit_kwargs
     with pytest.raises(ValueError, match="m_steps"):
         _select_specs("quick", None, None, None, None, None, 0)
+    slow = {s.name: s for s in _select_specs("paper", None, None, None, None, 50, 100, 0.979)}
+    assert slow["CGP-Flow (M=3)"].fit_kwargs["lr_decay"] == 0.979
+    assert slow["NGGP"].fit_kwargs["lr_decay"] == 0.9  # its own schedule, per 500 steps
+    for bad in (0.0, 1.5, True):
+        with pytest.raises(ValueError, match="lr_decay"):
+            _select_specs("quick", None, None, None, None, None, None, bad)
