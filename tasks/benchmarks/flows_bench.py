@@ -159,7 +159,7 @@ def autograd_loop_trace(flow: ConditionalODEFlow):
     """Replacement of ``odefunc.trace_and_jacobian``: one ``autograd.grad`` per output dim."""
     func = flow.odefunc
 
-    def trace_and_jacobian(t, x, context, trace="exact", noise=None):
+    def trace_and_jacobian(t, x, context, trace="exact", noise=None, bound=None):
         create = torch.is_grad_enabled()
         with torch.enable_grad():
             xx = x if x.requires_grad else x.detach().requires_grad_(True)
@@ -182,7 +182,7 @@ def autograd_loop_trace(flow: ConditionalODEFlow):
 def vmap_jvp_trace(flow: ConditionalODEFlow):
     func = flow.odefunc
 
-    def trace_and_jacobian(t, x, context, trace="exact", noise=None):
+    def trace_and_jacobian(t, x, context, trace="exact", noise=None, bound=None):
         g, u = _func_tangents(func.dynamics, t, x, context, None)
         return g, u.diagonal(dim1=-2, dim2=-1).sum(-1), u
 
@@ -217,7 +217,9 @@ def bench_trace(repeats: int) -> None:
             with torch.no_grad(), func.solving(c) as f:
                 f.trace_and_jacobian(t, x)
 
-        def solve(flow=flow, fused=name.endswith("(library)")):  # noqa: B008
+        library = name.endswith("(library)")  # the replaced traces only run per operation
+
+        def solve(flow=flow, fused=library):
             flow.zero_grad()
             with settings.fused_dynamics(fused):
                 y, logdet = flow(x, c)
