@@ -8,8 +8,8 @@ results **in the order of the jobs**, whichever runner executes them:
   :class:`concurrent.futures.ProcessPoolExecutor` started with the ``"spawn"`` (default) or
   ``"forkserver"`` context — never ``fork``, which is unsafe with threads, MuJoCo and torch;
 * ``ray=...``: tasks of an existing Ray cluster.  ``ray`` may be the address of a running cluster
-  (``"auto"``, ``"ray://host:10001"``; :mod:`ray` is then imported lazily and ``ray.init`` is
-  called) or an already initialised ``ray`` module / client-like object.  Only
+  (``"auto"``, ``"ray://host:10001"``, or ``"local"`` to start a new one on this machine;
+  :mod:`ray` is then imported lazily and ``ray.init`` is called) or an already initialised ``ray`` module / client-like object.  Only
   ``ray.remote(num_cpus=...)(fn).remote(job)``, ``ray.wait(refs, num_returns=1)`` and
   ``ray.get(ref)`` are used.
 

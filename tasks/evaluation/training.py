@@ -6,6 +6,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 
 import cgp_gpytorch as cg
@@ -62,8 +63,9 @@ def train_policy(spec: ModelSpec, states, actions, *, seed: int, progress: bool 
     """
     cls = MODEL_CLASSES[spec.kind]
     torch.manual_seed(seed)
-    x = torch.as_tensor(states, dtype=torch.float64)
-    y = torch.as_tensor(actions, dtype=torch.float64)
+    # copies: arrays from a Ray object store are read-only, and the model must own its data
+    x = torch.tensor(np.asarray(states), dtype=torch.float64)
+    y = torch.tensor(np.asarray(actions), dtype=torch.float64)
     start = time.perf_counter()
     model = cls(x, y, seed=seed, **spec.model_kwargs)
     history = cg.fit(model, progress=progress, checkpoint=checkpoint, seed=seed, **spec.fit_kwargs)

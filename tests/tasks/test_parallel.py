@@ -1,6 +1,7 @@
 """The parallel runner: same results as a serial loop, in job order, under every runner."""
 
 import os
+import sys
 
 import pytest
 import torch
@@ -101,3 +102,17 @@ def test_bad_arguments_name_the_argument():
     with pytest.raises(ValueError, match="ray"):
         run_jobs(_seeded_job, JOBS, ray=object(), progress=False)
     assert resolve_workers(None, 1) == 1 and resolve_workers(8, 3) == 3
+
+
+@pytest.mark.slow  # starts a local Ray cluster (≈ 1 min); Ray is the optional ``ray`` extra
+def test_ray_path_with_a_real_local_cluster():
+    ray = pytest.importorskip("ray")
+    # the workers cannot import this test module: send its job function by value
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    try:
+        results = run_jobs(_seeded_job, JOBS, ray="local", progress=False)
+    finally:
+        ray.shutdown()
+    serial = run_jobs(_seeded_job, JOBS, workers=0, progress=False)
+    assert [r["value"] for r in results] == [r["value"] for r in serial]
+    assert all(r["threads"] == 1 for r in results)
