@@ -10,8 +10,8 @@ results **in the order of the jobs**, whichever runner executes them:
 * ``ray=...``: tasks of an existing Ray cluster.  ``ray`` may be the address of a running cluster
   (``"auto"``, ``"ray://host:10001"``, or ``"local"`` to start a new one on this machine;
   :mod:`ray` is then imported lazily and ``ray.init`` is called) or an already initialised
-  ``ray`` module / client-like object.  Only ``ray.remote(num_cpus=...)(fn).remote(job)``, ``ray.wait(refs, num_returns=1)`` and
-  ``ray.get(ref)`` are used.
+  ``ray`` module / client-like object.  Only ``ray.remote(num_cpus=...)(fn).remote(job)``,
+  ``ray.wait(refs, num_returns=1)`` and ``ray.get(ref)`` are used.
 
 Every job runs with ``threads`` torch threads (default 1; ``OMP_NUM_THREADS``/``MKL_NUM_THREADS``
 are set for the worker processes too), so a job's result depends only on the job itself — a
