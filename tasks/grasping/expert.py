@@ -84,6 +84,8 @@ __all__ = [
     "candidate_grasps",
     "modes",
     "num_modes",
+    "LEG_KINDS",
+    "nearest_candidates",
     "mode_count_probabilities",
     "Expert",
 ]
@@ -143,6 +145,45 @@ def num_modes(states, exclusion_radius_cm: float = EXCLUSION_RADIUS_CM) -> np.nd
     """Number of modes ``[n]`` for states ``[n, 2]`` (or one ``[2]``)."""
     s = check_state(states)
     return np.array([len(modes(x, exclusion_radius_cm)) for x in s], dtype=np.int64)
+
+
+#: What :func:`nearest_candidates` calls the candidate a grasp is nearest: one the expert offers,
+#: one the obstacle removes, one outside the wrist's yaw range.
+LEG_KINDS = ("expert", "obstacle", "yaw")
+
+
+def nearest_candidates(states, actions, exclusion_radius_cm: float = EXCLUSION_RADIUS_CM) -> dict:
+    """For each grasp, the candidate (leg) nearest to it in x-y and how far off it is.
+
+    It separates a policy's two kinds of error: aiming at a leg the expert would not choose (a
+    *mode* error: kinds ``"obstacle"`` and ``"yaw"``) and missing a leg it would (a *precision*
+    error: kind ``"expert"`` with a large miss).
+
+    :param states: ``[n, 2]`` (degrees). :param actions: ``[n, 4]`` (cm, degrees).
+    :returns: ``leg`` ``[n]`` (0..3), ``kind`` ``[n]`` (one of :data:`LEG_KINDS`),
+        ``miss_xy_cm`` ``[n]`` (x-y distance to that candidate), ``miss_z_cm`` ``[n]`` and
+        ``miss_yaw_deg`` ``[n]`` (absolute, the yaw difference taken modulo 180 into [0, 90]).
+    """
+    t = check_nonnegative("exclusion_radius_cm", exclusion_radius_cm)
+    s = check_state(states)
+    a = np.asarray(actions, dtype=np.float64)
+    a = a.reshape(1, -1) if a.ndim == 1 else a
+    if a.shape != (s.shape[0], 4) or not np.all(np.isfinite(a)):
+        raise ValueError(f"actions must be finite, shaped [n, 4] with n = {s.shape[0]} states, "
+                         f"got shape {np.shape(actions)}")
+    out = {"leg": np.zeros(len(s), np.int64), "kind": np.empty(len(s), dtype=object),
+           "miss_xy_cm": np.zeros(len(s)), "miss_z_cm": np.zeros(len(s)),
+           "miss_yaw_deg": np.zeros(len(s))}
+    for i, (state, action) in enumerate(zip(s, a, strict=True)):
+        grasps, yaw_ok, dist = candidate_grasps(state)
+        d = np.linalg.norm(grasps[:, :2] - action[:2], axis=-1)
+        k = int(np.argmin(d))
+        out["leg"][i] = k
+        out["kind"][i] = "yaw" if not yaw_ok[k] else ("obstacle" if dist[k] < t else "expert")
+        out["miss_xy_cm"][i] = d[k]
+        out["miss_z_cm"][i] = abs(action[2] - grasps[k, 2])
+        out["miss_yaw_deg"][i] = abs(_yaw_mod180(action[3] - grasps[k, 3]))
+    return out
 
 
 def mode_count_probabilities(exclusion_radius_cm: float = EXCLUSION_RADIUS_CM) -> dict[int, float]:

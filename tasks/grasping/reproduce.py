@@ -13,7 +13,10 @@ Reported per model: the success rate over the first ``paper_executions`` (40, th
 of those executions and over all of them (400, for a tighter interval), each with its Wilson 95 %
 interval; χ² tests of CGP-Flow (M = 3) against every other model on both counts; the training
 wall time and the median time to sample one action at one state; the success split by the
-expert's number of modes at the test state and the failure reasons.  The Fig. 14-like figure
+expert's number of modes at the test state and the failure reasons; the failures split into
+*mode* errors (the grasp is nearest a leg the expert does not offer) and *precision* errors
+(nearest one it offers; :func:`~tasks.grasping.expert.nearest_candidates`), with each
+execution's nearest leg and miss in ``executions.csv``.  The Fig. 14-like figure
 shows 20 sampled grasps per model at a three-mode state (green: success, red: failure).
 
 Presets (:data:`PRESETS`).  ``paper`` follows section 6.2.1; where the paper is silent, our
@@ -67,7 +70,7 @@ from ..evaluation import (
 )
 from .dataset import make_dataset, sample_states, save_dataset
 from .env import ACTION_HIGH, ACTION_LOW
-from .expert import Expert, num_modes
+from .expert import LEG_KINDS, Expert, nearest_candidates, num_modes
 from .policy import SCALINGS, TaskScaling, train_grasp_policy
 from .simulate import evaluate_grasps
 
@@ -231,8 +234,10 @@ def evaluate_policy(model, executions: int, seed: int, paper_executions: int = 4
     """Execute the policy at ``executions`` uniform random test states with sampled actions.
 
     :returns: counts, rates and Wilson intervals over all executions and over the first
-        ``paper_executions``; success by the expert's number of modes; failure reasons; the
-        states, actions and outcomes.
+        ``paper_executions``; success by the expert's number of modes; failure reasons; failures
+        by the kind of leg the grasp was nearest (:func:`~tasks.grasping.expert.nearest_candidates`:
+        ``"obstacle"``/``"yaw"`` are mode errors, ``"expert"`` precision errors) and the median
+        x-y miss of successes and of precision errors; the states, actions and outcomes.
     """
     executions = _check_count("executions", executions)
     paper_executions = min(_check_count("paper_executions", paper_executions), executions)
@@ -244,6 +249,12 @@ def evaluate_policy(model, executions: int, seed: int, paper_executions: int = 4
     k, k40 = int(success.sum()), int(success[:paper_executions].sum())
     low, high = wilson_interval(k, executions)
     low40, high40 = wilson_interval(k40, paper_executions)
+    nearest = nearest_candidates(states, actions)
+    failed = ~success
+    failures_by_kind = {kind: int((failed & (nearest["kind"] == kind)).sum()) for kind in LEG_KINDS}
+    imprecise = failed & (nearest["kind"] == "expert")
+    miss = {"success": _median_or_nan(nearest["miss_xy_cm"][success]),
+            "failure_at_expert_leg": _median_or_nan(nearest["miss_xy_cm"][imprecise])}
     by_modes = {}
     for m in range(1, 5):
         sel = modes == m
@@ -256,9 +267,14 @@ def evaluate_policy(model, executions: int, seed: int, paper_executions: int = 4
         "successes_40": k40, "executions_40": paper_executions, "rate_40": k40 / paper_executions,
         "wilson_low_40": low40, "wilson_high_40": high40,
         "by_num_modes": by_modes, "reasons": result.reason_counts(),
+        "failures_by_leg_kind": failures_by_kind, "median_miss_xy_cm": miss,
         "states": states, "actions": actions, "success": success, "reason": np.asarray(result.reason),
-        "num_modes": modes,
+        "num_modes": modes, "nearest": nearest,
     }
+
+
+def _median_or_nan(values: np.ndarray) -> float:
+    return float(np.median(values)) if len(values) else float("nan")
 
 
 def figure_grasps(model, seed: int, state=FIGURE_STATE, k: int = FIGURE_SAMPLES):
@@ -287,7 +303,7 @@ def _job(job: dict) -> dict:
            "seconds_per_step": seconds / max(1, steps), "action_ms": 1e3 * latency,
            "batch_size": spec.fit_kwargs.get("batch_size"), "scaling": job["scaling"],
            **{k: v for k, v in evaluation.items()
-              if k not in ("states", "actions", "success", "reason", "num_modes")}}
+              if k not in ("states", "actions", "success", "reason", "num_modes", "nearest")}}
     if "nfe_forward" in history.extras:
         run["nfe_forward_per_round"] = [int(v) for v in history.extras["nfe_forward"]]
         run["mean_nfe_forward_per_step"] = float(np.sum(history.extras["nfe_forward"]) / max(1, steps))
@@ -416,13 +432,16 @@ def _write_outputs(out: str, report: dict, results: list[dict]) -> None:
     with open(os.path.join(out, "executions.csv"), "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["model", "seed", "index", "chair_rot_deg", "obstacle_rot_deg", "x_cm",
-                         "y_cm", "z_cm", "yaw_deg", "num_modes", "success", "reason"])
+                         "y_cm", "z_cm", "yaw_deg", "num_modes", "success", "reason",
+                         "nearest_leg", "leg_kind", "miss_xy_cm", "miss_yaw_deg"])
         for r in results:
-            e = r["evaluation"]
+            e, near = r["evaluation"], r["evaluation"]["nearest"]
             for i, (s, a) in enumerate(zip(e["states"], e["actions"], strict=True)):
                 writer.writerow([r["run"]["model"], r["run"]["seed"], i, *np.round(s, 4),
                                  *np.round(a, 4), int(e["num_modes"][i]), int(e["success"][i]),
-                                 e["reason"][i]])
+                                 e["reason"][i], int(near["leg"][i]), near["kind"][i],
+                                 round(float(near["miss_xy_cm"][i]), 4),
+                                 round(float(near["miss_yaw_deg"][i]), 3)])
 
 
 def _summarise(specs, rows) -> dict:
@@ -449,6 +468,8 @@ def _summarise(specs, rows) -> dict:
             "seconds_per_step": float(statistics.median(x["seconds_per_step"] for x in r)),
             "action_ms": float(statistics.median(x["action_ms"] for x in r)),
             "rate_by_num_modes": by_modes,
+            "failures_by_leg_kind": {kind: sum(x["failures_by_leg_kind"][kind] for x in r)
+                                     for kind in LEG_KINDS},
             "paper_rate": PAPER_TABLE.get(spec.name, {}).get("rate"),
         }
     ref = REFERENCE_MODEL if REFERENCE_MODEL in summary else next(
@@ -472,19 +493,23 @@ def format_table(summary: dict) -> str:
     n40, n = first["executions_40"], first["executions"]
     head = (f"{'model':15s} {f'succ. ({n40})':>10s} {'95% Wilson':>15s} {f'succ. ({n})':>11s} "
             f"{'95% Wilson':>15s} {'p vs ref':>9s} {'train s':>8s} {'ms/act':>7s} "
-            f"{'paper':>6s} {'by modes 1/2/3/4':>20s}")
+            f"{'paper':>6s} {'by modes 1/2/3/4':>20s} {'fail mode/prec.':>16s}")
     lines = [head]
     for name, s in summary.items():
         p = f"{s['p']:.2g}" if "p" in s else "ref"
         paper = f"{s['paper_rate']:.0%}" if s.get("paper_rate") is not None else "-"
         modes = "/".join(f"{s['rate_by_num_modes'][m]:.0%}" if m in s["rate_by_num_modes"] else "-"
                          for m in ("1", "2", "3", "4"))
+        kinds = s["failures_by_leg_kind"]
+        fails = f"{kinds['obstacle'] + kinds['yaw']}/{kinds['expert']}"
         lines.append(
             f"{name:15s} {s['rate_40']:10.1%} {_interval(s, '_40'):>15s} {s['rate']:11.1%} "
             f"{_interval(s, ''):>15s} {p:>9s} {s['train_seconds']:8.1f} {s['action_ms']:7.1f} "
-            f"{paper:>6s} {modes:>20s}")
+            f"{paper:>6s} {modes:>20s} {fails:>16s}")
     lines.append(f"(success over the first {n40} and all {n} executions; p: χ² test against "
-                 f"{REFERENCE_MODEL} on all executions; paper: Table 3, 40 real-robot executions)")
+                 f"{REFERENCE_MODEL} on all executions; paper: Table 3, 40 real-robot executions;\n"
+                 " fail mode/prec.: failed grasps nearest a leg the expert does not offer (removed "
+                 "by the obstacle or the wrist range) / nearest one it offers)")
     return "\n".join(lines)
 
 

@@ -9,6 +9,7 @@ from tasks.grasping.expert import (
     candidate_grasps,
     mode_count_probabilities,
     modes,
+    nearest_candidates,
     num_modes,
 )
 from tasks.grasping.scene import YAW_LIMIT_DEG, leg_azimuths, wrap180
@@ -136,3 +137,25 @@ def test_bad_sample_arguments():
         e.sample([60.0, 0.0])
     with pytest.raises(ValueError, match="state"):
         candidate_grasps(np.zeros((2, 2)))
+
+
+def test_nearest_candidates_tell_mode_errors_from_precision_errors():
+    state = (30.0, 75.0)  # legs 0 (obstacle), 1, 3 (wrist) removed; leg 2 offered
+    grasps, yaw_ok, dist = candidate_grasps(state)
+    assert not yaw_ok[1] and not yaw_ok[3] and dist[0] < 10.0
+    offset = np.array([0.6, -0.8, 0.5, 7.0])  # 1 cm off in x-y, 0.5 cm in z, 7 deg in yaw
+    actions = grasps + offset
+    actions[3, 3] = grasps[3, 3] - 178.0  # the yaw is a line: -178 deg is 2 deg off
+    near = nearest_candidates(np.tile(state, (4, 1)), actions)
+    assert list(near["leg"]) == [0, 1, 2, 3]
+    assert list(near["kind"]) == ["obstacle", "yaw", "expert", "yaw"]
+    assert np.allclose(near["miss_xy_cm"], 1.0) and np.allclose(near["miss_z_cm"], 0.5)
+    assert np.allclose(near["miss_yaw_deg"], [7.0, 7.0, 7.0, 2.0])
+    # the expert's own grasps are all nearest a leg it offers, within its noise
+    states = sample_states(200, np.random.default_rng(1))
+    expert = nearest_candidates(states, Expert().sample(states, rng=np.random.default_rng(2)))
+    assert set(expert["kind"]) == {"expert"} and expert["miss_xy_cm"].max() < 1.0
+    with pytest.raises(ValueError, match="actions"):
+        nearest_candidates(np.tile(state, (4, 1)), actions[:3])
+    with pytest.raises(ValueError, match="actions"):
+        nearest_candidates(state, [0.0, 0.0, np.nan, 0.0])

@@ -37,6 +37,7 @@ def test_tiny_pipeline_writes_json_csv_and_figure(tmp_path):
         assert s["train_seconds"] > 0 and s["action_ms"] > 0
         if name != REFERENCE_MODEL:
             assert 0 <= s["p"] <= 1 and 0 <= s["p_40"] <= 1
+        assert sum(s["failures_by_leg_kind"].values()) == s["executions"] - s["successes"]
     runs = {r["model"]: r for r in report["runs"]}
     assert runs["NGGP"]["batch_size"] is None  # exact GP: always full batch
     assert runs[REFERENCE_MODEL]["batch_size"] == 32
@@ -50,6 +51,8 @@ def test_tiny_pipeline_writes_json_csv_and_figure(tmp_path):
         execs = list(csv.DictReader(f))
     assert len(execs) == len(names) * config["executions"]
     assert {r["success"] for r in execs} <= {"0", "1"}
+    assert {r["leg_kind"] for r in execs} <= {"expert", "obstacle", "yaw"}
+    assert all(float(r["miss_xy_cm"]) >= 0 for r in execs)
     assert (tmp_path / "demonstrations_seed0.npz").exists()
     assert os.path.getsize(tmp_path / "fig14_grasps.png") > 20_000
     table = format_table(report["summary"])
