@@ -58,6 +58,11 @@ class PolicyGaussianLikelihood(Likelihood):
 
     def standardized(self, latent) -> GaussianMixture:
         """The predictive of ``model(x)`` with noise added, in standardised units."""
+        return GaussianMixture(*self._noisy_moments(latent))
+
+    def _noisy_moments(self, latent) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Weights ``[n, M]`` or ``[M]``, means and variances ``[n, M, D]`` of
+        :meth:`standardized`."""
         if isinstance(latent, MixtureOfGPs):
             weights = latent.weights
             means = latent.mean.permute(2, 1, 0)
@@ -71,14 +76,16 @@ class PolicyGaussianLikelihood(Likelihood):
                 f"expected the output of model(x) (a MultivariateNormal or MixtureOfGPs), got {type(latent).__name__}"
             )
         noise = self.noise if self.noise.numel() == 1 else self.noise.reshape(1, 1, -1)
-        return GaussianMixture(weights, means, variances + noise)
+        return weights, means, variances + noise
 
     def __call__(self, latent, *args, x=None, **kwargs) -> GaussianMixture:
         """Predictive policy from ``model(x)`` (a GP posterior with batch ``[D]`` or a
         :class:`MixtureOfGPs`), in user units."""
         if kwargs:
             raise TypeError(f"unexpected argument(s) {sorted(kwargs)} (solver tolerances apply to flow models only)")
-        return self.standardized(latent).affine(self.output_transform.mean, self.output_transform.scale)
+        weights, means, variances = self._noisy_moments(latent)
+        shift, scale = self.output_transform.mean, self.output_transform.scale
+        return GaussianMixture(weights, means * scale + shift, variances * scale.square())
 
 
 class ComponentGaussianLikelihood(PolicyGaussianLikelihood):

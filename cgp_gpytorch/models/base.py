@@ -126,7 +126,8 @@ class PolicyModel(Module):
             self.eval()
         try:
             with torch.no_grad():
-                return self.likelihood(self(x), x=x, **kwargs)
+                # (x is checked: the latent is what self(x) gives, without checking it again)
+                return self.likelihood(self.latent(self.x_transform(x)), x=x, **kwargs)
         finally:
             if was_training:
                 self.train()

@@ -50,7 +50,8 @@ from .._linalg import psd_cholesky
 from ._collapsed_core import collapsed_core, whitened_data_core
 from ._rbf_statistics import rbf_weighted_statistics
 
-__all__ = ["KernelTerms", "kernel_terms", "kernel_matrices", "weighted_statistics", "posterior_terms",
+__all__ = ["KernelTerms", "kernel_terms", "kernel_matrices", "inducing_kernel_matrix",
+           "cross_kernel_matrices", "inducing_cholesky", "weighted_statistics", "posterior_terms",
            "collapsed_bound", "uncollapsed_data_term",
            "predictive_moments", "whitened_kl",
            "expected_log_likelihood", "assignment_kl"]
@@ -65,11 +66,16 @@ class KernelTerms:
     lam: torch.Tensor  # [M, N]     diag(K_ff - Q_ff) >= 0
 
 
-def kernel_terms(kernel, inducing_points: torch.Tensor, x: torch.Tensor, jitter: float) -> KernelTerms:
+def kernel_terms(kernel, inducing_points: torch.Tensor, x: torch.Tensor, jitter: float,
+                 chol_uu: torch.Tensor | None = None) -> KernelTerms:
     """Per-point kernel quantities (for the E-step) of a batch-[M] ``kernel`` at inducing inputs
-    ``[M, P, Dx]`` and data ``[N, Dx]``."""
-    k_uu, k_uf, k_ff_diag = kernel_matrices(kernel, inducing_points, x)
-    chol = psd_cholesky(k_uu, jitter=jitter, what="The inducing-point covariance K_uu")
+    ``[M, P, Dx]`` and data ``[N, Dx]``. ``chol_uu``: the factor of ``K_uu`` if already known
+    (:func:`inducing_cholesky`, e.g. cached between predictions), else it is computed."""
+    if chol_uu is None:
+        k_uu, k_uf, k_ff_diag = kernel_matrices(kernel, inducing_points, x)
+        chol = inducing_cholesky(kernel, inducing_points, jitter, k_uu=k_uu)
+    else:
+        chol, (k_uf, k_ff_diag) = chol_uu, cross_kernel_matrices(kernel, inducing_points, x)
     a = torch.linalg.solve_triangular(chol, k_uf, upper=False)
     lam = (k_ff_diag - a.square().sum(-2)).clamp_min(0.0)
     return KernelTerms(chol, a, lam)
@@ -147,14 +153,38 @@ def kernel_matrices(kernel, inducing_points: torch.Tensor, x: torch.Tensor):
     GPyTorch's kernel call without its lazy-tensor and caching machinery, which costs more than
     the arithmetic for mini-batches and single states."""
     hyper = scaled_rbf_hyperparameters(kernel)
+    return (inducing_kernel_matrix(kernel, inducing_points, hyper),
+            *cross_kernel_matrices(kernel, inducing_points, x, hyper))
+
+
+_UNSET = object()
+
+
+def inducing_kernel_matrix(kernel, inducing_points: torch.Tensor, hyper=_UNSET) -> torch.Tensor:
+    """``K_uu`` ``[M, P, P]`` (see :func:`kernel_matrices`; ``hyper``: the kernel's
+    :func:`scaled_rbf_hyperparameters` if already read)."""
+    hyper = scaled_rbf_hyperparameters(kernel) if hyper is _UNSET else hyper
+    if hyper is not None:
+        return scaled_rbf(*hyper, inducing_points, inducing_points)
+    return kernel(inducing_points).to_dense()
+
+
+def cross_kernel_matrices(kernel, inducing_points: torch.Tensor, x: torch.Tensor, hyper=_UNSET):
+    """``K_uf`` ``[M, P, N]`` and ``diag K_ff`` ``[M, N]`` (see :func:`inducing_kernel_matrix`)."""
+    hyper = scaled_rbf_hyperparameters(kernel) if hyper is _UNSET else hyper
     if hyper is not None:
         lengthscale, outputscale = hyper
         k_ff_diag = outputscale.unsqueeze(-1).expand(outputscale.shape[0], x.shape[-2])
-        return (scaled_rbf(lengthscale, outputscale, inducing_points, inducing_points),
-                scaled_rbf(lengthscale, outputscale, inducing_points, x), k_ff_diag)
+        return scaled_rbf(lengthscale, outputscale, inducing_points, x), k_ff_diag
     xb = x.expand(inducing_points.shape[0], *x.shape)
-    return (kernel(inducing_points).to_dense(), kernel(inducing_points, xb).to_dense(),
-            kernel(xb, diag=True))
+    return kernel(inducing_points, xb).to_dense(), kernel(xb, diag=True)
+
+
+def inducing_cholesky(kernel, inducing_points: torch.Tensor, jitter: float,
+                      k_uu: torch.Tensor | None = None) -> torch.Tensor:
+    """The lower Cholesky factor ``L`` ``[M, P, P]`` of ``K_uu`` (with ``jitter``)."""
+    k_uu = inducing_kernel_matrix(kernel, inducing_points) if k_uu is None else k_uu
+    return psd_cholesky(k_uu, jitter=jitter, what="The inducing-point covariance K_uu")
 
 
 def weighted_statistics(kernel, inducing_points: torch.Tensor, x: torch.Tensor,

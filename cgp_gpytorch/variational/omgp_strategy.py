@@ -12,6 +12,7 @@ from .. import settings
 from .._linalg import flush_negligible
 from .._validation import check_positive_int
 from . import _omgp_math as om
+from ._prediction_cache import InducingCholeskyCache
 
 __all__ = ["OMGPVariationalStrategy"]
 
@@ -94,6 +95,7 @@ class OMGPVariationalStrategy(Module):
         self.gating = gating
         self.register_buffer("responsibilities", torch.full((n, m), 1.0 / m, dtype=dtype))
         self.register_buffer("mixing_weights", torch.full((m,), 1.0 / m, dtype=dtype))
+        self._prediction_cholesky = InducingCholeskyCache()
 
     # ------------------------------------------------------------------ shapes and GPyTorch API
     @property
@@ -120,8 +122,13 @@ class OMGPVariationalStrategy(Module):
     def predictive(self, x: torch.Tensor) -> MultivariateNormal:
         """q(f(x)) computed directly from the closed-form pieces (marginal variances): the same
         distribution as ``strategy(x)`` without GPyTorch's lazy-tensor overhead (a few ms per call,
-        which dominates predicting one action). Batch ``[D, M]``, event ``[n]``."""
-        kt = self.kernel_terms(x)
+        which dominates predicting one action). Batch ``[D, M]``, event ``[n]``. Without gradient
+        recording the factor of K_uu is reused while the kernel and the inducing inputs are
+        unchanged (:mod:`._prediction_cache`)."""
+        chol = None
+        if not torch.is_grad_enabled():
+            chol = self._prediction_cholesky(self.model.covar_module, self.inducing_points, self.jitter)
+        kt = om.kernel_terms(self.model.covar_module, self.inducing_points, x, self.jitter, chol)
         mean, var = om.predictive_moments(kt, *self.whitened_inducing_distribution())
         d = mean.shape[-1]
         return MultivariateNormal(mean.permute(2, 0, 1),
@@ -134,6 +141,7 @@ class OMGPVariationalStrategy(Module):
     def clear_cache(self) -> None:
         """Forget GPyTorch's cached Cholesky factors (after hyperparameters or q(f̄) changed)."""
         self.base_strategy._clear_cache()
+        self._prediction_cholesky.clear()
 
     # ------------------------------------------------------------------ closed-form pieces
     def kernel_terms(self, x: torch.Tensor) -> om.KernelTerms:
