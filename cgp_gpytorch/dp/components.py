@@ -25,6 +25,7 @@ from gpytorch.variational import CholeskyVariationalDistribution, VariationalStr
 from .. import settings
 from ..models._kernels import default_kernel
 from ..variational import _omgp_math as om
+from ..variational._prediction_cache import InducingCholeskyCache
 
 __all__ = ["DPComponents"]
 
@@ -54,6 +55,7 @@ class DPComponents(ApproximateGP):
         self.mean_module = ZeroMean(batch_shape=batch)
         self.covar_module = default_kernel(inducing_points.shape[-1], batch, lengthscale=lengthscale,
                                            outputscale=outputscale, dtype=dtype)
+        self._prediction_cholesky = InducingCholeskyCache()
 
     def forward(self, x: torch.Tensor) -> MultivariateNormal:
         return MultivariateNormal(self.mean_module(x), self.covar_module(x))
@@ -84,8 +86,13 @@ class DPComponents(ApproximateGP):
         return self.variational_strategy._variational_distribution.chol_variational_covar.tril()
 
     def kernel_terms(self, x: torch.Tensor) -> om.KernelTerms:
-        """:math:`\\mathbf L_t`, :math:`\\tilde{\\mathbf A}_t` ``[T, P, n]`` and :math:`\\lambda` ``[T, n]`` at ``x`` ``[n, Dx]``."""
-        return om.kernel_terms(self.covar_module, self.inducing_points, x, self.jitter)
+        """:math:`\\mathbf L_t`, :math:`\\tilde{\\mathbf A}_t` ``[T, P, n]`` and :math:`\\lambda` ``[T, n]`` at ``x`` ``[n, Dx]``
+        (without gradient recording, :math:`\\mathbf L_t` is reused while the kernel and the inducing
+        inputs are unchanged: :mod:`cgp_gpytorch.variational._prediction_cache`)."""
+        chol = None
+        if not torch.is_grad_enabled():
+            chol = self._prediction_cholesky(self.covar_module, self.inducing_points, self.jitter)
+        return om.kernel_terms(self.covar_module, self.inducing_points, x, self.jitter, chol)
 
     def marginals(self, kt: om.KernelTerms) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and variance of q(f) at the points of ``kt``: both ``[T, n, D]``."""

@@ -1,9 +1,9 @@
-"""The inducing-point Cholesky factor, kept between predictions while its inputs are unchanged.
+"""The inducing-point Cholesky factor, kept between calls while its inputs are unchanged.
 
 Predicting one action from a sparse OMGP costs a few small operations per call, and the
 ``[M, P, P]`` Cholesky factorisation of :math:`\\mathbf K_{\\bar X\\bar X}` was the largest of them
 (about a third of the time). It depends only on the kernel's parameters and the inducing inputs,
-which do not change between the steps of a policy rollout.
+which do not change between the steps of a policy rollout, nor between the sweeps of an E-step.
 
 The cache is keyed by **value**: it keeps copies of those tensors and recomputes when any differs
 (``torch.equal`` on a few hundred numbers costs microseconds). Version counters would not do:

@@ -122,13 +122,8 @@ class OMGPVariationalStrategy(Module):
     def predictive(self, x: torch.Tensor) -> MultivariateNormal:
         """q(f(x)) computed directly from the closed-form pieces (marginal variances): the same
         distribution as ``strategy(x)`` without GPyTorch's lazy-tensor overhead (a few ms per call,
-        which dominates predicting one action). Batch ``[D, M]``, event ``[n]``. Without gradient
-        recording the factor of K_uu is reused while the kernel and the inducing inputs are
-        unchanged (:mod:`._prediction_cache`)."""
-        chol = None
-        if not torch.is_grad_enabled():
-            chol = self._prediction_cholesky(self.model.covar_module, self.inducing_points, self.jitter)
-        kt = om.kernel_terms(self.model.covar_module, self.inducing_points, x, self.jitter, chol)
+        which dominates predicting one action). Batch ``[D, M]``, event ``[n]``."""
+        kt = self.kernel_terms(x)
         mean, var = om.predictive_moments(kt, *self.whitened_inducing_distribution())
         d = mean.shape[-1]
         return MultivariateNormal(mean.permute(2, 0, 1),
@@ -145,8 +140,13 @@ class OMGPVariationalStrategy(Module):
 
     # ------------------------------------------------------------------ closed-form pieces
     def kernel_terms(self, x: torch.Tensor) -> om.KernelTerms:
-        """Kernel quantities at standardised inputs ``x`` ``[N, Dx]``."""
-        return om.kernel_terms(self.model.covar_module, self.inducing_points, x, self.jitter)
+        """Kernel quantities at standardised inputs ``x`` ``[N, Dx]``. Without gradient recording
+        (predictions, E-steps) the factor of K_uu is reused while the kernel and the inducing
+        inputs are unchanged (:mod:`._prediction_cache`)."""
+        chol = None
+        if not torch.is_grad_enabled():
+            chol = self._prediction_cholesky(self.model.covar_module, self.inducing_points, self.jitter)
+        return om.kernel_terms(self.model.covar_module, self.inducing_points, x, self.jitter, chol)
 
     def whitened_inducing_distribution(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Current q(f̄) in whitened form: mean ``[M, P, D]``, covariance Cholesky ``[M, P, P]``."""
