@@ -1,6 +1,6 @@
 """Benchmark of the sparse OMGP: fit time at the paper's schedule and prediction time.
 
-    python -m tasks.benchmarks.omgp_bench [--repeats 3] [--quick] [--compare-skipping]
+    python -m tasks.benchmarks.omgp_bench [--repeats 3] [--quick] [--compare-skipping] [--predict-only]
 
 Prints medians over repeats (the machines are shared and noisy). Shape: N = 2000, M = 3, P = 50,
 D = 4, Dx = 1, float64, one torch thread. Each fit is followed by its full collapsed bound per
@@ -44,9 +44,13 @@ def main():
     parser.add_argument("--quick", action="store_true", help="1 EM round instead of 10")
     parser.add_argument("--compare-skipping", action="store_true",
                         help="also time full-batch fits that do not skip zero-weight points")
+    parser.add_argument("--predict-only", action="store_true",
+                        help="only the time to sample one action at one state")
     args = parser.parse_args()
     torch.set_num_threads(1)
     x, y = make_data()
+    if args.predict_only:
+        return print_prediction_time(x, y)
     rounds = 1 if args.quick else 10
     print(f"N={x.shape[0]} M=3 P=50 D={y.shape[1]}, {rounds} rounds x 500 M-steps, repeats={args.repeats}")
 
@@ -95,6 +99,11 @@ def main():
               f"(runs: {[round(t, 1) for t in all_t]}); bound/N {bound:.4f}, "
               f"held-out log p(a|s) {test_ll:.4f}")
 
+    print_prediction_time(x, y)
+
+
+def print_prediction_time(x, y) -> None:
+    """Median time of ``predict(one state).sample()`` (an untrained model: the same operations)."""
     model = cg.SparseOMGP(x, y, num_modes=3, num_inducing=50)
     model.eval()
     state = torch.tensor([[0.3]], dtype=torch.float64)
