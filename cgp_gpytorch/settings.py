@@ -80,6 +80,21 @@ class skip_unowned_points(_Setting):
     default = True
 
 
+class minibatch_bound(_Setting):
+    """Which OMGP bound a mini-batch M-step estimates (``cg.fit(..., batch_size=B)``).
+
+    * ``"uncollapsed"`` (default): the unbiased estimate of the uncollapsed bound at the E-step's
+      whitened q(f̄), held fixed through the M-step.
+    * ``"collapsed"``: the collapsed bound of the batch with every point weighted N/B — q(f̄)
+      re-optimised for the batch at each step, as the full-batch M-step re-optimises it for all
+      points; biased (it equals J* only at B = N) but it keeps the full-batch coupling of the
+      GP to the latents the flow moves.
+    """
+
+    name = "minibatch_bound"
+    default = "uncollapsed"
+
+
 class fused_dynamics(_Setting):
     """Whether each evaluation of a flow's augmented ODE is one autograd node with a
     hand-written backward (:mod:`cgp_gpytorch.flows.fused`; default True). It is first-order

@@ -10,6 +10,7 @@ from gpytorch.distributions import MultivariateNormal
 from gpytorch.means import ZeroMean
 from gpytorch.models import ApproximateGP
 
+from .. import settings
 from ..distributions import MixtureOfGPs
 from ..likelihoods import ComponentGaussianLikelihood
 from ..mlls import SparseOMGPBound
@@ -125,6 +126,8 @@ class OMGPBase(Module):
         estimate of the uncollapsed one at the E-step's q(f̄)."""
         if batch is None:
             return self.mll(x, targets)
+        if settings.minibatch_bound.value() == "collapsed":
+            return self.strategy.collapsed_bound(x, targets, self.likelihood.noise, batch=batch)
         return self.strategy.elbo(x, targets, self.likelihood.noise, batch=batch)
 
     def hyperparameters(self) -> list[torch.nn.Parameter]:

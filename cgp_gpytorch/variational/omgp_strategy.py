@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from gpytorch import Module
 from gpytorch.distributions import MultivariateNormal
@@ -166,12 +168,24 @@ class OMGPVariationalStrategy(Module):
         self.base_strategy.variational_params_initialized.fill_(1)
         self.clear_cache()
 
-    def collapsed_bound(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """:math:`J^*` with q(f̄) at its optimum for the current q(Z) (the M-step objective)."""
-        stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x,
-                                       self.responsibilities, y)
-        return om.collapsed_bound(*stats, self.responsibilities, self.mixing_matrix(x), y, noise,
-                                  self.jitter)
+    def collapsed_bound(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
+                        batch: torch.Tensor | None = None) -> torch.Tensor:
+        """:math:`J^*` with q(f̄) at its optimum for the current q(Z) (the M-step objective).
+
+        With ``batch`` (indices ``[B]``; ``x``, ``y`` its rows) the collapsed bound of the batch
+        with each point counted N/B times (responsibilities scaled by s = N/B, and the assignment
+        KL s times the batch's): q(f̄) optimal for the batch, a biased estimate of J* that equals
+        it at B = N (see :class:`cgp_gpytorch.settings.minibatch_bound`)."""
+        r, mixing = self.responsibilities, self.mixing_matrix(x)
+        if batch is None:
+            stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x, r, y)
+            return om.collapsed_bound(*stats, r, mixing, y, noise, self.jitter)
+        r = r[batch]
+        s = self.responsibilities.shape[0] / batch.shape[0]
+        stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x, s * r, y)
+        # collapsed_bound subtracts KL(s r) = s KL(r) + s log(s) sum(r); keep s KL(r)
+        return (om.collapsed_bound(*stats, s * r, mixing, y, noise, self.jitter)
+                + s * math.log(s) * r.sum())
 
     def elbo(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
              batch: torch.Tensor | None = None) -> torch.Tensor:

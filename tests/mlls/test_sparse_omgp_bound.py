@@ -256,3 +256,38 @@ def test_fast_predictive_equals_gpytorchs_variational_strategy_after_changes():
     model.base.gp.covar_module.base_kernel.lengthscale = torch.tensor(0.9)  # hyperparameters change
     model.e_step()
     assert not torch.allclose(check(), before)
+
+
+def test_collapsed_batch_bound_is_the_bound_of_the_batch_replicated_n_over_b_times():
+    """With s = N/B an integer, the batch's collapsed bound with weights s equals J* on a data
+    set holding each batch point s times (the oracle); at B = N it is J* itself."""
+    model = _random_state(n=12, seed=5)
+    strategy, noise = model.base.strategy, model.likelihood.noise
+    x, y = model.train_inputs, model.train_targets
+    batch = torch.tensor([1, 4, 7, 10])
+    with torch.no_grad():
+        ours = float(strategy.collapsed_bound(x[batch], y[batch], noise, batch=batch))
+        whole = float(strategy.collapsed_bound(x, y, noise, batch=torch.arange(12)))
+        assert whole == pytest.approx(float(strategy.collapsed_bound(x, y, noise)), rel=1e-12)
+        rows = batch.repeat(3)
+        replicated = cg.SparseOMGP(x[rows], y[rows], num_modes=3, num_inducing=12, init="random",
+                                   seed=5, noise_std=0.3, learn_mixing_weights=False,
+                                   standardize=False)
+        replicated.load_state_dict(model.state_dict(), strict=False)
+        other = replicated.base.strategy
+        other.responsibilities.copy_(strategy.responsibilities[rows])
+        reference = float(other.collapsed_bound(x[rows], y[rows], noise))
+    assert ours == pytest.approx(reference, rel=1e-7)  # K_uu is ill-conditioned: round-off
+
+
+def test_minibatch_bound_setting_picks_the_estimate():
+    model = _random_state(n=12, seed=6)
+    batch = torch.tensor([0, 3, 5, 8])
+    with torch.no_grad():
+        default = float(model.objective(batch=batch))
+        with cg.settings.minibatch_bound("collapsed"):
+            collapsed = float(model.objective(batch=batch))
+        assert default == pytest.approx(float(model.base.strategy.elbo(
+            model.train_inputs[batch], model.train_targets[batch], model.likelihood.noise,
+            batch=batch)))
+    assert collapsed != pytest.approx(default)
