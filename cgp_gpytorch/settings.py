@@ -93,6 +93,12 @@ class minibatch_bound(_Setting):
 
     name = "minibatch_bound"
     default = "uncollapsed"
+    choices = ("uncollapsed", "collapsed")
+
+    def __init__(self, value):
+        if value not in self.choices:
+            raise ValueError(f"minibatch_bound must be one of {self.choices}, got {value!r}.")
+        super().__init__(value)
 
 
 class fused_dynamics(_Setting):

@@ -291,3 +291,5 @@ def test_minibatch_bound_setting_picks_the_estimate():
             model.train_inputs[batch], model.train_targets[batch], model.likelihood.noise,
             batch=batch)))
     assert collapsed != pytest.approx(default)
+    with pytest.raises(ValueError, match="minibatch_bound"):
+        cg.settings.minibatch_bound("exact")
