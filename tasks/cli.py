@@ -63,7 +63,8 @@ def _reproduce(args) -> int:
         reproduce_grasping(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
                            batch_size=args.batch_size, executions=args.executions,
                            rnode=args.rnode, mixing=args.mixing, rounds=args.rounds,
-                           m_steps=args.m_steps, lr_decay=args.lr_decay, workers=args.workers or 0,
+                           m_steps=args.m_steps, lr_decay=args.lr_decay,
+                           minibatch_bound=args.minibatch_bound, workers=args.workers or 0,
                            progress=not args.quiet)
         return 0
     from tasks.ball_shooting.reproduce import reproduce
@@ -103,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--lr-decay", type=float, default=None,
                         help="grasping: learning-rate factor per EM round of the OMGP-based models "
                              "(e.g. 0.979 = 0.9 per 500 steps with --m-steps 100)")
+    shared.add_argument("--minibatch-bound", choices=("uncollapsed", "collapsed"),
+                        default="uncollapsed",
+                        help="grasping: the OMGP bound a mini-batch M-step estimates (collapsed: "
+                             "the batch's collapsed bound with points weighted N/B)")
     swipe = rep.add_argument_group("object-swiping study")
     swipe.add_argument("--trainings", type=int, default=None, help="trainings per cell (default: the preset's)")
     swipe.add_argument("--workers", type=int, default=None,

@@ -59,6 +59,8 @@ from dataclasses import asdict, replace
 import numpy as np
 import torch
 
+import cgp_gpytorch as cg
+
 from ..evaluation import (
     MODEL_CLASSES,
     ModelSpec,
@@ -293,8 +295,10 @@ def _job(job: dict) -> dict:
     torch.set_num_threads(job.get("threads", 1))
     spec, seed = job["spec"], job["seed"]
     data = make_dataset(job["demonstrations"], seed=seed)
-    model, history, seconds = train_grasp_policy(spec, data["states"], data["actions"], seed=seed,
-                                                 scaling=job["scaling"], progress=job["progress"])
+    with cg.settings.minibatch_bound(job.get("minibatch_bound", "uncollapsed")):
+        model, history, seconds = train_grasp_policy(spec, data["states"], data["actions"],
+                                                     seed=seed, scaling=job["scaling"],
+                                                     progress=job["progress"])
     evaluation = evaluate_policy(model, job["executions"], seed, job["paper_executions"])
     latency = action_latency(model, [list(FIGURE_STATE)])
     fig_actions, fig_success = figure_grasps(model, seed)
@@ -318,8 +322,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               executions: int | None = None, scaling: str | None = None,
               rnode: float | None = None, mixing: str | None = None,
               rounds: int | None = None, m_steps: int | None = None,
-              lr_decay: float | None = None, workers: int = 0,
-              progress: bool = True,
+              lr_decay: float | None = None, minibatch_bound: str = "uncollapsed",
+              workers: int = 0, progress: bool = True,
               figures: bool = True) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
     demonstrations and ``fig14_grasps.png`` under ``out``; print the table.
@@ -343,12 +347,16 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :param lr_decay: learning-rate factor per EM round of the OMGP-based models (``None``: the
         preset's, 0.9); spreading the steps over k times more rounds keeps the paper's decay
         per step with ``0.9 ** (1 / k)``.
+    :param minibatch_bound: the OMGP bound a mini-batch M-step estimates
+        (:class:`cgp_gpytorch.settings.minibatch_bound`): ``"uncollapsed"`` (the library's
+        default) or ``"collapsed"`` (the batch's collapsed bound, points weighted N/B).
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
     :returns: the report written to ``results.json``.
     """
     specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay)
+    cg.settings.minibatch_bound(minibatch_bound)  # validates the name before any training
     seeds = _check_count("seeds", seeds)
     config = dict(PRESETS[preset])
     if executions is not None:
@@ -367,7 +375,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         save_dataset(os.path.join(out, f"demonstrations_seed{seed}.npz"), data)
     jobs = [{"spec": spec, "seed": seed, "demonstrations": config["demonstrations"],
              "executions": config["executions"], "paper_executions": config["paper_executions"],
-             "scaling": config["scaling"], "progress": progress and workers == 0}
+             "scaling": config["scaling"], "progress": progress and workers == 0,
+             "minibatch_bound": minibatch_bound}
             for seed in range(seeds) for spec in specs]
     if workers == 0:
         results = []
@@ -386,7 +395,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     summary = _summarise(specs, rows)
     report = {"preset": preset, "seeds": seeds, "batch_size": batch_size, "rnode": rnode,
               "mixing": mixing, "rounds": rounds, "m_steps": m_steps, "lr_decay": lr_decay,
-              "scaling": config["scaling"],
+              "minibatch_bound": minibatch_bound, "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),
               "wall_seconds": time.perf_counter() - start, "runs": rows, "summary": summary,

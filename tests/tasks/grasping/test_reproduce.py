@@ -88,6 +88,7 @@ def test_estimate_training_time_extrapolates():
     (dict(rnode="big"), "rnode"),
     (dict(out=3), "out"),
     (dict(scaling="log"), "scaling"),
+    (dict(minibatch_bound="exact"), "minibatch_bound"),
 ])
 def test_reproduce_rejects_bad_arguments(tmp_path, kwargs, name):
     kwargs = {"preset": "tiny", "out": str(tmp_path), "progress": False, **kwargs}
@@ -165,3 +166,21 @@ def test_rounds_and_mixing_overrides():
     for bad in (0.0, 1.5, True):
         with pytest.raises(ValueError, match="lr_decay"):
             _select_specs("quick", None, None, None, None, None, None, bad)
+
+
+def test_minibatch_bound_reaches_the_training(tmp_path, monkeypatch):
+    import cgp_gpytorch as cg
+    import tasks.grasping.reproduce as rep
+
+    seen = []
+    train = rep.train_grasp_policy
+
+    def recording(*args, **kwargs):
+        seen.append(cg.settings.minibatch_bound.value())
+        return train(*args, **kwargs)
+
+    monkeypatch.setattr(rep, "train_grasp_policy", recording)
+    report = reproduce("tiny", models=["OMGP (M=3)"], out=str(tmp_path), progress=False,
+                       minibatch_bound="collapsed", figures=False)
+    assert seen == ["collapsed"] and report["minibatch_bound"] == "collapsed"
+    assert cg.settings.minibatch_bound.value() == "uncollapsed"
