@@ -96,9 +96,14 @@ class minibatch_bound(_Setting):
     choices = ("uncollapsed", "collapsed")
 
     def __init__(self, value):
-        if value not in self.choices:
-            raise ValueError(f"minibatch_bound must be one of {self.choices}, got {value!r}.")
-        super().__init__(value)
+        super().__init__(self.check(value))
+
+    @classmethod
+    def check(cls, value) -> str:
+        """``value`` if it is one of :attr:`choices`, else a ``ValueError`` naming the setting."""
+        if value not in cls.choices:
+            raise ValueError(f"minibatch_bound must be one of {cls.choices}, got {value!r}.")
+        return value
 
 
 class fused_dynamics(_Setting):

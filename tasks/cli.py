@@ -104,10 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--lr-decay", type=float, default=None,
                         help="grasping: learning-rate factor per EM round of the OMGP-based models "
                              "(e.g. 0.979 = 0.9 per 500 steps with --m-steps 100)")
-    shared.add_argument("--minibatch-bound", choices=("uncollapsed", "collapsed"),
-                        default="uncollapsed",
-                        help="grasping: the OMGP bound a mini-batch M-step estimates (collapsed: "
-                             "the batch's collapsed bound with points weighted N/B)")
+    shared.add_argument("--minibatch-bound", default=None,  # checked by cg.settings.minibatch_bound
+                        help="grasping: the OMGP bound a mini-batch M-step estimates, uncollapsed "
+                             "(default) or collapsed (the batch's, points weighted N/B)")
     swipe = rep.add_argument_group("object-swiping study")
     swipe.add_argument("--trainings", type=int, default=None, help="trainings per cell (default: the preset's)")
     swipe.add_argument("--workers", type=int, default=None,

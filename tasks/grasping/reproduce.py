@@ -295,7 +295,7 @@ def _job(job: dict) -> dict:
     torch.set_num_threads(job.get("threads", 1))
     spec, seed = job["spec"], job["seed"]
     data = make_dataset(job["demonstrations"], seed=seed)
-    with cg.settings.minibatch_bound(job.get("minibatch_bound", "uncollapsed")):
+    with cg.settings.minibatch_bound(job["minibatch_bound"]):
         model, history, seconds = train_grasp_policy(spec, data["states"], data["actions"],
                                                      seed=seed, scaling=job["scaling"],
                                                      progress=job["progress"])
@@ -322,7 +322,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               executions: int | None = None, scaling: str | None = None,
               rnode: float | None = None, mixing: str | None = None,
               rounds: int | None = None, m_steps: int | None = None,
-              lr_decay: float | None = None, minibatch_bound: str = "uncollapsed",
+              lr_decay: float | None = None,
+              minibatch_bound: str | None = None,
               workers: int = 0, progress: bool = True,
               figures: bool = True) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
@@ -348,15 +349,16 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         preset's, 0.9); spreading the steps over k times more rounds keeps the paper's decay
         per step with ``0.9 ** (1 / k)``.
     :param minibatch_bound: the OMGP bound a mini-batch M-step estimates
-        (:class:`cgp_gpytorch.settings.minibatch_bound`): ``"uncollapsed"`` (the library's
-        default) or ``"collapsed"`` (the batch's collapsed bound, points weighted N/B).
+        (:class:`cgp_gpytorch.settings.minibatch_bound`): ``"uncollapsed"`` (``None``: the
+        library's default) or ``"collapsed"`` (the batch's collapsed bound, points weighted N/B).
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
     :returns: the report written to ``results.json``.
     """
     specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay)
-    cg.settings.minibatch_bound(minibatch_bound)  # validates the name before any training
+    minibatch_bound = cg.settings.minibatch_bound.check(  # before any training
+        cg.settings.minibatch_bound.default if minibatch_bound is None else minibatch_bound)
     seeds = _check_count("seeds", seeds)
     config = dict(PRESETS[preset])
     if executions is not None:
