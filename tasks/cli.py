@@ -64,7 +64,8 @@ def _reproduce(args) -> int:
                            batch_size=args.batch_size, executions=args.executions,
                            rnode=args.rnode, mixing=args.mixing, rounds=args.rounds,
                            m_steps=args.m_steps, lr_decay=args.lr_decay,
-                           minibatch_bound=args.minibatch_bound, workers=args.workers or 0,
+                           minibatch_bound=args.minibatch_bound,
+                           full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
                            progress=not args.quiet)
         return 0
     from tasks.ball_shooting.reproduce import reproduce
@@ -107,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--minibatch-bound", default=None,  # checked by cg.settings.minibatch_bound
                         help="grasping: the OMGP bound a mini-batch M-step estimates, uncollapsed "
                              "(default) or collapsed (the batch's, points weighted N/B)")
+    shared.add_argument("--full-batch-rounds", type=int, default=None,
+                        help="grasping: the last K EM rounds of the mini-batched models take "
+                             "full-batch M-steps (default 0)")
     swipe = rep.add_argument_group("object-swiping study")
     swipe.add_argument("--trainings", type=int, default=None, help="trainings per cell (default: the preset's)")
     swipe.add_argument("--workers", type=int, default=None,

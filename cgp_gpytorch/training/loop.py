@@ -31,8 +31,9 @@ except ImportError:  # pragma: no cover
 def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: int | None = None,
         lr: float | None = None, lr_decay: float | None = None, decay_every: int | None = None,
         e_step_max_iters: int | None = None, e_step_tol: float | None = None,
-        batch_size: int | None = None, progress: bool = True, checkpoint: str | None = None,
-        keep_best: bool = True, callback=None, seed: int = 0) -> History:
+        batch_size: int | None = None, full_batch_rounds: int = 0, progress: bool = True,
+        checkpoint: str | None = None, keep_best: bool = True, callback=None,
+        seed: int = 0) -> History:
     """Train ``model`` in place with the paper's schedule (its ``fit_defaults``) unless overridden.
 
     EM models (``SparseOMGP``, ``CGPFlow``) run ``rounds`` rounds of: E-step to convergence, then
@@ -42,6 +43,10 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
 
     :param batch_size: mini-batch size for the M-step / MLE steps (models with
         ``supports_minibatch``); ``None`` uses all N points (the paper).
+    :param full_batch_rounds: with ``batch_size``, the last ``full_batch_rounds`` EM rounds take
+        their M-steps on all N points: the mini-batch rounds do the bulk of the training at a
+        fraction of the cost, the full-batch rounds then refine it on the exact bound (on the
+        grasping task's quick preset mini-batches alone cost the flows most of their precision).
     :param progress: show a tqdm progress bar.
     :param checkpoint: a path; the model is saved there after every round.
     :param keep_best: end on the state with the best objective seen at the end of a round (the
@@ -73,6 +78,12 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
             raise ValueError(f"{type(model).__name__} cannot be trained on mini-batches (`batch_size`).")
         batch_size = min(batch_size, model.num_data)
     opts["batch_size"] = batch_size
+    full_batch_rounds = check_positive_int("full_batch_rounds", full_batch_rounds, minimum=0)
+    if full_batch_rounds and procedure != "em":
+        raise ValueError(f"`full_batch_rounds` needs an EM model; {type(model).__name__} is trained by {procedure}.")
+    if full_batch_rounds > opts.get("rounds", 0):
+        raise ValueError(f"`full_batch_rounds` must be at most rounds={opts.get('rounds')}, got {full_batch_rounds}.")
+    opts["full_batch_rounds"] = full_batch_rounds
     opts["seed"] = seed
     opts["lr"] = check_positive_float("lr", opts["lr"])
     opts["lr_decay"] = check_positive_float("lr_decay", opts["lr_decay"])
@@ -88,6 +99,7 @@ class _Trainer:
         self.history = History()
         self.best: tuple[float, dict] | None = None
         self.generator = torch.Generator().manual_seed(opts["seed"])
+        self.full_batch = False  # whether the current period's steps use all points
 
     # ------------------------------------------------------------------ schedule
     def run(self) -> History:
@@ -102,7 +114,9 @@ class _Trainer:
         bar = tqdm(total=sum(n for _, n in periods), disable=not self.progress,
                    desc=f"fit {type(model).__name__}", leave=False)
         try:
+            first_full = len(periods) - opts.get("full_batch_rounds", 0)
             for index, num_steps in periods:
+                self.full_batch = index >= first_full
                 self._period(index, num_steps, bar)
         except KeyboardInterrupt:
             # keep what was trained: restore the best state before the interrupt propagates
@@ -199,7 +213,7 @@ class _Trainer:
 
     def _objective(self) -> torch.Tensor:
         size = self.opts["batch_size"]
-        if size is None or size >= self.model.num_data:
+        if size is None or size >= self.model.num_data or self.full_batch:
             return self.model.objective()
         batch = torch.randperm(self.model.num_data, generator=self.generator)[:size]
         return self.model.objective(batch=batch.to(self.model.device))

@@ -176,7 +176,7 @@ def _check_count(name: str, value, minimum: int = 1) -> int:
 
 
 def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=None,
-                  m_steps=None, lr_decay=None) -> list[ModelSpec]:
+                  m_steps=None, lr_decay=None, full_batch_rounds=None) -> list[ModelSpec]:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     specs = list(PRESETS[preset]["models"])
@@ -199,7 +199,22 @@ def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=No
             value = float(value) if key == "lr_decay" else _check_count(key, value)
             specs = [replace(s, fit_kwargs={**s.fit_kwargs, key: value})
                      if MODEL_CLASSES[s.kind].training_procedure == "em" else s for s in specs]
+    if full_batch_rounds is not None:
+        specs = [_with_full_batch_rounds(s, _check_count("full_batch_rounds", full_batch_rounds,
+                                                         minimum=0)) for s in specs]
     return with_model_options(specs, rnode=rnode, mixing=mixing)
+
+
+def _with_full_batch_rounds(spec: ModelSpec, rounds: int) -> ModelSpec:
+    """``spec`` whose last ``rounds`` EM rounds take full-batch M-steps (``cg.fit``'s
+    ``full_batch_rounds``), if it trains on mini-batches; checked here, before any training."""
+    if "batch_size" not in spec.fit_kwargs or rounds == 0:
+        return spec
+    total = spec.fit_kwargs.get("rounds", MODEL_CLASSES[spec.kind].fit_defaults["rounds"])
+    if rounds > total:
+        raise ValueError(f"`full_batch_rounds` must be at most the {total} EM rounds of "
+                         f"{spec.name}, got {rounds}.")
+    return replace(spec, fit_kwargs={**spec.fit_kwargs, "full_batch_rounds": rounds})
 
 
 def _with_batch(spec: ModelSpec, size: int) -> ModelSpec:
@@ -323,7 +338,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               rnode: float | None = None, mixing: str | None = None,
               rounds: int | None = None, m_steps: int | None = None,
               lr_decay: float | None = None,
-              minibatch_bound: str | None = None,
+              minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
               workers: int = 0, progress: bool = True,
               figures: bool = True) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
@@ -351,12 +366,15 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :param minibatch_bound: the OMGP bound a mini-batch M-step estimates
         (:class:`cgp_gpytorch.settings.minibatch_bound`): ``"uncollapsed"`` (``None``: the
         library's default) or ``"collapsed"`` (the batch's collapsed bound, points weighted N/B).
+    :param full_batch_rounds: the last this many EM rounds of every mini-batched model take
+        full-batch M-steps (``cg.fit``'s ``full_batch_rounds``; ``None``: 0).
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
     :returns: the report written to ``results.json``.
     """
-    specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay)
+    specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay,
+                          full_batch_rounds)
     minibatch_bound = cg.settings.minibatch_bound.check(  # before any training
         cg.settings.minibatch_bound.default if minibatch_bound is None else minibatch_bound)
     seeds = _check_count("seeds", seeds)
@@ -397,7 +415,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     summary = _summarise(specs, rows)
     report = {"preset": preset, "seeds": seeds, "batch_size": batch_size, "rnode": rnode,
               "mixing": mixing, "rounds": rounds, "m_steps": m_steps, "lr_decay": lr_decay,
-              "minibatch_bound": minibatch_bound, "scaling": config["scaling"],
+              "minibatch_bound": minibatch_bound, "full_batch_rounds": full_batch_rounds,
+              "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),
               "wall_seconds": time.perf_counter() - start, "runs": rows, "summary": summary,

@@ -175,3 +175,39 @@ def test_keep_best_compares_rounds_by_the_full_objective():
     history = cg.fit(model, rounds=3, m_steps=10, batch_size=16, progress=False, callback=record)
     assert history.round_objective == pytest.approx(seen, rel=1e-12)
     assert history.best_round == max(range(3), key=lambda i: seen[i])
+
+
+def test_full_batch_rounds_take_the_last_rounds_on_all_points(monkeypatch):
+    """``full_batch_rounds=k`` with ``batch_size``: the first rounds' M-steps see mini-batches,
+    the last k rounds' see all N points; k = rounds is the full-batch fit itself."""
+    x, y, _ = crossing_lines(n=60, seed=4)
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10)
+    calls = []
+    objective = type(model).objective
+
+    def record(self, batch=None):
+        calls.append(None if batch is None else int(batch.shape[0]))
+        return objective(self, batch=batch)
+
+    monkeypatch.setattr(type(model), "objective", record)
+    cg.fit(model, rounds=3, m_steps=4, batch_size=16, full_batch_rounds=1, progress=False,
+           keep_best=False)
+    assert calls == [16] * 8 + [None] * 4
+    monkeypatch.undo()
+
+    def fitted(**kwargs):
+        m = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10)
+        return cg.fit(m, rounds=2, m_steps=5, progress=False, **kwargs).objective
+
+    assert fitted(batch_size=16, full_batch_rounds=2) == fitted()
+
+
+def test_full_batch_rounds_are_checked():
+    x, y, _ = crossing_lines(n=30, seed=4)
+    omgp = cg.SparseOMGP(x, y, num_modes=2, num_inducing=5)
+    with pytest.raises(ValueError, match="full_batch_rounds"):
+        cg.fit(omgp, rounds=2, m_steps=1, batch_size=8, full_batch_rounds=3, progress=False)
+    with pytest.raises(ValueError, match="full_batch_rounds"):
+        cg.fit(omgp, rounds=2, m_steps=1, batch_size=8, full_batch_rounds=-1, progress=False)
+    with pytest.raises(ValueError, match="full_batch_rounds"):
+        cg.fit(cg.ExactGPPolicy(x, y), steps=1, full_batch_rounds=1, progress=False)

@@ -184,3 +184,29 @@ def test_minibatch_bound_reaches_the_training(tmp_path, monkeypatch):
                        minibatch_bound="collapsed", figures=False)
     assert seen == ["collapsed"] and report["minibatch_bound"] == "collapsed"
     assert cg.settings.minibatch_bound.value() == "uncollapsed"
+
+
+def test_full_batch_rounds_reach_the_mini_batched_models_only():
+    from tasks.grasping.reproduce import _select_specs
+
+    specs = {s.name: s for s in _select_specs("quick", None, None, None, full_batch_rounds=2)}
+    assert specs["CGP-Flow (M=3)"].fit_kwargs["full_batch_rounds"] == 2
+    assert specs["OMGP (M=3)"].fit_kwargs["full_batch_rounds"] == 2
+    assert "full_batch_rounds" not in specs["NGGP"].fit_kwargs  # never mini-batched
+    full = {s.name: s for s in _select_specs("quick", None, 0, None, full_batch_rounds=2)}
+    assert "full_batch_rounds" not in full["CGP-Flow (M=3)"].fit_kwargs  # already full batch
+    with pytest.raises(ValueError, match="full_batch_rounds"):
+        _select_specs("quick", None, None, None, full_batch_rounds=13)  # CGP-Flow has 12 rounds
+    with pytest.raises(ValueError, match="full_batch_rounds"):
+        _select_specs("quick", None, None, None, full_batch_rounds=-1)
+
+
+def test_cli_carries_full_batch_rounds(tmp_path, monkeypatch):
+    import tasks.grasping.reproduce as rep
+    from tasks.cli import main
+
+    seen = {}
+    monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
+    assert main(["reproduce", "grasping", "--preset", "tiny", "--full-batch-rounds", "1",
+                 "--out", str(tmp_path)]) == 0
+    assert seen["full_batch_rounds"] == 1
