@@ -106,8 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="grasping: learning-rate factor per EM round of the OMGP-based models "
                              "(e.g. 0.979 = 0.9 per 500 steps with --m-steps 100)")
     shared.add_argument("--minibatch-bound", default=None,  # checked by cg.settings.minibatch_bound
-                        help="grasping: the OMGP bound a mini-batch M-step estimates, uncollapsed "
-                             "(default) or collapsed (the batch's, points weighted N/B)")
+                        help="grasping: the OMGP bound a mini-batch M-step estimates, collapsed "
+                             "(the batch's, points weighted N/B; the quick and paper presets') "
+                             "or uncollapsed")
     shared.add_argument("--full-batch-rounds", type=int, default=None,
                         help="grasping: the last K EM rounds of the mini-batched models take "
                              "full-batch M-steps (default 0)")

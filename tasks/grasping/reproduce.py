@@ -23,7 +23,10 @@ Presets (:data:`PRESETS`).  ``paper`` follows section 6.2.1; where the paper is 
 choice is marked *:
 
 * OMGP (M = 3, 4): θ = 0.5, σ = 0.02; 10 EM rounds × 500 Adam steps, lr 2e-3 × 0.9 per round;
-  50 inducing inputs per GP*; mini-batches of 256 in the M-step* (the library's ``batch_size``).
+  50 inducing inputs per GP*; mini-batches of 256 in the M-step* (the library's ``batch_size``),
+  each estimating the collapsed bound of its batch* (``cg.settings.minibatch_bound``; measured on
+  this task, seed 0, 400 executions, with state-dependent mixing: CGP-Flow M = 3 70.0 % → 82.5 %
+  against the uncollapsed estimate; OMGP M = 4 92.2 % → 88.8 %, within the noise).
 * NGGP: θ = 0.2, σ = 0.1*; the cCNF below; 5000 Adam steps, lr 2e-3 × 0.9 every 500.  Always
   **full batch**: its exact GP marginal likelihood couples all N points, so it has no unbiased
   mini-batch estimate (``cg.NGGP`` does not support ``batch_size``).
@@ -39,7 +42,7 @@ OMGPs 5 × 100 steps at lr 1e-2; CGP-Flows 12 × 100 steps at lr 5e-3 starting f
 θ = 0.5, σ = 0.02 with the base at the flow's learning rate (at this short schedule the paper's
 θ = 0.2, σ = 0.1 leaves q(Z) mixing the legs: 8 % success against 36 %, measured); NGGP 20
 full-batch steps at lr 1e-2 (an exact GP step on N = 2000 costs seconds here); mini-batches
-of 256 throughout.  ``tiny``: 60 demonstrations and a handful of steps, for the tests.
+of 256 throughout, with the collapsed batch bound as in ``paper``.  ``tiny``: 60 demonstrations and a handful of steps, for the tests.
 
 ``batch_size`` overrides the mini-batch size of every model that supports one (``0``: full
 batch, the paper's procedure), which is how the mini-batch vs full-batch comparison is run.
@@ -117,6 +120,7 @@ PRESETS: dict[str, dict] = {
         "executions": 400,
         "paper_executions": 40,
         "scaling": "task",
+        "minibatch_bound": "collapsed",
         "models": [
             ModelSpec("OMGP (M=3)", "OMGP", {"num_modes": 3, **_OMGP},
                       {**_PAPER_EM, "batch_size": 256}),
@@ -135,6 +139,7 @@ PRESETS: dict[str, dict] = {
         "executions": 400,
         "paper_executions": 40,
         "scaling": "task",
+        "minibatch_bound": "collapsed",
         "models": [
             ModelSpec("OMGP (M=3)", "OMGP", {"num_modes": 3, **_OMGP}, _QUICK_EM),
             ModelSpec("OMGP (M=4)", "OMGP", {"num_modes": 4, **_OMGP}, _QUICK_EM),
@@ -364,8 +369,9 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         preset's, 0.9); spreading the steps over k times more rounds keeps the paper's decay
         per step with ``0.9 ** (1 / k)``.
     :param minibatch_bound: the OMGP bound a mini-batch M-step estimates
-        (:class:`cgp_gpytorch.settings.minibatch_bound`): ``"uncollapsed"`` (``None``: the
-        library's default) or ``"collapsed"`` (the batch's collapsed bound, points weighted N/B).
+        (:class:`cgp_gpytorch.settings.minibatch_bound`): ``"uncollapsed"`` or ``"collapsed"``
+        (the batch's collapsed bound, points weighted N/B); ``None``: the preset's (``paper``
+        and ``quick``: collapsed), else the library's default.
     :param full_batch_rounds: the last this many EM rounds of every mini-batched model take
         full-batch M-steps (``cg.fit``'s ``full_batch_rounds``; ``None``: 0).
     :param workers: train the (model, seed) jobs in this many processes
@@ -375,8 +381,9 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     """
     specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay,
                           full_batch_rounds)
-    minibatch_bound = cg.settings.minibatch_bound.check(  # before any training
-        cg.settings.minibatch_bound.default if minibatch_bound is None else minibatch_bound)
+    if minibatch_bound is None:  # the preset's, else the library's
+        minibatch_bound = PRESETS[preset].get("minibatch_bound", cg.settings.minibatch_bound.default)
+    minibatch_bound = cg.settings.minibatch_bound.check(minibatch_bound)  # before any training
     seeds = _check_count("seeds", seeds)
     config = dict(PRESETS[preset])
     if executions is not None:

@@ -210,3 +210,26 @@ def test_cli_carries_full_batch_rounds(tmp_path, monkeypatch):
     assert main(["reproduce", "grasping", "--preset", "tiny", "--full-batch-rounds", "1",
                  "--out", str(tmp_path)]) == 0
     assert seen["full_batch_rounds"] == 1
+
+
+def test_presets_choose_their_mini_batch_bound(tmp_path, monkeypatch):
+    """``minibatch_bound=None`` takes the preset's bound (quick and paper: collapsed); an
+    explicit one wins; a preset without one (tiny) uses the library's default."""
+    import cgp_gpytorch as cg
+    import tasks.grasping.reproduce as rep
+
+    assert PRESETS["quick"]["minibatch_bound"] == PRESETS["paper"]["minibatch_bound"] == "collapsed"
+    seen = []
+    train = rep.train_grasp_policy
+
+    def recording(*args, **kwargs):
+        seen.append(cg.settings.minibatch_bound.value())
+        return train(*args, **kwargs)
+
+    monkeypatch.setattr(rep, "train_grasp_policy", recording)
+    monkeypatch.setitem(PRESETS, "tiny", {**PRESETS["tiny"], "minibatch_bound": "collapsed"})
+    kwargs = {"models": ["OMGP (M=3)"], "progress": False, "figures": False}
+    assert reproduce("tiny", out=str(tmp_path / "a"), **kwargs)["minibatch_bound"] == "collapsed"
+    assert reproduce("tiny", out=str(tmp_path / "b"), minibatch_bound="uncollapsed",
+                     **kwargs)["minibatch_bound"] == "uncollapsed"
+    assert seen == ["collapsed", "uncollapsed"]
