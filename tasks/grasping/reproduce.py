@@ -23,16 +23,17 @@ Presets (:data:`PRESETS`).  ``paper`` follows section 6.2.1; where the paper is 
 choice is marked *:
 
 * OMGP (M = 3, 4): θ = 0.5, σ = 0.02; 10 EM rounds × 500 Adam steps, lr 2e-3 × 0.9 per round;
-  50 inducing inputs per GP*; mini-batches of 256 in the M-step* (the library's ``batch_size``),
-  each estimating the collapsed bound of its batch* (``cg.settings.minibatch_bound``; measured on
-  this task, seed 0, 400 executions, with state-dependent mixing: CGP-Flow M = 3 70.0 % → 82.5 %
-  against the uncollapsed estimate; OMGP M = 4 92.2 % → 88.8 %, within the noise).
+  50 inducing inputs per GP*; mini-batches of 256 in the M-step* (the library's ``batch_size``).
 * NGGP: θ = 0.2, σ = 0.1*; the cCNF below; 5000 Adam steps, lr 2e-3 × 0.9 every 500.  Always
   **full batch**: its exact GP marginal likelihood couples all N points, so it has no unbiased
   mini-batch estimate (``cg.NGGP`` does not support ``batch_size``).
 * CGP-Flow (M = 2, 3): θ = 0.2, σ = 0.1; cCNF of one block with 2 × 180 units, SiLU*, dopri5 at
   rtol = atol = 1e-5, condition h(s) = s; 10 rounds × 500 steps, lr 2e-3 × 0.9 per round, base
   learning rate 10 % of the flow's (section 7); 50 inducing inputs*; mini-batches of 256*.
+* every mini-batch M-step estimates the collapsed bound of its batch* (``minibatch_bound``, see
+  :class:`cgp_gpytorch.settings.minibatch_bound`; measured on this task, seed 0, 400 executions,
+  with state-dependent mixing: CGP-Flow M = 3 70.0 % → 82.5 % against the uncollapsed estimate,
+  OMGP M = 4 92.2 % → 88.8 %, within the noise).
 * every model learns in the ``"task"`` units of :mod:`tasks.grasping.policy`* (x, y, z share one
   length scale; the library's per-dimension standardisation would blow the expert's 2 mm height
   jitter up to the spread of the legs).
@@ -42,7 +43,8 @@ OMGPs 5 × 100 steps at lr 1e-2; CGP-Flows 12 × 100 steps at lr 5e-3 starting f
 θ = 0.5, σ = 0.02 with the base at the flow's learning rate (at this short schedule the paper's
 θ = 0.2, σ = 0.1 leaves q(Z) mixing the legs: 8 % success against 36 %, measured); NGGP 20
 full-batch steps at lr 1e-2 (an exact GP step on N = 2000 costs seconds here); mini-batches
-of 256 throughout, with the collapsed batch bound as in ``paper``.  ``tiny``: 60 demonstrations and a handful of steps, for the tests.
+of 256 throughout, on the collapsed batch bound as in ``paper``.  ``tiny``: 60 demonstrations
+and a handful of steps, for the tests (the library's default bound).
 
 ``batch_size`` overrides the mini-batch size of every model that supports one (``0``: full
 batch, the paper's procedure), which is how the mini-batch vs full-batch comparison is run.

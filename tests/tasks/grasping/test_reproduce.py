@@ -168,7 +168,8 @@ def test_rounds_and_mixing_overrides():
             _select_specs("quick", None, None, None, None, None, None, bad)
 
 
-def test_minibatch_bound_reaches_the_training(tmp_path, monkeypatch):
+def _record_bounds(monkeypatch) -> list:
+    """The mini-batch bound each training of :func:`reproduce` runs under, in order."""
     import cgp_gpytorch as cg
     import tasks.grasping.reproduce as rep
 
@@ -180,6 +181,13 @@ def test_minibatch_bound_reaches_the_training(tmp_path, monkeypatch):
         return train(*args, **kwargs)
 
     monkeypatch.setattr(rep, "train_grasp_policy", recording)
+    return seen
+
+
+def test_minibatch_bound_reaches_the_training(tmp_path, monkeypatch):
+    import cgp_gpytorch as cg
+
+    seen = _record_bounds(monkeypatch)
     report = reproduce("tiny", models=["OMGP (M=3)"], out=str(tmp_path), progress=False,
                        minibatch_bound="collapsed", figures=False)
     assert seen == ["collapsed"] and report["minibatch_bound"] == "collapsed"
@@ -215,21 +223,13 @@ def test_cli_carries_full_batch_rounds(tmp_path, monkeypatch):
 def test_presets_choose_their_mini_batch_bound(tmp_path, monkeypatch):
     """``minibatch_bound=None`` takes the preset's bound (quick and paper: collapsed); an
     explicit one wins; a preset without one (tiny) uses the library's default."""
-    import cgp_gpytorch as cg
-    import tasks.grasping.reproduce as rep
-
     assert PRESETS["quick"]["minibatch_bound"] == PRESETS["paper"]["minibatch_bound"] == "collapsed"
-    seen = []
-    train = rep.train_grasp_policy
-
-    def recording(*args, **kwargs):
-        seen.append(cg.settings.minibatch_bound.value())
-        return train(*args, **kwargs)
-
-    monkeypatch.setattr(rep, "train_grasp_policy", recording)
-    monkeypatch.setitem(PRESETS, "tiny", {**PRESETS["tiny"], "minibatch_bound": "collapsed"})
+    assert "minibatch_bound" not in PRESETS["tiny"]
+    seen = _record_bounds(monkeypatch)
     kwargs = {"models": ["OMGP (M=3)"], "progress": False, "figures": False}
-    assert reproduce("tiny", out=str(tmp_path / "a"), **kwargs)["minibatch_bound"] == "collapsed"
-    assert reproduce("tiny", out=str(tmp_path / "b"), minibatch_bound="uncollapsed",
+    assert reproduce("tiny", out=str(tmp_path / "a"), **kwargs)["minibatch_bound"] == "uncollapsed"
+    monkeypatch.setitem(PRESETS, "tiny", {**PRESETS["tiny"], "minibatch_bound": "collapsed"})
+    assert reproduce("tiny", out=str(tmp_path / "b"), **kwargs)["minibatch_bound"] == "collapsed"
+    assert reproduce("tiny", out=str(tmp_path / "c"), minibatch_bound="uncollapsed",
                      **kwargs)["minibatch_bound"] == "uncollapsed"
-    assert seen == ["collapsed", "uncollapsed"]
+    assert seen == ["uncollapsed", "collapsed", "uncollapsed"]
