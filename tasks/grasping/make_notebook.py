@@ -31,6 +31,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+import cgp_gpytorch as cg
 import tasks.grasping as gr
 from tasks.grasping.plots import plot_grasps
 from tasks.grasping.policy import train_grasp_policy
@@ -71,8 +72,9 @@ print("P(1..4 modes) under the uniform state distribution:",
 ## Demonstrations and a CGP-Flow policy (M = 3)
 
 The paper uses 2000 demonstrations. The policy is trained with the `quick` preset's CGP-Flow
-(M = 3): a 2 × 64 SiLU cCNF at tolerance 1e-3, 12 EM rounds of 100 mini-batch (256) Adam steps
-(the paper: 2 × 180 at 1e-5, 10 rounds of 500 full-batch steps). Smoke mode trains a tiny one."""),
+(M = 3): a 2 × 64 SiLU cCNF at tolerance 1e-3, 12 EM rounds of 100 mini-batch (256) Adam steps,
+each on the collapsed bound of its batch as the preset does (`cg.settings.minibatch_bound`; the
+paper: 2 × 180 at 1e-5, 10 rounds of 500 full-batch steps). Smoke mode trains a tiny one."""),
     ("code", """\
 data = gr.make_dataset(300 if SMOKE else 2000, seed=0)
 print(len(data["states"]), "demonstrations; states with 1/2/3/4 modes:",
@@ -80,8 +82,9 @@ print(len(data["states"]), "demonstrations; states with 1/2/3/4 modes:",
 spec = next(s for s in PRESETS["quick"]["models"] if s.name == "CGP-Flow (M=3)")
 if SMOKE:
     spec = PRESETS["tiny"]["models"][-1]
-policy, history, seconds = train_grasp_policy(spec, data["states"], data["actions"], seed=0,
-                                              progress=False)
+with cg.settings.minibatch_bound(PRESETS["quick"]["minibatch_bound"]):
+    policy, history, seconds = train_grasp_policy(spec, data["states"], data["actions"], seed=0,
+                                                  progress=False)
 print(f"trained {spec.name} in {seconds:.1f} s; forward NFE per round:", history.extras["nfe_forward"])"""),
     ("md", "## Executions with sampled actions, and 20 sampled grasps at a three-mode state (Fig. 14)"),
     ("code", """\
