@@ -81,8 +81,8 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     full_batch_rounds = check_positive_int("full_batch_rounds", full_batch_rounds, minimum=0)
     if full_batch_rounds and procedure != "em":
         raise ValueError(f"`full_batch_rounds` needs an EM model; {type(model).__name__} is trained by {procedure}.")
-    if full_batch_rounds > opts.get("rounds", 0):
-        raise ValueError(f"`full_batch_rounds` must be at most rounds={opts.get('rounds')}, got {full_batch_rounds}.")
+    if full_batch_rounds > opts.get("rounds", 0):  # MLE models have no rounds: 0 only
+        raise ValueError(f"`full_batch_rounds` must be at most rounds={opts['rounds']}, got {full_batch_rounds}.")
     opts["full_batch_rounds"] = full_batch_rounds
     opts["seed"] = seed
     opts["lr"] = check_positive_float("lr", opts["lr"])
@@ -114,7 +114,7 @@ class _Trainer:
         bar = tqdm(total=sum(n for _, n in periods), disable=not self.progress,
                    desc=f"fit {type(model).__name__}", leave=False)
         try:
-            first_full = len(periods) - opts.get("full_batch_rounds", 0)
+            first_full = len(periods) - opts["full_batch_rounds"]
             for index, num_steps in periods:
                 self.full_batch = index >= first_full
                 self._period(index, num_steps, bar)

@@ -207,8 +207,8 @@ def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=No
             specs = [replace(s, fit_kwargs={**s.fit_kwargs, key: value})
                      if MODEL_CLASSES[s.kind].training_procedure == "em" else s for s in specs]
     if full_batch_rounds is not None:
-        specs = [_with_full_batch_rounds(s, _check_count("full_batch_rounds", full_batch_rounds,
-                                                         minimum=0)) for s in specs]
+        full_batch_rounds = _check_count("full_batch_rounds", full_batch_rounds, minimum=0)
+        specs = [_with_full_batch_rounds(s, full_batch_rounds) for s in specs]
     return with_model_options(specs, rnode=rnode, mixing=mixing)
 
 
