@@ -20,11 +20,14 @@ def _registry() -> dict[str, type]:
     return {name: getattr(models, name) for name in models.__all__}
 
 
-def save(model, path) -> None:
+def save(model, path, *, training: dict | None = None) -> None:
     """Write ``model``'s class, constructor arguments, training data and state to ``path``.
 
     The file is written to a temporary name first and then renamed, so a crash never leaves a
     half-written checkpoint behind.
+
+    :param training: the state of an unfinished :func:`cgp_gpytorch.fit` run, stored beside the
+        model so that ``fit(..., resume=True)`` can continue it; :func:`load` ignores it.
     """
     payload = {
         "format": FORMAT,
@@ -35,16 +38,18 @@ def save(model, path) -> None:
         "train_y": model.train_y.detach().cpu(),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
     }
+    if training is not None:
+        payload["training"] = training
     tmp = f"{os.fspath(path)}.tmp"
     torch.save(payload, tmp)
     os.replace(tmp, path)
 
 
-def load(path, *, map_location=None):
-    """Rebuild a model written by ``model.save``; its predictions are identical.
+def read(path) -> dict:
+    """The checked contents of a file written by :func:`save` (on the CPU).
 
     :raises FileNotFoundError: if ``path`` does not exist.
-    :raises CheckpointError: if the file is not a cgp_gpytorch checkpoint or is damaged.
+    :raises CheckpointError: if the file is not a cgp_gpytorch checkpoint of this format version.
     """
     if not os.path.exists(path):
         raise FileNotFoundError(f"`path` {os.fspath(path)!r} does not exist.")
@@ -59,6 +64,16 @@ def load(path, *, map_location=None):
             f"`path` {os.fspath(path)!r} has format version {payload.get('version')}; this "
             f"cgp_gpytorch reads version {VERSION}."
         )
+    return payload
+
+
+def load(path, *, map_location=None):
+    """Rebuild a model written by ``model.save``; its predictions are identical.
+
+    :raises FileNotFoundError: if ``path`` does not exist.
+    :raises CheckpointError: if the file is not a cgp_gpytorch checkpoint or is damaged.
+    """
+    payload = read(path)
     registry = _registry()
     cls = registry.get(payload.get("class"))
     if cls is None:

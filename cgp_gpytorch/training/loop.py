@@ -1,6 +1,6 @@
 """The training loops behind :func:`cgp_gpytorch.fit`: the EM-like loop of the paper's
 Algorithm 1 and plain maximum likelihood, both with Adam, learning-rate decay, jitter retries,
-last-good-state recovery, a tqdm progress bar and optional checkpoints."""
+last-good-state recovery, a tqdm progress bar and optional, resumable checkpoints."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from tqdm.auto import tqdm
 from .. import settings
 from .._validation import check_positive_float, check_positive_int
 from ..errors import FittingError, NumericalError, SolverError
+from . import resume as _resume
 from .history import History
 
 __all__ = ["fit"]
@@ -32,8 +33,8 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         lr: float | None = None, lr_decay: float | None = None, decay_every: int | None = None,
         e_step_max_iters: int | None = None, e_step_tol: float | None = None,
         batch_size: int | None = None, full_batch_rounds: int = 0, progress: bool = True,
-        checkpoint: str | None = None, keep_best: bool = True, callback=None,
-        seed: int = 0) -> History:
+        checkpoint: str | None = None, checkpoint_every: float = 600.0, resume: bool = False,
+        keep_best: bool = True, callback=None, seed: int = 0) -> History:
     """Train ``model`` in place with the paper's schedule (its ``fit_defaults``) unless overridden.
 
     EM models (``SparseOMGP``, ``CGPFlow``) run ``rounds`` rounds of: E-step to convergence, then
@@ -48,7 +49,18 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         fraction of the cost, the full-batch rounds then refine it on the exact bound (on the
         grasping task's quick preset mini-batches alone cost the flows most of their precision).
     :param progress: show a tqdm progress bar.
-    :param checkpoint: a path; the model is saved there after every round.
+    :param checkpoint: a path; the model is saved there after every round (every decay period
+        of an MLE model) and, within one, every ``checkpoint_every`` seconds, together with the
+        run's state (schedule position, optimiser moments, random states, best state, history).
+        :func:`cgp_gpytorch.load` reads the model from it.
+    :param checkpoint_every: seconds between checkpoints within a round (at step boundaries; 0:
+        after every step).
+    :param resume: continue the run stored in ``checkpoint`` (after a crash, a kill or the end of a
+        job's time): the model's and the run's state are loaded from it and training goes on where
+        it stopped, repeating the uninterrupted run step for step; the returned history is the
+        whole run's.  Without a file at ``checkpoint`` the run starts from the beginning, so one
+        command both starts and continues a long run.  Steps after the last checkpoint are redone.
+        It also restores torch's global random state (stochastic trace estimates draw from it).
     :param keep_best: end on the state with the best objective seen at the end of a round (the
         full-data objective of the state the round ended in, evaluated once more without
         gradients, so mini-batch noise does not pick the round).
@@ -57,6 +69,8 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     :return: a :class:`~cgp_gpytorch.training.History`.
     :raises FittingError: (or a subclass) if training cannot continue; the model then holds its
         last good state.
+    :raises CheckpointError: with ``resume``, if ``checkpoint`` holds no run of this model class,
+        training data and schedule.
     """
     procedure = getattr(model, "training_procedure", None)
     if procedure not in ("em", "mle"):
@@ -87,19 +101,55 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     opts["seed"] = seed
     opts["lr"] = check_positive_float("lr", opts["lr"])
     opts["lr_decay"] = check_positive_float("lr_decay", opts["lr_decay"])
-    trainer = _Trainer(model, opts, progress, checkpoint, keep_best, callback)
+    opts["keep_best"] = bool(keep_best)
+    checkpoint_every = check_positive_float("checkpoint_every", checkpoint_every, allow_zero=True)
+    if resume and not checkpoint:
+        raise ValueError("`resume=True` needs the `checkpoint` path of the run to continue.")
+    trainer = _Trainer(model, opts, progress, checkpoint, checkpoint_every, callback)
+    if resume:
+        trainer.load(checkpoint)
     return trainer.run()
 
 
 class _Trainer:
-    def __init__(self, model, opts, progress, checkpoint, keep_best, callback):
+    def __init__(self, model, opts, progress, checkpoint, checkpoint_every, callback):
         self.model, self.opts = model, opts
-        self.progress, self.checkpoint = progress, checkpoint
-        self.keep_best, self.callback = keep_best, callback
+        self.progress, self.checkpoint, self.checkpoint_every = progress, checkpoint, checkpoint_every
+        self.keep_best, self.callback = opts["keep_best"], callback
         self.history = History()
         self.best: tuple[float, dict] | None = None
         self.generator = torch.Generator().manual_seed(opts["seed"])
         self.full_batch = False  # whether the current period's steps use all points
+        # where a resumed run starts: the period, its step, the period's optimiser state and the
+        # seconds the stored run had spent (in that period and in all)
+        self.start = (0, 0, None, 0.0, 0.0)
+        self.run_start = 0.0
+
+    def load(self, path) -> None:
+        """Continue the run stored at ``path`` (see ``fit(resume=True)``), if there is one."""
+        state = _resume.resumable_state(path, self.model, self.opts)
+        if state is None:
+            return
+        self.history = _resume.history_from(state["history"])
+        self.history.stopped_early = None
+        best = state["best"]
+        self.best = None if best is None else (best[0], best[1])
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        _resume.set_jitters(self.model, state["jitters"])
+        self.start = (state["period"], state["step"], state["optimizer"], state["period_seconds"],
+                      state["total_seconds"])
+
+    def _save(self, period: int, step: int, optimizer, period_seconds: float) -> None:
+        """Write the checkpoint: the model as it is, and the run before ``step`` of ``period``."""
+        from ..serialization import save
+
+        state = _resume.training_state(
+            opts=self.opts, period=period, step=step, period_seconds=period_seconds,
+            total_seconds=self.start[4] + time.perf_counter() - self.run_start,
+            history=self.history, best=self.best, optimizer=optimizer, generator=self.generator,
+            model=self.model)
+        save(self.model, self.checkpoint, training=state)
 
     # ------------------------------------------------------------------ schedule
     def run(self) -> History:
@@ -109,15 +159,20 @@ class _Trainer:
         else:
             total, every = opts["steps"], opts["decay_every"]
             periods = [(r, min(every, total - r * every)) for r in range(math.ceil(total / every))]
-        start = time.perf_counter()
+        start_period, start_step = self.start[:2]
+        self.run_start = time.perf_counter()
         model.train()
         bar = tqdm(total=sum(n for _, n in periods), disable=not self.progress,
-                   desc=f"fit {type(model).__name__}", leave=False)
+                   desc=f"fit {type(model).__name__}", leave=False,
+                   initial=sum(n for _, n in periods[:start_period]) + start_step)
         try:
             first_full = len(periods) - opts["full_batch_rounds"]
-            for index, num_steps in periods:
+            for index, num_steps in periods[start_period:]:
                 self.full_batch = index >= first_full
-                self._period(index, num_steps, bar)
+                if index == start_period and start_step:
+                    self._period(index, num_steps, bar, *self.start[1:4])
+                else:
+                    self._period(index, num_steps, bar)
         except KeyboardInterrupt:
             # keep what was trained: restore the best state before the interrupt propagates
             self.history.stopped_early = "interrupted"
@@ -132,27 +187,38 @@ class _Trainer:
             self._finish()
         finally:
             bar.close()
-            self.history.total_seconds = time.perf_counter() - start
+            self.history.total_seconds = self.start[4] + time.perf_counter() - self.run_start
         return self.history
 
-    def _period(self, index: int, num_steps: int, bar) -> None:
+    def _period(self, index: int, num_steps: int, bar, first_step: int = 0,
+                optimizer_state: dict | None = None, seconds_before: float = 0.0) -> None:
+        """Period ``index`` (an EM round or an MLE decay period) from ``first_step`` on: a resumed
+        period skips its E-step and continues its optimiser from ``optimizer_state``."""
         model, opts, history = self.model, self.opts, self.history
-        t0 = time.perf_counter()
+        t0 = time.perf_counter() - seconds_before
         lr = opts["lr"] * opts["lr_decay"] ** index
-        history.learning_rates.append(lr)
-        if model.training_procedure == "em":
-            with torch.no_grad():
-                history.e_step_bounds.append(self._guard(lambda: model.e_step(
-                    max_iters=opts["e_step_max_iters"], tol=opts["e_step_tol"])))
+        if not first_step:
+            history.learning_rates.append(lr)
+            if model.training_procedure == "em":
+                with torch.no_grad():
+                    history.e_step_bounds.append(self._guard(lambda: model.e_step(
+                        max_iters=opts["e_step_max_iters"], tol=opts["e_step_tol"])))
         optimizer = _adam(model.parameter_groups(lr))
+        if optimizer_state is not None:
+            optimizer.load_state_dict(optimizer_state)
         last_good = model.snapshot()
+        last_save = time.perf_counter()
         value = float("nan")
-        for step in range(num_steps):
+        for step in range(first_step, num_steps):
             value = self._step(optimizer, last_good, index, step)
             if step % 10 == 9:
                 last_good = model.snapshot()
             bar.update(1)
             bar.set_postfix(objective=f"{value:.4g}", refresh=False)
+            if (self.checkpoint and step + 1 < num_steps
+                    and time.perf_counter() - last_save >= self.checkpoint_every):
+                self._save(index, step + 1, optimizer, time.perf_counter() - t0)
+                last_save = time.perf_counter()
         if hasattr(model, "round_extras"):
             for name, val in model.round_extras().items():
                 history.record_extra(name, val)
@@ -164,7 +230,7 @@ class _Trainer:
             self.best = (value, model.snapshot())
             history.best_round = index
         if self.checkpoint:
-            model.save(self.checkpoint)
+            self._save(index + 1, 0, None, 0.0)
         if self.callback is not None:
             self.callback(model, history)
 
@@ -259,10 +325,6 @@ def _adam(groups: list[dict]) -> torch.optim.Adam:
 
 def _raise_jitter(model) -> bool:
     """Multiply every OMGP strategy's jitter by 10; False if the model has none to raise."""
-    raised = False
-    for module in model.modules():
-        if hasattr(module, "base_strategy") and hasattr(module, "jitter"):
-            module.jitter *= 10.0
-            module.base_strategy.jitter_val = module.jitter
-            raised = True
-    return raised
+    values = _resume.jitters(model)
+    _resume.set_jitters(model, [10.0 * v for v in values])
+    return bool(values)

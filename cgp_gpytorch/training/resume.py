@@ -1,0 +1,113 @@
+"""Resumable training: the run's state that ``fit(..., checkpoint=path)`` stores beside the model,
+and the checks ``fit(..., checkpoint=path, resume=True)`` makes before it continues from it.
+
+A checkpoint is an ordinary model file (:func:`cgp_gpytorch.load` reads the model as it was when
+the file was written) with one more entry, ``"training"``: where the schedule stood (the next
+period and step), the optimiser's moments, the mini-batch generator's and torch's random states,
+the jitter the run had raised to, the best state kept so far and the history.  Continuing from it
+repeats the uninterrupted run's arithmetic step for step, so a resumed run ends on the same model
+(to the last bit on the same machine and library versions).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import fields
+
+import torch
+
+from ..errors import CheckpointError
+from .history import History
+
+__all__ = ["SCHEDULE_KEYS", "training_state", "resumable_state", "history_from", "jitter_modules",
+           "jitters", "set_jitters"]
+
+#: The ``fit`` options a resumed run must share with the run that wrote the checkpoint.
+SCHEDULE_KEYS = ("rounds", "m_steps", "steps", "lr", "lr_decay", "decay_every", "e_step_max_iters",
+                 "e_step_tol", "batch_size", "full_batch_rounds", "seed", "keep_best")
+
+
+def _cpu(state: dict) -> dict:
+    return {k: v.detach().cpu().clone() for k, v in state.items()}
+
+
+def training_state(*, opts: dict, period: int, step: int, period_seconds: float,
+                   total_seconds: float, history: History, best, optimizer, generator,
+                   model) -> dict:
+    """The ``"training"`` entry of a checkpoint written before step ``step`` of period
+    ``period`` (``step == 0``: the period, and an EM model's E-step, have not started).
+
+    :param optimizer: the period's Adam (``None`` at a period boundary, where a new one starts).
+    :param best: ``(objective, snapshot)`` of the best round so far, or ``None``.
+    """
+    return {
+        "schedule": {k: opts.get(k) for k in SCHEDULE_KEYS},
+        "period": period,
+        "step": step,
+        "period_seconds": period_seconds,
+        "total_seconds": total_seconds,
+        "history": history.to_dict(),
+        "best": None if best is None else (best[0], _cpu(best[1])),
+        "optimizer": None if optimizer is None else optimizer.state_dict(),
+        "generator": generator.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        "jitters": jitters(model),
+    }
+
+
+def resumable_state(path, model, opts: dict) -> dict | None:
+    """The training state stored at ``path`` for ``model`` and ``opts``, or ``None`` when there
+    is no file yet (the run starts from the beginning).
+
+    :raises CheckpointError: if the file holds no unfinished run, or one of another model class,
+        other training data or another schedule (the run could not continue it faithfully).
+    """
+    from ..serialization import read
+
+    if not os.path.exists(path):
+        return None
+    payload = read(path)
+    where = f"`checkpoint` {os.fspath(path)!r}"
+    state = payload.get("training")
+    if state is None:
+        raise CheckpointError(f"{where} is a model file without a training state; nothing to resume.")
+    if payload["class"] != type(model).__name__:
+        raise CheckpointError(f"{where} was written for a {payload['class']}, not a {type(model).__name__}.")
+    if (payload["train_x"].shape != model.train_x.shape or payload["train_y"].shape != model.train_y.shape
+            or not torch.equal(payload["train_x"].to(model.train_x), model.train_x)
+            or not torch.equal(payload["train_y"].to(model.train_y), model.train_y)):
+        raise CheckpointError(f"{where} was written for other training data.")
+    stored = state["schedule"]
+    differ = {k: (stored.get(k), opts.get(k)) for k in SCHEDULE_KEYS if stored.get(k) != opts.get(k)}
+    if differ:
+        listed = ", ".join(f"{k}={old!r} there, {new!r} here" for k, (old, new) in differ.items())
+        raise CheckpointError(f"{where} was written by another schedule ({listed}).")
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as err:
+        raise CheckpointError(f"{where} does not fit this model: {err}") from None
+    model._after_state_change()
+    return state
+
+
+def history_from(record: dict) -> History:
+    """Rebuild a :class:`History` from its ``to_dict()``."""
+    names = {f.name for f in fields(History)}
+    return History(**{k: v for k, v in record.items() if k in names})
+
+
+def jitter_modules(model) -> list:
+    """The OMGP strategies of ``model`` (the modules whose Cholesky jitter a run may raise)."""
+    return [m for m in model.modules() if hasattr(m, "base_strategy") and hasattr(m, "jitter")]
+
+
+def jitters(model) -> list[float]:
+    """The Cholesky jitter of every OMGP strategy of ``model``, in module order."""
+    return [m.jitter for m in jitter_modules(model)]
+
+
+def set_jitters(model, values: list[float]) -> None:
+    """Put back the jitters :func:`jitters` read (a run may have raised them on a failure)."""
+    for module, value in zip(jitter_modules(model), values, strict=True):
+        module.jitter = value
+        module.base_strategy.jitter_val = value

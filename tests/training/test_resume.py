@@ -1,0 +1,104 @@
+"""``fit(checkpoint=..., resume=True)``: a run killed mid-round and resumed from its checkpoint
+ends on exactly the model of the run that was never interrupted."""
+
+import pytest
+import torch
+
+import cgp_gpytorch as cg
+from cgp_gpytorch.errors import CheckpointError
+from tests.conftest import crossing_lines
+
+SMALL_FLOW = {"hidden_dims": (8, 8), "rtol": 1e-4, "atol": 1e-4}
+CASES = {
+    # batches exercise the mini-batch generator; the Hutchinson trace exercises torch's RNG
+    "SparseOMGP": (cg.SparseOMGP, {"num_modes": 2, "num_inducing": 8},
+                   {"rounds": 3, "m_steps": 6, "lr": 0.02, "batch_size": 16, "full_batch_rounds": 1}),
+    "CGPFlow": (cg.CGPFlow, {"num_modes": 2, "num_inducing": 8, "trace": "hutchinson", **SMALL_FLOW},
+                {"rounds": 2, "m_steps": 5, "lr": 0.01, "batch_size": 16}),
+    "NGGP": (cg.NGGP, SMALL_FLOW, {"steps": 9, "decay_every": 4, "lr": 0.01}),
+    "ExactGPPolicy": (cg.ExactGPPolicy, {}, {"steps": 12, "decay_every": 5, "lr": 0.05}),
+}
+
+
+def _data():
+    """Two action dimensions, so that a Hutchinson probe is random (in 1-D ε² = 1)."""
+    x, y, _ = crossing_lines(n=40, seed=6)
+    return x, torch.cat([y, 0.3 * y.flip(0)], dim=-1)
+
+
+def _kill_at(monkeypatch, cls, call: int):
+    """Make the ``call``-th objective evaluation raise KeyboardInterrupt (a kill mid-run)."""
+    objective = cls.objective
+    count = [0]
+
+    def dying(self, *args, **kwargs):
+        count[0] += 1
+        if count[0] == call:
+            raise KeyboardInterrupt
+        return objective(self, *args, **kwargs)
+
+    monkeypatch.setattr(cls, "objective", dying)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("kill_at", [8, 2])
+def test_resumed_run_equals_the_uninterrupted_run(name, kill_at, tmp_path, monkeypatch):
+    cls, kwargs, schedule = CASES[name]
+    x, y = _data()
+    torch.manual_seed(3)
+    reference = cls(x, y, **kwargs)
+    expected = cg.fit(reference, progress=False, **schedule)
+
+    torch.manual_seed(3)
+    first = cls(x, y, **kwargs)
+    path = tmp_path / "run.pt"
+    _kill_at(monkeypatch, cls, kill_at)
+    with pytest.raises(KeyboardInterrupt):
+        cg.fit(first, progress=False, checkpoint=path, checkpoint_every=0, **schedule)
+    monkeypatch.undo()
+    assert cg.load(path).num_data == 40  # a checkpoint is a model file too
+
+    torch.manual_seed(99)  # the resumed run must not depend on the global RNG at the restart
+    resumed = cls(x, y, **kwargs)
+    history = cg.fit(resumed, progress=False, checkpoint=path, resume=True, **schedule)
+    assert history.objective == expected.objective
+    assert history.round_objective == expected.round_objective
+    assert history.best_round == expected.best_round and history.stopped_early is None
+    assert len(history.round_seconds) == len(expected.round_seconds)
+    for key, value in reference.state_dict().items():
+        assert torch.equal(resumed.state_dict()[key], value), key
+
+
+def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(tmp_path):
+    x, y = _data()
+    path = tmp_path / "run.pt"
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    schedule = {"rounds": 2, "m_steps": 3}
+    first = cg.fit(model, progress=False, checkpoint=path, resume=True, **schedule)
+    assert len(first.objective) == 6
+    again = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    second = cg.fit(again, progress=False, checkpoint=path, resume=True, **schedule)
+    assert second.objective == first.objective  # nothing left to train: the stored run's record
+    for key, value in model.state_dict().items():
+        assert torch.equal(again.state_dict()[key], value), key
+
+
+def test_resume_refuses_another_run(tmp_path):
+    x, y = _data()
+    path = tmp_path / "run.pt"
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    cg.fit(model, rounds=1, m_steps=2, progress=False, checkpoint=path)
+    with pytest.raises(ValueError, match="checkpoint"):
+        cg.fit(model, rounds=1, m_steps=2, progress=False, resume=True)
+    with pytest.raises(CheckpointError, match="schedule.*m_steps=2 there, 3 here"):
+        cg.fit(model, rounds=1, m_steps=3, progress=False, checkpoint=path, resume=True)
+    with pytest.raises(CheckpointError, match="other training data"):
+        other = cg.SparseOMGP(x, y + 1.0, num_modes=2, num_inducing=8)
+        cg.fit(other, rounds=1, m_steps=2, progress=False, checkpoint=path, resume=True)
+    with pytest.raises(CheckpointError, match="written for a SparseOMGP"):
+        cg.fit(cg.ExactGPPolicy(x, y), steps=2, progress=False, checkpoint=path, resume=True)
+    model.save(tmp_path / "plain.pt")
+    with pytest.raises(CheckpointError, match="without a training state"):
+        cg.fit(model, rounds=1, m_steps=2, progress=False, checkpoint=tmp_path / "plain.pt", resume=True)
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        cg.fit(model, rounds=1, m_steps=2, progress=False, checkpoint=path, checkpoint_every=-1)
