@@ -66,7 +66,8 @@ def _reproduce(args) -> int:
                            m_steps=args.m_steps, lr_decay=args.lr_decay,
                            minibatch_bound=args.minibatch_bound,
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
-                           progress=not args.quiet)
+                           progress=not args.quiet, figures=not args.no_figures,
+                           resume=args.resume)
         return 0
     from tasks.ball_shooting.reproduce import reproduce
 
@@ -112,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--full-batch-rounds", type=int, default=None,
                         help="grasping: the last K EM rounds of the mini-batched models take "
                              "full-batch M-steps (default 0)")
+    shared.add_argument("--resume", action="store_true",
+                        help="grasping: continue the trainings checkpointed under --out by an "
+                             "earlier, interrupted run with the same options")
     swipe = rep.add_argument_group("object-swiping study")
     swipe.add_argument("--trainings", type=int, default=None, help="trainings per cell (default: the preset's)")
     swipe.add_argument("--workers", type=int, default=None,
@@ -127,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     swipe.add_argument("--no-nggp", action="store_true")
     swipe.add_argument("--data-seed", type=int, default=0)
     swipe.add_argument("--seed", type=int, default=0)
-    swipe.add_argument("--no-figures", action="store_true")
+    swipe.add_argument("--no-figures", action="store_true", help="also grasping's")
     rep.set_defaults(func=_reproduce)
     return parser
 

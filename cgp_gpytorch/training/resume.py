@@ -77,6 +77,10 @@ def resumable_state(path, model, opts: dict) -> dict | None:
             or not torch.equal(payload["train_x"].to(model.train_x), model.train_x)
             or not torch.equal(payload["train_y"].to(model.train_y), model.train_y)):
         raise CheckpointError(f"{where} was written for other training data.")
+    kwargs = _differing(payload["kwargs"], model._constructor_kwargs())
+    if kwargs:
+        raise CheckpointError(f"{where} was written for a {payload['class']} built with other "
+                              f"arguments ({', '.join(kwargs)}).")
     stored = state["schedule"]
     differ = {k: (stored.get(k), opts.get(k)) for k in SCHEDULE_KEYS if stored.get(k) != opts.get(k)}
     if differ:
@@ -88,6 +92,27 @@ def resumable_state(path, model, opts: dict) -> dict | None:
         raise CheckpointError(f"{where} does not fit this model: {err}") from None
     model._after_state_change()
     return state
+
+
+def _same(a, b) -> bool:
+    """Constructor arguments compared by value (tensors elementwise, containers item by item,
+    other objects by their ``repr``)."""
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        return (isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and a.shape == b.shape
+                and torch.equal(a.detach().cpu(), b.detach().cpu()))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(u, v) for u, v in zip(a, b))
+    if isinstance(a, (type(None), bool, int, float, str, torch.dtype)):
+        return a == b and isinstance(a, bool) == isinstance(b, bool)
+    return repr(a) == repr(b)
+
+
+def _differing(stored: dict, current: dict) -> list[str]:
+    """The names of the constructor arguments that differ between ``stored`` and ``current``."""
+    return sorted(k for k in stored.keys() | current.keys()
+                  if k not in stored or k not in current or not _same(stored[k], current[k]))
 
 
 def history_from(record: dict) -> History:

@@ -56,10 +56,15 @@ def with_model_options(specs, *, rnode: float | None = None, mixing: str | None 
 
 
 def train_policy(spec: ModelSpec, states, actions, *, seed: int, progress: bool = True,
-                 checkpoint: str | None = None):
+                 checkpoint: str | None = None, checkpoint_every: float = 600.0,
+                 resume: bool = False):
     """Build and fit ``spec`` on ``(states [N, Dx], actions [N, D])``.
 
-    :return: ``(model, history, train_seconds)``.
+    :param checkpoint: ``cg.fit``'s checkpoint path (the run's state after every round and
+        every ``checkpoint_every`` seconds within one).
+    :param resume: continue the run stored at ``checkpoint`` (``cg.fit(resume=True)``).
+    :return: ``(model, history, train_seconds)``; a resumed run's seconds include the time its
+        earlier, interrupted parts trained.
     """
     cls = MODEL_CLASSES[spec.kind]
     torch.manual_seed(seed)
@@ -68,5 +73,7 @@ def train_policy(spec: ModelSpec, states, actions, *, seed: int, progress: bool 
     y = torch.tensor(np.asarray(actions), dtype=torch.float64)
     start = time.perf_counter()
     model = cls(x, y, seed=seed, **spec.model_kwargs)
-    history = cg.fit(model, progress=progress, checkpoint=checkpoint, seed=seed, **spec.fit_kwargs)
-    return model, history, time.perf_counter() - start
+    build_seconds = time.perf_counter() - start
+    history = cg.fit(model, progress=progress, checkpoint=checkpoint,
+                     checkpoint_every=checkpoint_every, resume=resume, seed=seed, **spec.fit_kwargs)
+    return model, history, build_seconds + history.total_seconds

@@ -96,8 +96,9 @@ class ScaledPolicy:
 
 
 def train_grasp_policy(spec: ModelSpec, states, actions, *, seed: int, scaling: str = "task",
-                       progress: bool = True):
-    """:func:`tasks.evaluation.train_policy` in the units of ``scaling``.
+                       progress: bool = True, **checkpointing):
+    """:func:`tasks.evaluation.train_policy` in the units of ``scaling`` (``checkpointing``:
+    its ``checkpoint``, ``checkpoint_every`` and ``resume``).
 
     :returns: ``(policy, history, train_seconds)``; ``policy.predict`` takes and returns task
         units (the model itself for ``"standardize"``, a :class:`ScaledPolicy` for ``"task"``).
@@ -105,10 +106,10 @@ def train_grasp_policy(spec: ModelSpec, states, actions, *, seed: int, scaling: 
     if scaling not in SCALINGS:
         raise ValueError(f"`scaling` must be one of {SCALINGS}, got {scaling!r}.")
     if scaling == "standardize":
-        return train_policy(spec, states, actions, seed=seed, progress=progress)
+        return train_policy(spec, states, actions, seed=seed, progress=progress, **checkpointing)
     t = TaskScaling.fit(states, actions)
     scaled = ModelSpec(spec.name, spec.kind, {**spec.model_kwargs, "standardize": False},
                        spec.fit_kwargs)
     model, history, seconds = train_policy(scaled, t.states(states), t.actions(actions),
-                                           seed=seed, progress=progress)
+                                           seed=seed, progress=progress, **checkpointing)
     return ScaledPolicy(model, t), history, seconds

@@ -57,6 +57,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import statistics
 import time
 from dataclasses import asdict, replace
@@ -92,6 +93,9 @@ PAPER_TABLE = {
     "CGP-Flow (M=2)": {"rate": 0.85, "train_seconds": 1283, "action_ms": 62},
     "CGP-Flow (M=3)": {"rate": 0.90, "train_seconds": 1072, "action_ms": 70},
 }
+
+#: Seconds between a training's checkpoints within one EM round (and after every round).
+CHECKPOINT_EVERY = 600.0
 
 #: χ² tests compare this model with every other one.
 REFERENCE_MODEL = "CGP-Flow (M=3)"
@@ -320,7 +324,10 @@ def _job(job: dict) -> dict:
     with cg.settings.minibatch_bound(job["minibatch_bound"]):
         model, history, seconds = train_grasp_policy(spec, data["states"], data["actions"],
                                                      seed=seed, scaling=job["scaling"],
-                                                     progress=job["progress"])
+                                                     progress=job["progress"],
+                                                     checkpoint=job.get("checkpoint"),
+                                                     checkpoint_every=CHECKPOINT_EVERY,
+                                                     resume=job.get("resume", False))
     evaluation = evaluate_policy(model, job["executions"], seed, job["paper_executions"])
     latency = action_latency(model, [list(FIGURE_STATE)])
     fig_actions, fig_success = figure_grasps(model, seed)
@@ -347,9 +354,14 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               lr_decay: float | None = None,
               minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
               workers: int = 0, progress: bool = True,
-              figures: bool = True) -> dict:
+              figures: bool = True, resume: bool = False) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
     demonstrations and ``fig14_grasps.png`` under ``out``; print the table.
+
+    Every training checkpoints its run to ``out/checkpoints/<model>_seed<k>.pt`` after each EM
+    round (MLE decay period) and every :data:`CHECKPOINT_EVERY` seconds within one; ``resume=True`` continues the runs
+    stored there (a killed or time-limited study picks up where it stopped; finished trainings are
+    only evaluated again) and starts the others.
 
     :param preset: ``"quick"``, ``"paper"`` or ``"tiny"`` (see :data:`PRESETS`).
     :param seeds: independent repetitions (data, training, test states); counts are pooled.
@@ -379,6 +391,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
+    :param resume: continue the trainings checkpointed under ``out`` by an earlier call with the
+        same options (``cg.fit(resume=True)``; a checkpoint of other options is refused).
     :returns: the report written to ``results.json``.
     """
     specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay,
@@ -397,7 +411,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     workers = _check_count("workers", workers, minimum=0)
     if not isinstance(out, (str, os.PathLike)):
         raise ValueError(f"`out` must be a folder path, got {out!r}.")
-    os.makedirs(out, exist_ok=True)
+    os.makedirs(os.path.join(out, "checkpoints"), exist_ok=True)
     start = time.perf_counter()
     for seed in range(seeds):
         data = make_dataset(config["demonstrations"], seed=seed)
@@ -405,7 +419,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     jobs = [{"spec": spec, "seed": seed, "demonstrations": config["demonstrations"],
              "executions": config["executions"], "paper_executions": config["paper_executions"],
              "scaling": config["scaling"], "progress": progress and workers == 0,
-             "minibatch_bound": minibatch_bound}
+             "minibatch_bound": minibatch_bound, "resume": bool(resume),
+             "checkpoint": os.path.join(out, "checkpoints", f"{_file_name(spec.name)}_seed{seed}.pt")}
             for seed in range(seeds) for spec in specs]
     if workers == 0:
         results = []
@@ -439,6 +454,11 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         json.dump(report, f, indent=2, default=_json_default)
     print(format_table(summary))
     return report
+
+
+def _file_name(model_name: str) -> str:
+    """``"CGP-Flow (M=3)"`` -> ``"CGP-Flow_M_3"``: a model's name as a file name."""
+    return re.sub(r"[^A-Za-z0-9-]+", "_", model_name).strip("_")
 
 
 def _print_run(run: dict) -> None:

@@ -95,6 +95,12 @@ def test_resume_refuses_another_run(tmp_path):
     with pytest.raises(CheckpointError, match="other training data"):
         other = cg.SparseOMGP(x, y + 1.0, num_modes=2, num_inducing=8)
         cg.fit(other, rounds=1, m_steps=2, progress=False, checkpoint=path, resume=True)
+    with pytest.raises(CheckpointError, match=r"other arguments \(num_inducing\)"):
+        cg.fit(cg.SparseOMGP(x, y, num_modes=2, num_inducing=9), rounds=1, m_steps=2,
+               progress=False, checkpoint=path, resume=True)
+    with pytest.raises(CheckpointError, match=r"other arguments \(mixing\)"):
+        cg.fit(cg.SparseOMGP(x, y, num_modes=2, num_inducing=8, mixing="state"), rounds=1,
+               m_steps=2, progress=False, checkpoint=path, resume=True)
     with pytest.raises(CheckpointError, match="written for a SparseOMGP"):
         cg.fit(cg.ExactGPPolicy(x, y), steps=2, progress=False, checkpoint=path, resume=True)
     model.save(tmp_path / "plain.pt")

@@ -233,3 +233,50 @@ def test_presets_choose_their_mini_batch_bound(tmp_path, monkeypatch):
     assert reproduce("tiny", out=str(tmp_path / "c"), minibatch_bound="uncollapsed",
                      **kwargs)["minibatch_bound"] == "uncollapsed"
     assert seen == ["uncollapsed", "collapsed", "uncollapsed"]
+
+
+def test_a_killed_study_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    """Kill the study inside the flow's training: ``resume=True`` keeps the finished OMGP's run,
+    continues the flow's from its checkpoint and reports what the uninterrupted study reports."""
+    import cgp_gpytorch as cg
+    import tasks.grasping.reproduce as rep
+
+    monkeypatch.setattr(rep, "CHECKPOINT_EVERY", 0.0)  # a checkpoint after every step
+    kwargs = {"models": ["OMGP (M=3)", "CGP-Flow (M=2)"], "executions": 6, "progress": False,
+              "figures": False}
+    expected = reproduce("tiny", out=str(tmp_path / "whole"), **kwargs)
+    objective, calls = cg.CGPFlow.objective, [0]
+
+    def dying(self, *args, **kw):
+        calls[0] += 1
+        if calls[0] == 2:  # the second of its three steps
+            raise KeyboardInterrupt
+        return objective(self, *args, **kw)
+
+    monkeypatch.setattr(cg.CGPFlow, "objective", dying)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce("tiny", out=str(tmp_path / "killed"), **kwargs)
+    stored = cg.serialization.read(tmp_path / "killed" / "checkpoints" / "CGP-Flow_M_2_seed0.pt")
+    assert (stored["training"]["period"], stored["training"]["step"]) == (0, 1)
+    calls[0] = -100  # count the resumed run's objective calls; no more kills
+    assert sorted(os.listdir(tmp_path / "killed" / "checkpoints")) == [
+        "CGP-Flow_M_2_seed0.pt", "OMGP_M_3_seed0.pt"]
+    resumed = reproduce("tiny", out=str(tmp_path / "killed"), resume=True, **kwargs)
+    assert calls[0] == -100 + 3  # steps 2 and 3 and the round's state value: not a fresh run
+    for name in kwargs["models"]:
+        for key in ("successes", "successes_40"):
+            assert resumed["summary"][name][key] == expected["summary"][name][key], (name, key)
+    assert [r["steps"] for r in resumed["runs"]] == [r["steps"] for r in expected["runs"]]
+
+
+def test_cli_carries_resume_and_no_figures(tmp_path, monkeypatch):
+    import tasks.grasping.reproduce as rep
+    from tasks.cli import main
+
+    seen = {}
+    monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
+    assert main(["reproduce", "grasping", "--preset", "tiny", "--out", str(tmp_path)]) == 0
+    assert seen["resume"] is False and seen["figures"] is True
+    assert main(["reproduce", "grasping", "--preset", "tiny", "--resume", "--no-figures",
+                 "--out", str(tmp_path)]) == 0
+    assert seen["resume"] is True and seen["figures"] is False
