@@ -57,7 +57,7 @@ def test_bound_equals_exact_marginal_likelihood_at_one_component():
 def test_bound_is_below_exact_with_fewer_inducing_points():
     for p in (3, 8, 15):
         model = _single_component(n=30, num_inducing=p)
-        assert float(model.objective()) < _gpytorch_exact_mll(model)
+        assert float(model.objective().detach()) < _gpytorch_exact_mll(model)
 
 
 def _random_state(m=3, d=2, n=40, p=12, seed=0):
