@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from .._linalg import psd_cholesky
+from .._linalg import psd_cholesky, with_diagonal
 
 __all__ = ["exact_log_marginal", "GaussianLogLikelihood"]
 
@@ -23,10 +23,8 @@ def exact_log_marginal(covariance: torch.Tensor, targets: torch.Tensor, noise: t
     :param noise: noise variances, ``[D]`` or a scalar.
     :return: a scalar, summed over the D outputs.
     """
-    n = targets.shape[-1]
-    noise = noise.reshape(-1, 1, 1) if noise.numel() > 1 else noise.reshape(1, 1, 1)
-    eye = torch.eye(n, dtype=targets.dtype, device=targets.device)
-    return GaussianLogLikelihood.apply(covariance + noise * eye, targets, jitter)
+    noise = noise.reshape(-1, 1) if noise.numel() > 1 else noise.reshape(1, 1)  # against [D, N]
+    return GaussianLogLikelihood.apply(with_diagonal(covariance, noise), targets, jitter)
 
 
 class GaussianLogLikelihood(torch.autograd.Function):
