@@ -12,7 +12,7 @@ import threading
 from contextlib import contextmanager
 
 __all__ = ["cholesky_jitter", "ode_tolerance", "trace_estimator", "max_jitter_tries",
-           "skip_unowned_points", "fused_dynamics"]
+           "skip_unowned_points", "fused_dynamics", "fused_exact_gp"]
 
 _state = threading.local()
 
@@ -113,6 +113,16 @@ class fused_dynamics(_Setting):
     solve, or to time the difference."""
 
     name = "fused_dynamics"
+    default = True
+
+
+class fused_exact_gp(_Setting):
+    """Whether the exact GPs of ``ExactGPPolicy`` and ``NGGP`` evaluate their marginal likelihood
+    with the default kernel fused in (:func:`cgp_gpytorch.mlls.rbf_log_marginal`; default True).
+    First-order only: use ``False`` (GPyTorch's kernel under autograd) for second derivatives,
+    or to time the difference."""
+
+    name = "fused_exact_gp"
     default = True
 
 

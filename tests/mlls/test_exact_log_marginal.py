@@ -54,3 +54,65 @@ def test_gradients_equal_autograd_through_the_cholesky_factor():
     assert torch.allclose(got[0], 0.5 * (k2.grad + k2.grad.mT), atol=1e-10)
     assert torch.allclose(got[1], y2.grad, atol=1e-10)
     assert torch.allclose(got[2], noise2.grad, atol=1e-10)
+
+
+def _exact_core(d=3, dx=2, n=25, seed=4):
+    from cgp_gpytorch.models._exact_core import ExactGPCore
+
+    g = torch.Generator().manual_seed(seed)
+    core = ExactGPCore(dx, d, lengthscale=0.5, outputscale=1.0, dtype=torch.float64)
+    with torch.no_grad():  # distinct hyperparameters per output and input dimension
+        core.covar_module.base_kernel.raw_lengthscale.add_(torch.randn(d, 1, dx, generator=g, dtype=torch.float64))
+        core.covar_module.raw_outputscale.add_(torch.randn(d, generator=g, dtype=torch.float64))
+    x = torch.rand(n, dx, generator=g, dtype=torch.float64)
+    y = torch.randn(n, d, generator=g, dtype=torch.float64)
+    return core, x, y
+
+
+@pytest.mark.parametrize("noise_values", [[0.1, 0.2, 0.05], [0.1]])
+def test_fused_rbf_equals_gpytorch_kernel_in_value_and_gradients(noise_values):
+    """The fused kernel path (default) against GPyTorch's kernel under autograd."""
+    import cgp_gpytorch as cg
+
+    core, x, y = _exact_core()
+    results = []
+    for fused in (True, False):
+        core.zero_grad()
+        noise = torch.tensor(noise_values, dtype=torch.float64, requires_grad=True)
+        targets = y.clone().requires_grad_()
+        with cg.settings.fused_exact_gp(fused):
+            assert core._fused_kernel() is fused
+            value = core.log_marginal(x, targets, noise)
+        value.backward()
+        results.append([value.detach(), targets.grad, noise.grad,
+                        *(p.grad.clone() for p in core.parameters())])
+    for got, expected in zip(*results, strict=True):
+        assert torch.allclose(got, expected, rtol=1e-9, atol=1e-10)
+
+
+def test_fused_rbf_passes_gradcheck():
+    from cgp_gpytorch.mlls.exact import _RBFGaussianLogLikelihood
+
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(6, 2, generator=g, dtype=torch.float64)
+    ls = (0.3 + torch.rand(2, 1, 2, generator=g, dtype=torch.float64)).requires_grad_()
+    scale = (0.5 + torch.rand(2, generator=g, dtype=torch.float64)).requires_grad_()
+    noise = (0.1 + torch.rand(2, generator=g, dtype=torch.float64)).requires_grad_()
+    y = torch.randn(2, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda a, b, c, t: _RBFGaussianLogLikelihood.apply(x, a, b, c, t, 0.0), (ls, scale, noise, y))
+
+
+def test_fused_path_is_not_taken_for_learned_inputs_or_another_kernel():
+    from gpytorch.kernels import MaternKernel, ScaleKernel
+
+    from cgp_gpytorch.mlls import rbf_log_marginal
+
+    core, x, y = _exact_core()
+    assert core._fused_kernel()
+    with pytest.raises(ValueError, match="`x`"):
+        rbf_log_marginal(x.requires_grad_(), torch.ones(3, 1, 2), torch.ones(3), torch.ones(3), y.mT)
+    core.covar_module = ScaleKernel(MaternKernel(ard_num_dims=2, batch_shape=torch.Size([3])),
+                                    batch_shape=torch.Size([3])).double()
+    assert not core._fused_kernel()
+    assert torch.isfinite(core.log_marginal(x.detach(), y, torch.tensor([0.1], dtype=torch.float64)))
