@@ -69,6 +69,8 @@ def _reproduce(args) -> int:
                            progress=not args.quiet, figures=not args.no_figures,
                            resume=args.resume)
         return 0
+    if args.resume:
+        raise SystemExit("cgp-flows reproduce ball-shooting has no --resume (grasping and object-swiping have).")
     from tasks.ball_shooting.reproduce import reproduce
 
     reproduce(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
@@ -91,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="quick: minutes on a laptop CPU; paper: the paper's settings")
     rep.add_argument("--out", default=None, help="output folder (default results/<task>)")
     rep.add_argument("--quiet", action="store_true", help="no progress output")
+    rep.add_argument("--resume", action="store_true",
+                     help="grasping and object-swiping: continue an earlier, interrupted run with "
+                          "the same options under --out (grasping: each training from its "
+                          "checkpoint; object-swiping: the trainings not yet finished)")
     shared = rep.add_argument_group("ball-shooting and grasping")
     shared.add_argument("--seeds", type=int, default=None, help="independent repetitions (mean and spread)")
     shared.add_argument("--models", nargs="+", default=None, help="subset, e.g. --models OMGP CGP-Flow")
@@ -113,9 +119,6 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--full-batch-rounds", type=int, default=None,
                         help="grasping: the last K EM rounds of the mini-batched models take "
                              "full-batch M-steps (default 0)")
-    shared.add_argument("--resume", action="store_true",
-                        help="grasping: continue the trainings checkpointed under --out by an "
-                             "earlier, interrupted run with the same options")
     swipe = rep.add_argument_group("object-swiping study")
     swipe.add_argument("--trainings", type=int, default=None, help="trainings per cell (default: the preset's)")
     swipe.add_argument("--workers", type=int, default=None,

@@ -83,7 +83,7 @@ def bench_nggp(steps: int) -> dict[str, float]:
         model = cg.NGGP(x, y, seed=0, standardize=False, **spec.model_kwargs)
         optimizer = torch.optim.Adam(model.parameters(), lr=2e-3)
 
-        def step():
+        def step(model=model, optimizer=optimizer):
             optimizer.zero_grad()
             (-model.objective() / model.num_data).backward()
             optimizer.step()

@@ -111,7 +111,7 @@ def ray_handle(ray):
 
 def run_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], *, workers: int | None = None,
              ray=None, context: str = "spawn", threads: int = 1, progress: bool = True,
-             desc: str = "jobs") -> list:
+             desc: str = "jobs", on_result: Callable[[int, Any], None] | None = None) -> list:
     """``[fn(job) for job in jobs]``, run serially, in local processes or on a Ray cluster.
 
     :param fn: a module-level (picklable) function of one argument.
@@ -124,6 +124,8 @@ def run_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], *, workers: int | No
     :param threads: torch (and BLAS/OpenMP) threads per job.
     :param progress: show a tqdm bar of finished jobs.
     :param desc: the bar's label.
+    :param on_result: called as ``on_result(index, result)`` in this process as each job
+        finishes (in the order they finish), e.g. to save results before the others are done.
     :returns: the results, in the order of ``jobs``.
     :raises ValueError: a bad argument (named in the message).  An exception raised by a job is
         re-raised here (remaining local jobs are cancelled).
@@ -136,24 +138,28 @@ def run_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], *, workers: int | No
         raise ValueError(f"`context` must be one of {CONTEXTS}, got {context!r}.")
     threads = _check_threads(threads)
     jobs = list(jobs)
+    if on_result is not None and not callable(on_result):
+        raise ValueError(f"`on_result` must be None or callable, got {type(on_result).__name__}.")
+    done = on_result or (lambda index, result: None)
     if ray is not None:
-        return _run_ray(ray_handle(ray), fn, jobs, threads, progress, desc)
+        return _run_ray(ray_handle(ray), fn, jobs, threads, progress, desc, done)
     n_workers = resolve_workers(workers, len(jobs))
     if workers == 0 or len(jobs) <= 1 or (workers is None and n_workers == 1):
-        return _run_serial(fn, jobs, threads, progress, desc)
-    return _run_pool(fn, jobs, n_workers, context, threads, progress, desc)
+        return _run_serial(fn, jobs, threads, progress, desc, done)
+    return _run_pool(fn, jobs, n_workers, context, threads, progress, desc, done)
 
 
-def _run_serial(fn, jobs, threads, progress, desc) -> list:
+def _run_serial(fn, jobs, threads, progress, desc, on_result) -> list:
     results = []
     with tqdm(total=len(jobs), disable=not progress, desc=desc) as bar:
-        for job in jobs:
+        for i, job in enumerate(jobs):
             results.append(_call(fn, job, threads))
+            on_result(i, results[-1])
             bar.update(1)
     return results
 
 
-def _run_pool(fn, jobs, n_workers, context, threads, progress, desc) -> list:
+def _run_pool(fn, jobs, n_workers, context, threads, progress, desc, on_result) -> list:
     results: list = [None] * len(jobs)
     saved = {var: os.environ.get(var) for var in _THREAD_VARS}
     for var in _THREAD_VARS:  # inherited by the spawned interpreters before they import torch
@@ -168,7 +174,9 @@ def _run_pool(fn, jobs, n_workers, context, threads, progress, desc) -> list:
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
-                    results[pending.pop(future)] = future.result()
+                    i = pending.pop(future)
+                    results[i] = future.result()
+                    on_result(i, results[i])
                     bar.update(1)
         except BaseException:
             # a failed job or Ctrl-C: drop the queue and stop the workers instead of waiting for
@@ -192,7 +200,7 @@ def _run_pool(fn, jobs, n_workers, context, threads, progress, desc) -> list:
     return results
 
 
-def _run_ray(ray, fn, jobs, threads, progress, desc) -> list:
+def _run_ray(ray, fn, jobs, threads, progress, desc, on_result) -> list:
     remote = ray.remote(num_cpus=threads)(_call)
     refs = [remote.remote(fn, job, threads) for job in jobs]
     index = {ref: i for i, ref in enumerate(refs)}  # ObjectRefs are hashable
@@ -203,5 +211,6 @@ def _run_ray(ray, fn, jobs, threads, progress, desc) -> list:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
                 results[index[ref]] = ray.get(ref)
+                on_result(index[ref], results[index[ref]])
                 bar.update(1)
     return results

@@ -538,6 +538,39 @@ def _jsonable(obj):
     return obj
 
 
+def _numpy_item(obj):
+    """``json.dumps``'s fallback for numpy values."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def _cell_id(cell) -> str:
+    """A training's identity in ``cells.jsonl``: its configuration, training index and seed
+    (of a :class:`Cell` or of its result row)."""
+    get = (lambda k: cell[k]) if isinstance(cell, dict) else (lambda k: getattr(cell, k))
+    return "|".join(str(get(k)) for k in ("model", "num_modes", "depth", "tol", "training", "seed"))
+
+
+def _finished_rows(path: str, header: dict) -> dict[str, dict]:
+    """The rows ``cells.jsonl`` at ``path`` holds, by :func:`_cell_id` (none without a file).
+
+    :raises ValueError: the file was written with other settings (naming them).
+    """
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        lines = [json.loads(line) for line in f if line.strip()]
+    stored = lines[0].get("header", {}) if lines else {}
+    if stored != header:
+        differ = sorted(k for k in header.keys() | stored.keys() if stored.get(k) != header.get(k))
+        raise ValueError(f"`resume`: {path} was written with other settings ({', '.join(differ)}); "
+                         "use another `out` or drop `resume`.")
+    return {_cell_id(row): row for row in lines[1:]}
+
+
 def _write_csv(path: str, rows: list[dict], fields: list[str]) -> None:
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
@@ -551,7 +584,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
               context: str = "spawn", encoding: str = "mask", modes=None, tolerances=None,
               depths=None, episodes: int | None = None, nggp: bool | None = None,
               data_seed: int = 0, seed: int = 0, progress: bool = True,
-              figures: bool = True) -> dict:
+              figures: bool = True, resume: bool = False) -> dict:
     """Run the object-swiping study and write its results under ``out``.
 
     :param preset: ``"quick"``, ``"paper"`` or ``"tiny"`` (see :data:`PRESETS`).
@@ -572,6 +605,9 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     :param seed: seed of training 0 (training r uses ``seed + r``).
     :param progress: progress bar and printed tables.
     :param figures: write the figures.
+    :param resume: keep the trainings an earlier, interrupted call with the same settings
+        finished (``cells.jsonl`` under ``out``: every training's row is appended as it
+        finishes) and run only the others; a ``cells.jsonl`` of other settings is refused.
     :returns: the report written to ``results.json`` (as a dict).
     :raises ValueError: a bad argument, named in the message.
     """
@@ -616,8 +652,22 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
                  settings=dataset_settings(cfg.demonstrations), episode=info["episode"],
                  step=info["step"], rewards=info["rewards"])
     cells = build_cells(cfg, states, actions, encoding=encoding, seed=int(seed))
-    rows = run_jobs(run_cell, cells, workers=workers, ray=ray, context=context, threads=1,
-                    progress=progress, desc="object-swiping trainings")
+    log = os.path.join(out, "cells.jsonl")
+    header = _jsonable({"preset": preset, "settings": asdict(cfg), "encoding": encoding,
+                        "data_seed": int(data_seed), "seed": int(seed)})
+    finished = _finished_rows(log, header) if resume else {}
+    if not finished:
+        with open(log, "w") as f:
+            f.write(json.dumps({"header": header}) + "\n")
+    todo = [c for c in cells if _cell_id(c) not in finished]
+
+    def record(index: int, row: dict) -> None:
+        with open(log, "a") as f:  # NaN stays NaN (a failed training's score), unlike _jsonable
+            f.write(json.dumps(row, default=_numpy_item) + "\n")
+
+    new = iter(run_jobs(run_cell, todo, workers=workers, ray=ray, context=context, threads=1,
+                        progress=progress, desc="object-swiping trainings", on_result=record))
+    rows = [finished[_cell_id(c)] if _cell_id(c) in finished else next(new) for c in cells]
     wall = time.perf_counter() - start
     summary = summarise(rows)
     t2 = table2(summary)
@@ -669,5 +719,6 @@ def run_from_args(args) -> int:
               modes=get("modes"), tolerances=get("tolerances"), depths=get("depths"),
               episodes=get("episodes"), nggp=False if get("no_nggp", False) else None,
               data_seed=get("data_seed") or 0, seed=get("seed") or 0,
-              progress=not get("quiet", False), figures=not get("no_figures", False))
+              progress=not get("quiet", False), figures=not get("no_figures", False),
+              resume=get("resume", False))
     return 0

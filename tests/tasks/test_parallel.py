@@ -79,6 +79,18 @@ def test_ray_path_with_a_fake_cluster():
     assert fake.calls["wait"] == len(JOBS) and fake.calls["get"] == len(JOBS)
 
 
+@pytest.mark.parametrize("runner", [{"workers": 0}, {"workers": 2}, {"ray": "fake"}])
+def test_on_result_sees_every_result_once_as_it_finishes(runner):
+    if runner.get("ray") == "fake":
+        runner = {"ray": FakeRay()}
+    seen = {}
+    results = run_jobs(_seeded_job, JOBS, progress=False, on_result=seen.__setitem__, **runner)
+    assert sorted(seen) == list(range(len(JOBS)))
+    assert [seen[i]["value"] for i in range(len(JOBS))] == [r["value"] for r in results]
+    with pytest.raises(ValueError, match="on_result"):
+        run_jobs(_seeded_job, JOBS, progress=False, on_result=3, **runner)
+
+
 def test_job_errors_propagate():
     with pytest.raises(RuntimeError, match="job 0 failed"):
         run_jobs(_fails, [0], workers=0, progress=False)

@@ -177,3 +177,35 @@ def test_cli_entry_point_passes_the_namespace_on(tmp_path):
         run_from_args(args)
     with pytest.raises(ValueError, match="encoding"):
         run_from_args(argparse.Namespace(preset="tiny", out=str(tmp_path), encoding="bits"))
+
+
+def test_resume_runs_only_the_unfinished_trainings(tiny_run, tmp_path, monkeypatch):
+    """A study cut after its first training: ``resume=True`` keeps that row, runs the rest and
+    reports the uninterrupted study's numbers; other settings are refused."""
+    import tasks.object_swiping.study as study
+
+    full_out, report = tiny_run
+    lines = (full_out / "cells.jsonl").read_text().splitlines()
+    assert json.loads(lines[0])["header"]["preset"] == "tiny" and len(lines) == 1 + len(report["cells"])
+    (tmp_path / "cells.jsonl").write_text("\n".join(lines[:2]) + "\n")  # header + one training
+    ran = []
+    real = study.run_cell
+    monkeypatch.setattr(study, "run_cell", lambda cell: ran.append(study._cell_id(cell)) or real(cell))
+    resumed = reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False, resume=True)
+    assert len(ran) == len(report["cells"]) - 1 and study._cell_id(json.loads(lines[1])) not in ran
+    assert _numbers(resumed["cells"]) == _numbers(report["cells"])
+    with pytest.raises(ValueError, match=r"resume.*other settings \(settings\)"):
+        reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False, resume=True,
+                  episodes=3)
+
+
+def test_cli_carries_resume(tmp_path, monkeypatch):
+    import tasks.object_swiping.study as study
+    from tasks.cli import main
+
+    seen = {}
+    monkeypatch.setattr(study, "reproduce", lambda *a, **k: seen.update(k) or {})
+    assert main(["reproduce", "object-swiping", "--preset", "tiny", "--resume", "--out", str(tmp_path)]) == 0
+    assert seen["resume"] is True
+    with pytest.raises(SystemExit, match="no --resume"):
+        main(["reproduce", "ball-shooting", "--preset", "tiny", "--resume", "--out", str(tmp_path)])
