@@ -108,3 +108,22 @@ def test_resume_refuses_another_run(tmp_path):
         cg.fit(model, rounds=1, m_steps=2, progress=False, checkpoint=tmp_path / "plain.pt", resume=True)
     with pytest.raises(ValueError, match="checkpoint_every"):
         cg.fit(model, rounds=1, m_steps=2, progress=False, checkpoint=path, checkpoint_every=-1)
+
+
+def test_resume_restores_a_raised_jitter(tmp_path, monkeypatch):
+    """A run that raised its Cholesky jitter (after a failure) continues with that jitter."""
+    from cgp_gpytorch.training import resume
+
+    x, y = _data()
+    path = tmp_path / "run.pt"
+    first = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    resume.set_jitters(first, [10.0 * j for j in resume.jitters(first)])
+    raised = resume.jitters(first)
+    _kill_at(monkeypatch, cg.SparseOMGP, 3)
+    with pytest.raises(KeyboardInterrupt):
+        cg.fit(first, rounds=1, m_steps=4, progress=False, checkpoint=path, checkpoint_every=0)
+    monkeypatch.undo()
+    second = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    assert resume.jitters(second) != raised
+    cg.fit(second, rounds=1, m_steps=4, progress=False, checkpoint=path, resume=True)
+    assert resume.jitters(second) == raised
