@@ -66,8 +66,8 @@ def _reproduce(args) -> int:
                            m_steps=args.m_steps, lr_decay=args.lr_decay,
                            minibatch_bound=args.minibatch_bound,
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
-                           progress=not args.quiet, figures=not args.no_figures,
-                           resume=args.resume)
+                           flow_modes=args.modes, progress=not args.quiet,
+                           figures=not args.no_figures, resume=args.resume)
         return 0
     if args.resume:
         raise SystemExit("cgp-flows reproduce ball-shooting has no --resume (grasping and object-swiping have).")
@@ -127,7 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     swipe.add_argument("--context", default="spawn", choices=["spawn", "forkserver"])
     swipe.add_argument("--encoding", default="mask", choices=["mask", "one_hot", "index"],
                        help="the condition h: which objects remain")
-    swipe.add_argument("--modes", type=int, nargs="+", default=None, help="CGP-Flow M values")
+    swipe.add_argument("--modes", type=int, nargs="+", default=None,
+                       help="CGP-Flow M values (grasping: the CGP-Flow rows, default 2 3)")
     swipe.add_argument("--tolerances", type=float, nargs="+", default=None)
     swipe.add_argument("--depths", type=int, nargs="+", default=None)
     swipe.add_argument("--episodes", type=int, default=None, help="evaluation episodes per training")

@@ -187,10 +187,13 @@ def _check_count(name: str, value, minimum: int = 1) -> int:
 
 
 def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=None,
-                  m_steps=None, lr_decay=None, full_batch_rounds=None) -> list[ModelSpec]:
+                  m_steps=None, lr_decay=None, full_batch_rounds=None,
+                  flow_modes=None) -> list[ModelSpec]:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     specs = list(PRESETS[preset]["models"])
+    if flow_modes is not None:
+        specs = _with_flow_modes(specs, flow_modes)
     if models is not None:
         if isinstance(models, str) or not all(isinstance(m, str) for m in models) or not models:
             raise ValueError(f"`models` must be a non-empty list of model names or kinds, got {models!r}.")
@@ -214,6 +217,20 @@ def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=No
         full_batch_rounds = _check_count("full_batch_rounds", full_batch_rounds, minimum=0)
         specs = [_with_full_batch_rounds(s, full_batch_rounds) for s in specs]
     return with_model_options(specs, rnode=rnode, mixing=mixing)
+
+
+def _with_flow_modes(specs: list[ModelSpec], modes) -> list[ModelSpec]:
+    """``specs`` with the CGP-Flow rows replaced by one per M in ``modes``, each the preset's
+    largest-M CGP-Flow with ``num_modes = M`` (named ``"CGP-Flow (M=k)"``)."""
+    if (isinstance(modes, (str, bytes)) or not hasattr(modes, "__iter__") or not list(modes)
+            or any(isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1 for m in modes)):
+        raise ValueError(f"`flow_modes` must be a non-empty list of integers >= 1, got {modes!r}.")
+    flows = [s for s in specs if s.kind == "CGP-Flow"]
+    template = max(flows, key=lambda s: s.model_kwargs["num_modes"])
+    new = [replace(template, name=f"CGP-Flow (M={int(m)})",
+                   model_kwargs={**template.model_kwargs, "num_modes": int(m)})
+           for m in dict.fromkeys(modes)]
+    return [s for s in specs if s.kind != "CGP-Flow"] + new
 
 
 def _with_full_batch_rounds(spec: ModelSpec, rounds: int) -> ModelSpec:
@@ -353,7 +370,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               rounds: int | None = None, m_steps: int | None = None,
               lr_decay: float | None = None,
               minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
-              workers: int = 0, progress: bool = True,
+              flow_modes=None, workers: int = 0, progress: bool = True,
               figures: bool = True, resume: bool = False) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
     demonstrations and ``fig14_grasps.png`` under ``out``; print the table.
@@ -388,6 +405,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         and ``quick``: collapsed), else the library's default.
     :param full_batch_rounds: the last this many EM rounds of every mini-batched model take
         full-batch M-steps (``cg.fit``'s ``full_batch_rounds``; ``None``: 0).
+    :param flow_modes: M values of the CGP-Flow rows (``None``: the preset's 2 and 3), each the
+        preset's CGP-Flow (M = 3) with another ``num_modes``; ``models`` then picks among them.
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
@@ -396,7 +415,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :returns: the report written to ``results.json``.
     """
     specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay,
-                          full_batch_rounds)
+                          full_batch_rounds, flow_modes)
     if minibatch_bound is None:  # the preset's, else the library's
         minibatch_bound = PRESETS[preset].get("minibatch_bound", cg.settings.minibatch_bound.default)
     minibatch_bound = cg.settings.minibatch_bound.check(minibatch_bound)  # before any training
@@ -440,6 +459,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     report = {"preset": preset, "seeds": seeds, "batch_size": batch_size, "rnode": rnode,
               "mixing": mixing, "rounds": rounds, "m_steps": m_steps, "lr_decay": lr_decay,
               "minibatch_bound": minibatch_bound, "full_batch_rounds": full_batch_rounds,
+              "flow_modes": None if flow_modes is None else [int(m) for m in flow_modes],
               "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),

@@ -280,3 +280,28 @@ def test_cli_carries_resume_and_no_figures(tmp_path, monkeypatch):
     assert main(["reproduce", "grasping", "--preset", "tiny", "--resume", "--no-figures",
                  "--out", str(tmp_path)]) == 0
     assert seen["resume"] is True and seen["figures"] is False
+
+
+def test_flow_modes_replace_the_cgp_flow_rows(tmp_path, monkeypatch):
+    from tasks.cli import main
+    from tasks.grasping.reproduce import _select_specs
+
+    specs = _select_specs("paper", None, None, None, flow_modes=[4, 2])
+    flows = [s for s in specs if s.kind == "CGP-Flow"]
+    assert [s.name for s in flows] == ["CGP-Flow (M=4)", "CGP-Flow (M=2)"]
+    assert [s.model_kwargs["num_modes"] for s in flows] == [4, 2]
+    three = next(s for s in PRESETS["paper"]["models"] if s.name == "CGP-Flow (M=3)")
+    assert {k: v for k, v in flows[0].model_kwargs.items() if k != "num_modes"} == {
+        k: v for k, v in three.model_kwargs.items() if k != "num_modes"}
+    assert flows[0].fit_kwargs == three.fit_kwargs
+    picked = _select_specs("paper", ["CGP-Flow (M=4)"], None, None, flow_modes=[4])
+    assert [s.name for s in picked] == ["CGP-Flow (M=4)"]
+    for bad in ([], [0], "3", [True]):
+        with pytest.raises(ValueError, match="flow_modes"):
+            _select_specs("paper", None, None, None, flow_modes=bad)
+    import tasks.grasping.reproduce as rep
+
+    seen = {}
+    monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
+    assert main(["reproduce", "grasping", "--modes", "4", "--out", str(tmp_path)]) == 0
+    assert seen["flow_modes"] == [4]
