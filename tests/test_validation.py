@@ -149,3 +149,21 @@ def test_psd_cholesky_error_says_what_to_change():
     bad = torch.diag(torch.tensor([1.0, -1.0], dtype=torch.float64))
     with pytest.raises(cg.NumericalError, match="float64"):
         psd_cholesky(bad, jitter=1e-8)
+
+
+def test_with_diagonal_broadcasts_and_keeps_the_gradient():
+    from cgp_gpytorch._linalg import psd_cholesky, with_diagonal
+
+    k = torch.rand(4, 4, dtype=torch.float64, requires_grad=True)
+    values = torch.tensor([[0.1], [0.2], [0.3]], dtype=torch.float64, requires_grad=True)  # [D, 1]
+    out = with_diagonal(k, values)
+    expected = k + values.unsqueeze(-1) * torch.eye(4, dtype=torch.float64)
+    assert out.shape == (3, 4, 4) and torch.equal(out, expected)
+    out.sum().backward()
+    assert torch.equal(k.grad, torch.full((4, 4), 3.0, dtype=torch.float64))
+    assert torch.equal(values.grad, torch.full((3, 1), 4.0, dtype=torch.float64))
+    assert torch.equal(with_diagonal(k, 0.5), k + 0.5 * torch.eye(4, dtype=torch.float64))
+    nan = torch.eye(3, dtype=torch.float64)
+    nan[2, 0] = nan[0, 2] = float("nan")  # a NaN off the diagonal reaches the factor's diagonal
+    with pytest.raises(cg.NumericalError):
+        psd_cholesky(nan, jitter=0.0)
