@@ -91,7 +91,7 @@ def test_collapsed_bound_equals_gpytorch_elbo_at_optimal_q_f():
         elbo = float(_gpytorch_elbo(model))
     # GPyTorch adds its jitter to the predictive variance; the agreement is to that level
     assert collapsed == pytest.approx(elbo, rel=1e-6, abs=1e-4)
-    assert float(model.base.strategy.elbo(x, y, model.likelihood.noise)) == pytest.approx(collapsed, rel=1e-8)
+    assert float(model.base.strategy.elbo(x, y, model.likelihood.noise).detach()) == pytest.approx(collapsed, rel=1e-8)
 
 
 def test_q_f_update_is_the_exact_optimum():
