@@ -585,8 +585,11 @@ def format_table(summary: dict) -> str:
             f"{name:15s} {s['rate_40']:10.1%} {_interval(s, '_40'):>15s} {s['rate']:11.1%} "
             f"{_interval(s, ''):>15s} {p:>9s} {s['train_seconds']:8.1f} {s['action_ms']:7.1f} "
             f"{paper:>6s} {modes:>20s} {fails:>16s}")
-    lines.append(f"(success over the first {n40} and all {n} executions; p: χ² test against "
-                 f"{REFERENCE_MODEL} on all executions; paper: Table 3, 40 real-robot executions;\n"
+    # the reference is CGP-Flow (M=3), or the first flow when it is not in the table
+    ref = next((s["reference"] for s in summary.values() if "reference" in s), None)
+    compared = f"p: χ² test against {ref} on all executions" if ref else "p: no other model to compare"
+    lines.append(f"(success over the first {n40} and all {n} executions; {compared}; "
+                 "paper: Table 3, 40 real-robot executions;\n"
                  " fail mode/prec.: failed grasps nearest a leg the expert does not offer (removed "
                  "by the obstacle or the wrist range) / nearest one it offers)")
     return "\n".join(lines)

@@ -57,6 +57,9 @@ def test_tiny_pipeline_writes_json_csv_and_figure(tmp_path):
     assert os.path.getsize(tmp_path / "fig14_grasps.png") > 20_000
     table = format_table(report["summary"])
     assert all(name in table for name in names)
+    assert f"χ² test against {REFERENCE_MODEL}" in table
+    one = format_table({REFERENCE_MODEL: report["summary"][REFERENCE_MODEL]})
+    assert "no other model to compare" in one
 
 
 def test_batch_size_override_and_subset(tmp_path):
