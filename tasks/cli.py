@@ -66,7 +66,8 @@ def _reproduce(args) -> int:
                            m_steps=args.m_steps, lr_decay=args.lr_decay,
                            minibatch_bound=args.minibatch_bound,
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
-                           flow_modes=args.modes, progress=not args.quiet,
+                           flow_modes=args.modes, flow_noise_std=args.flow_noise_std,
+                           progress=not args.quiet,
                            figures=not args.no_figures, resume=args.resume)
         return 0
     if args.resume:
@@ -116,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="grasping: the OMGP bound a mini-batch M-step estimates, collapsed "
                              "(the batch's, points weighted N/B; the quick and paper presets') "
                              "or uncollapsed")
+    shared.add_argument("--flow-noise-std", type=float, default=None,
+                        help="grasping: initial noise σ of the CGP-Flow base (paper preset 0.1)")
     shared.add_argument("--full-batch-rounds", type=int, default=None,
                         help="grasping: the last K EM rounds of the mini-batched models take "
                              "full-batch M-steps (default 0)")

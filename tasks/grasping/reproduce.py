@@ -188,12 +188,18 @@ def _check_count(name: str, value, minimum: int = 1) -> int:
 
 def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=None,
                   m_steps=None, lr_decay=None, full_batch_rounds=None,
-                  flow_modes=None) -> list[ModelSpec]:
+                  flow_modes=None, flow_noise_std=None) -> list[ModelSpec]:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     specs = list(PRESETS[preset]["models"])
     if flow_modes is not None:
         specs = _with_flow_modes(specs, flow_modes)
+    if flow_noise_std is not None:
+        if (isinstance(flow_noise_std, bool) or not isinstance(flow_noise_std, (int, float))
+                or not flow_noise_std > 0):
+            raise ValueError(f"`flow_noise_std` must be a float > 0, got {flow_noise_std!r}.")
+        specs = [replace(s, model_kwargs={**s.model_kwargs, "noise_std": float(flow_noise_std)})
+                 if s.kind == "CGP-Flow" else s for s in specs]
     if models is not None:
         if isinstance(models, str) or not all(isinstance(m, str) for m in models) or not models:
             raise ValueError(f"`models` must be a non-empty list of model names or kinds, got {models!r}.")
@@ -370,7 +376,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               rounds: int | None = None, m_steps: int | None = None,
               lr_decay: float | None = None,
               minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
-              flow_modes=None, workers: int = 0, progress: bool = True,
+              flow_modes=None, flow_noise_std: float | None = None, workers: int = 0,
+              progress: bool = True,
               figures: bool = True, resume: bool = False) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
     demonstrations and ``fig14_grasps.png`` under ``out``; print the table.
@@ -407,6 +414,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         full-batch M-steps (``cg.fit``'s ``full_batch_rounds``; ``None``: 0).
     :param flow_modes: M values of the CGP-Flow rows (``None``: the preset's 2 and 3), each the
         preset's CGP-Flow (M = 3) with another ``num_modes``; ``models`` then picks among them.
+    :param flow_noise_std: the CGP-Flow base's initial noise σ (``None``: the preset's; paper
+        0.1, the OMGPs' 0.02).
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
@@ -415,7 +424,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :returns: the report written to ``results.json``.
     """
     specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay,
-                          full_batch_rounds, flow_modes)
+                          full_batch_rounds, flow_modes, flow_noise_std)
     if minibatch_bound is None:  # the preset's, else the library's
         minibatch_bound = PRESETS[preset].get("minibatch_bound", cg.settings.minibatch_bound.default)
     minibatch_bound = cg.settings.minibatch_bound.check(minibatch_bound)  # before any training
@@ -460,6 +469,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               "mixing": mixing, "rounds": rounds, "m_steps": m_steps, "lr_decay": lr_decay,
               "minibatch_bound": minibatch_bound, "full_batch_rounds": full_batch_rounds,
               "flow_modes": None if flow_modes is None else [int(m) for m in flow_modes],
+              "flow_noise_std": flow_noise_std,
               "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),
