@@ -48,8 +48,9 @@ class ExactGPCore(Module):
         """``x`` ``[N, Dx]``, ``targets`` ``[N, D]``, ``noise`` ``[D]`` or ``[1]`` → a scalar.
 
         The default kernel on fixed inputs takes the fused :func:`~cgp_gpytorch.mlls.rbf_log_marginal`
-        (2.2× faster per NGGP step at N = 2000); any other kernel, or inputs with a gradient, go
-        through GPyTorch's kernel and :func:`~cgp_gpytorch.mlls.exact_log_marginal`."""
+        (1.35× faster than GPyTorch's kernel for four GPs on N = 2000, ``tasks/benchmarks/
+        exact_gp_bench.py``); any other kernel, or inputs with a gradient, go through GPyTorch's
+        kernel and :func:`~cgp_gpytorch.mlls.exact_log_marginal`."""
         jitter = self._jitter(x.dtype)
         if self._fused_kernel() and not x.requires_grad:
             rbf = self.covar_module.base_kernel

@@ -56,8 +56,8 @@ def training_state(*, opts: dict, period: int, step: int, period_seconds: float,
 
 
 def resumable_state(path, model, opts: dict) -> dict | None:
-    """The training state stored at ``path`` for ``model`` and ``opts``, or ``None`` when there
-    is no file yet (the run starts from the beginning).
+    """The training state stored at ``path`` for ``model`` and ``opts``, with the model's state
+    loaded from the file; ``None`` when there is no file yet (the run starts from the beginning).
 
     :raises CheckpointError: if the file holds no unfinished run, or one of another model class,
         other training data or another schedule (the run could not continue it faithfully).

@@ -69,7 +69,7 @@ def test_resumed_run_equals_the_uninterrupted_run(name, kill_at, tmp_path, monke
         assert torch.equal(resumed.state_dict()[key], value), key
 
 
-def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(tmp_path):
+def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(tmp_path, monkeypatch):
     x, y = _data()
     path = tmp_path / "run.pt"
     model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
@@ -77,7 +77,9 @@ def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(tmp_path):
     first = cg.fit(model, progress=False, checkpoint=path, resume=True, **schedule)
     assert len(first.objective) == 6
     again = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    _kill_at(monkeypatch, cg.SparseOMGP, 1)  # a finished run must not evaluate its objective
     second = cg.fit(again, progress=False, checkpoint=path, resume=True, **schedule)
+    monkeypatch.undo()
     assert second.objective == first.objective  # nothing left to train: the stored run's record
     for key, value in model.state_dict().items():
         assert torch.equal(again.state_dict()[key], value), key
