@@ -19,6 +19,10 @@ class History:
     :ivar learning_rates: the learning rate of each round.
     :ivar extras: model-specific per-round records (e.g. the flows' NFE).
     :ivar total_seconds: wall time of the whole run.
+    :ivar total_cpu_seconds: CPU time the training process spent on the run
+        (:func:`time.process_time`, all its threads): with one torch thread, the wall time the
+        run would take on an idle core. Both totals include the earlier parts of a resumed run
+        (NaN for the CPU time when those were written before it was recorded).
     :ivar stopped_early: why training ended before the schedule, if it did.
     """
 
@@ -29,6 +33,7 @@ class History:
     learning_rates: list[float] = field(default_factory=list)
     extras: dict[str, list] = field(default_factory=dict)
     total_seconds: float = 0.0
+    total_cpu_seconds: float = 0.0
     best_round: int | None = None
     stopped_early: str | None = None
 

@@ -124,6 +124,7 @@ class _Trainer:
         # seconds the stored run had spent (in that period and in all)
         self.start = (0, 0, None, 0.0, 0.0)
         self.run_start = 0.0
+        self.cpu_before, self.cpu_start = 0.0, 0.0  # CPU seconds of the stored run; clock at start
 
     def load(self, path) -> None:
         """Continue the run stored at ``path`` (see ``fit(resume=True)``), if there is one."""
@@ -137,6 +138,11 @@ class _Trainer:
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         _resume.set_jitters(self.model, state["jitters"])
+        # absent from files written before they were stored: the round's NFE then restarts at 0
+        # and the run's CPU time is unknown
+        if "counters" in state:
+            _resume.set_counters(self.model, state["counters"])
+        self.cpu_before = state.get("total_cpu_seconds", float("nan"))
         self.start = (state["period"], state["step"], state["optimizer"], state["period_seconds"],
                       state["total_seconds"])
 
@@ -147,9 +153,12 @@ class _Trainer:
         state = _resume.training_state(
             opts=self.opts, period=period, step=step, period_seconds=period_seconds,
             total_seconds=self.start[4] + time.perf_counter() - self.run_start,
-            history=self.history, best=self.best, optimizer=optimizer, generator=self.generator,
+            total_cpu_seconds=self._cpu_seconds(), history=self.history, best=self.best, optimizer=optimizer, generator=self.generator,
             model=self.model)
         save(self.model, self.checkpoint, training=state)
+
+    def _cpu_seconds(self) -> float:
+        return self.cpu_before + time.process_time() - self.cpu_start
 
     # ------------------------------------------------------------------ schedule
     def run(self) -> History:
@@ -160,7 +169,7 @@ class _Trainer:
             total, every = opts["steps"], opts["decay_every"]
             periods = [(r, min(every, total - r * every)) for r in range(math.ceil(total / every))]
         start_period, start_step = self.start[:2]
-        self.run_start = time.perf_counter()
+        self.run_start, self.cpu_start = time.perf_counter(), time.process_time()
         model.train()
         bar = tqdm(total=sum(n for _, n in periods), disable=not self.progress,
                    desc=f"fit {type(model).__name__}", leave=False,
@@ -188,6 +197,7 @@ class _Trainer:
         finally:
             bar.close()
             self.history.total_seconds = self.start[4] + time.perf_counter() - self.run_start
+            self.history.total_cpu_seconds = self._cpu_seconds()
         return self.history
 
     def _period(self, index: int, num_steps: int, bar, first_step: int = 0,

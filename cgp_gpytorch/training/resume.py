@@ -4,7 +4,8 @@ and the checks ``fit(..., checkpoint=path, resume=True)`` makes before it contin
 A checkpoint is an ordinary model file (:func:`cgp_gpytorch.load` reads the model as it was when
 the file was written) with one more entry, ``"training"``: where the schedule stood (the next
 period and step), the optimiser's moments, the mini-batch generator's and torch's random states,
-the jitter the run had raised to, the best state kept so far and the history.  Continuing from it
+the jitter the run had raised to, the flows' NFE counters of the unfinished round, the best state
+kept so far and the history.  Continuing from it
 repeats the uninterrupted run's arithmetic step for step, so a resumed run ends on the same model
 (to the last bit on the same machine and library versions).
 """
@@ -20,7 +21,7 @@ from ..errors import CheckpointError
 from .history import History
 
 __all__ = ["SCHEDULE_KEYS", "training_state", "resumable_state", "history_from", "jitter_modules",
-           "jitters", "set_jitters"]
+           "jitters", "set_jitters", "counters", "set_counters"]
 
 #: The ``fit`` options a resumed run must share with the run that wrote the checkpoint.
 SCHEDULE_KEYS = ("rounds", "m_steps", "steps", "lr", "lr_decay", "decay_every", "e_step_max_iters",
@@ -32,8 +33,8 @@ def _cpu(state: dict) -> dict:
 
 
 def training_state(*, opts: dict, period: int, step: int, period_seconds: float,
-                   total_seconds: float, history: History, best, optimizer, generator,
-                   model) -> dict:
+                   total_seconds: float, total_cpu_seconds: float, history: History, best,
+                   optimizer, generator, model) -> dict:
     """The ``"training"`` entry of a checkpoint written before step ``step`` of period
     ``period`` (``step == 0``: the period, and an EM model's E-step, have not started).
 
@@ -46,12 +47,14 @@ def training_state(*, opts: dict, period: int, step: int, period_seconds: float,
         "step": step,
         "period_seconds": period_seconds,
         "total_seconds": total_seconds,
+        "total_cpu_seconds": total_cpu_seconds,
         "history": history.to_dict(),
         "best": None if best is None else (best[0], _cpu(best[1])),
         "optimizer": None if optimizer is None else optimizer.state_dict(),
         "generator": generator.get_state(),
         "torch_rng": torch.get_rng_state(),
         "jitters": jitters(model),
+        "counters": counters(model),
     }
 
 
@@ -136,3 +139,22 @@ def set_jitters(model, values: list[float]) -> None:
     for module, value in zip(jitter_modules(model), values, strict=True):
         module.jitter = value
         module.base_strategy.jitter_val = value
+
+
+def _counting_modules(model) -> list:
+    """The modules of ``model`` that count function evaluations (the flows' ODE functions)."""
+    from ..flows.odefunc import CNFODEFunc
+
+    return [m for m in model.modules() if isinstance(m, CNFODEFunc)]
+
+
+def counters(model) -> list[tuple[int, int]]:
+    """``(nfe_forward, nfe_backward)`` of every counting module of ``model``, in module order:
+    the counts of the round in progress, which its per-round record (``History.extras``) sums."""
+    return [(int(m.nfe_forward), int(m.nfe_backward)) for m in _counting_modules(model)]
+
+
+def set_counters(model, values: list) -> None:
+    """Put back the counts :func:`counters` read, so that a resumed round records all of its NFE."""
+    for module, (forward, backward) in zip(_counting_modules(model), values, strict=True):
+        module.nfe_forward, module.nfe_backward = forward, backward

@@ -6,6 +6,7 @@ import torch
 
 import cgp_gpytorch as cg
 from cgp_gpytorch.errors import CheckpointError
+from cgp_gpytorch.serialization import read
 from tests.conftest import crossing_lines
 
 SMALL_FLOW = {"hidden_dims": (8, 8), "rtol": 1e-4, "atol": 1e-4}
@@ -57,14 +58,18 @@ def test_resumed_run_equals_the_uninterrupted_run(name, kill_at, tmp_path, monke
         cg.fit(first, progress=False, checkpoint=path, checkpoint_every=0, **schedule)
     monkeypatch.undo()
     assert cg.load(path).num_data == 40  # a checkpoint is a model file too
+    cpu_before = read(path)["training"]["total_cpu_seconds"]
 
     torch.manual_seed(99)  # the resumed run must not depend on the global RNG at the restart
     resumed = cls(x, y, **kwargs)
     history = cg.fit(resumed, progress=False, checkpoint=path, resume=True, **schedule)
     assert history.objective == expected.objective
     assert history.round_objective == expected.round_objective
+    assert history.extras == expected.extras  # per-round records, e.g. the flows' NFE counts
     assert history.best_round == expected.best_round and history.stopped_early is None
     assert len(history.round_seconds) == len(expected.round_seconds)
+    # the run's CPU time counts the interrupted part too
+    assert 0 < cpu_before < history.total_cpu_seconds
     for key, value in reference.state_dict().items():
         assert torch.equal(resumed.state_dict()[key], value), key
 
