@@ -41,6 +41,11 @@ steps (equal numbers of gradient steps).  Initial hyperparameters are the paper'
 is the library default, min(N, 50) = 50.  The number of evaluation episodes is not stated either:
 100 per training (paper preset).
 
+**Long runs.**  Every training checkpoints its run under ``out/checkpoints/`` and its result row
+is appended to ``out/cells.jsonl`` when it finishes; ``reproduce(..., resume=True)`` keeps the
+finished rows, continues interrupted trainings from their checkpoints and may grow the grid
+(e.g. ``trainings=1`` first, ``trainings=10`` later).
+
 **Presets.**
 
 * ``paper`` — M = 2..5 and NGGP, tolerances 1e-2..1e-6, depths 3 and 5, 10 trainings: 50
@@ -97,6 +102,11 @@ __all__ = [
 ]
 
 EVAL_SEED_OFFSET = 10_000
+#: Seconds between a training's checkpoints within one EM round (and after every round).
+CHECKPOINT_EVERY = 600.0
+#: The settings that say which trainings a study has, not what one of them does: a study can
+#: grow along them (``resume=True`` with more modes, tolerances, depths or trainings).
+GRID_SETTINGS = ("modes", "tolerances", "depths", "trainings", "include_nggp")
 
 
 @dataclass(frozen=True)
@@ -170,6 +180,8 @@ class Cell:
     episodes: int = 50
     fig_state: np.ndarray | None = field(default=None, repr=False)
     fig_samples: int = 0
+    checkpoint: str | None = None  # cg.fit's checkpoint file of this training
+    resume: bool = False  # continue the run stored there
 
     @property
     def key(self) -> tuple:
@@ -245,6 +257,7 @@ def run_cell(cell: Cell) -> dict:
         NFE are NaN) and ``fig_actions`` (sampled actions at the Fig. 10 state).
     """
     import cgp_gpytorch as cg
+    from cgp_gpytorch.serialization import read
 
     spec = replace(cell.spec, model_kwargs={**cell.spec.model_kwargs,
                                             "condition": RemainingObjectsCondition(cell.encoding)})
@@ -252,10 +265,19 @@ def run_cell(cell: Cell) -> dict:
            "training": cell.training, "seed": cell.seed, "encoding": cell.encoding,
            "error": None}
     nan = float("nan")
+    # CPU seconds of the earlier, interrupted part of a resumed training (its model
+    # construction, a fraction of a second, is not counted)
+    cpu_before = 0.0
+    if cell.checkpoint:  # on a Ray worker's node too (resuming there needs a shared `out`)
+        os.makedirs(os.path.dirname(cell.checkpoint) or ".", exist_ok=True)
+    if cell.resume and cell.checkpoint and os.path.exists(cell.checkpoint):
+        cpu_before = read(cell.checkpoint)["training"].get("total_cpu_seconds", nan)
     cpu_start = time.process_time()
     try:
-        model, history, seconds = train_policy(spec, cell.states, cell.actions, seed=cell.seed,
-                                               progress=False)
+        model, history, seconds = train_policy(
+            spec, cell.states, cell.actions, seed=cell.seed, progress=False,
+            checkpoint=cell.checkpoint, checkpoint_every=CHECKPOINT_EVERY,
+            resume=cell.resume and cell.checkpoint is not None)
     except cg.FittingError as err:
         row.update(score=nan, score_std=nan, episode_scores=[], nfe_forward=nan, nfe_backward=nan,
                    nfe_forward_per_step=nan, nfe_backward_per_step=nan, steps=0,
@@ -267,7 +289,8 @@ def run_cell(cell: Cell) -> dict:
     nfe_b = float(np.sum(history.extras.get("nfe_backward", [0])))
     row.update(nfe_forward=nfe_f, nfe_backward=nfe_b, nfe_forward_per_step=nfe_f / steps,
                nfe_backward_per_step=nfe_b / steps, steps=len(history.objective),
-               train_seconds=float(seconds), train_cpu_seconds=time.process_time() - cpu_start,
+               train_seconds=float(seconds),
+               train_cpu_seconds=cpu_before + time.process_time() - cpu_start,
                fit_seconds=float(history.total_seconds),
                final_objective=(float(history.round_objective[-1]) if history.round_objective
                                 else nan),
@@ -547,11 +570,20 @@ def _numpy_item(obj):
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
+_ID_KEYS = ("model", "num_modes", "depth", "tol", "training", "seed")
+
+
 def _cell_id(cell) -> str:
     """A training's identity in ``cells.jsonl``: its configuration, training index and seed
     (of a :class:`Cell` or of its result row)."""
     get = (lambda k: cell[k]) if isinstance(cell, dict) else (lambda k: getattr(cell, k))
-    return "|".join(str(get(k)) for k in ("model", "num_modes", "depth", "tol", "training", "seed"))
+    return "|".join(str(get(k)) for k in _ID_KEYS)
+
+
+def _checkpoint_name(cell: Cell) -> str:
+    """``CGP-Flow_M3_depth3_tol0.01_training0_seed0.pt``: a training's checkpoint file name."""
+    m = "NGGP" if cell.model == "NGGP" else f"{cell.model}_M{cell.num_modes}"
+    return f"{m}_depth{cell.depth}_tol{cell.tol:g}_training{cell.training}_seed{cell.seed}.pt"
 
 
 def _finished_rows(path: str, header: dict) -> dict[str, dict]:
@@ -607,7 +639,12 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     :param figures: write the figures.
     :param resume: keep the trainings an earlier, interrupted call with the same settings
         finished (``cells.jsonl`` under ``out``: every training's row is appended as it
-        finishes) and run only the others; a ``cells.jsonl`` of other settings is refused.
+        finishes), continue the unfinished ones from their checkpoints
+        (``out/checkpoints/``: every training writes one after each EM round or MLE decay
+        period and every :data:`CHECKPOINT_EVERY` seconds within one) and start the others.
+        The grid may grow between calls (more ``modes``, ``tolerances``, ``depths``,
+        ``trainings``, or NGGP added: :data:`GRID_SETTINGS`); a ``cells.jsonl`` written with
+        other training settings (schedule, episodes, encoding, seeds, ...) is refused.
     :returns: the report written to ``results.json`` (as a dict).
     :raises ValueError: a bad argument, named in the message.
     """
@@ -651,9 +688,14 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     save_dataset(os.path.join(out, "demonstrations.npz"), states, actions, seed=int(data_seed),
                  settings=dataset_settings(cfg.demonstrations), episode=info["episode"],
                  step=info["step"], rewards=info["rewards"])
-    cells = build_cells(cfg, states, actions, encoding=encoding, seed=int(seed))
+    checkpoints = os.path.join(out, "checkpoints")
+    os.makedirs(checkpoints, exist_ok=True)
+    cells = [replace(c, checkpoint=os.path.join(checkpoints, _checkpoint_name(c)), resume=bool(resume))
+             for c in build_cells(cfg, states, actions, encoding=encoding, seed=int(seed))]
     log = os.path.join(out, "cells.jsonl")
-    header = _jsonable({"preset": preset, "settings": asdict(cfg), "encoding": encoding,
+    # what every training shares; the grid itself may grow between resumed calls
+    training_settings = {k: v for k, v in asdict(cfg).items() if k not in GRID_SETTINGS}
+    header = _jsonable({"preset": preset, "settings": training_settings, "encoding": encoding,
                         "data_seed": int(data_seed), "seed": int(seed)})
     finished = _finished_rows(log, header) if resume else {}
     if not finished:

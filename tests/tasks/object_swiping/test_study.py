@@ -199,6 +199,61 @@ def test_resume_runs_only_the_unfinished_trainings(tiny_run, tmp_path, monkeypat
                   episodes=3)
 
 
+def test_resume_grows_the_grid(tiny_run, tmp_path, monkeypatch):
+    """Trainings of a smaller grid are kept when the study grows (here: a second training per
+    configuration); only the new ones run."""
+    import tasks.object_swiping.study as study
+
+    full_out, report = tiny_run
+    (tmp_path / "cells.jsonl").write_text((full_out / "cells.jsonl").read_text())
+    ran = []
+    real = study.run_cell
+    monkeypatch.setattr(study, "run_cell", lambda cell: ran.append(cell.training) or real(cell))
+    grown = reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False,
+                      resume=True, trainings=2)
+    assert ran == [1] * len(report["cells"])  # one new training per configuration
+    kept = [r for r in grown["cells"] if r["training"] == 0]
+    assert _numbers(kept) == _numbers(report["cells"])
+    assert all(s["trainings"] == 2 for s in grown["summary"])
+
+
+def test_resume_continues_a_training_killed_mid_round(tiny_run, tmp_path, monkeypatch):
+    """A kill inside a CGP-Flow's M-step: the resumed study continues that training from its
+    checkpoint and reports the uninterrupted study's numbers (NFE counts included)."""
+    import cgp_gpytorch as cg
+    import tasks.object_swiping.study as study
+
+    _, report = tiny_run
+    monkeypatch.setattr(study, "CHECKPOINT_EVERY", 0.0)  # a checkpoint after every step
+    objective, calls = cg.CGPFlow.objective, [0]
+
+    def dying(self, *args, **kwargs):
+        calls[0] += 1
+        if calls[0] == 2:  # the second M-step: the checkpoint after the first one is on disk
+            raise KeyboardInterrupt
+        return objective(self, *args, **kwargs)
+
+    monkeypatch.setattr(cg.CGPFlow, "objective", dying)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False)
+    stored = list((tmp_path / "checkpoints").glob("CGP-Flow_M2_*.pt"))
+    assert len(stored) == 1 and isinstance(cg.load(stored[0]), cg.CGPFlow)
+
+    def counting(self, *args, **kwargs):
+        calls[0] += 1
+        return objective(self, *args, **kwargs)
+
+    monkeypatch.setattr(cg.CGPFlow, "objective", counting)
+    calls[0] = 0
+    resumed = reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False,
+                        resume=True)
+    resumed_calls, calls[0] = calls[0], 0
+    reproduce("tiny", out=str(tmp_path / "fresh"), workers=0, progress=False, figures=False)
+    assert resumed_calls == calls[0] - 1  # the resumed flow ran only its remaining step
+    assert _numbers(resumed["cells"]) == _numbers(report["cells"])
+    assert all(r["train_cpu_seconds"] > 0 for r in resumed["cells"])
+
+
 def test_cli_carries_resume(tmp_path, monkeypatch):
     import tasks.object_swiping.study as study
     from tasks.cli import main
