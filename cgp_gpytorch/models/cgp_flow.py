@@ -12,7 +12,7 @@ from ..likelihoods import FlowLikelihood
 from ._flow_head import FlowHead, flow_arguments
 from ._omgp_base import OMGPAssignments, OMGPBase
 from .base import PolicyModel
-from .omgp import omgp_base_arguments
+from .omgp import EM_FIT_DEFAULTS, omgp_base_arguments
 
 __all__ = ["CGPFlow"]
 
@@ -47,8 +47,7 @@ class CGPFlow(OMGPAssignments, PolicyModel):
 
     training_procedure = "em"
     supports_minibatch = True
-    fit_defaults = {"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9,
-                    "e_step_max_iters": 100, "e_step_tol": 1e-6}
+    fit_defaults = EM_FIT_DEFAULTS
 
     def __init__(self, train_x, train_y, num_modes: int = 2, *, num_inducing: int | None = None,
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,

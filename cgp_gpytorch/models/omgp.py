@@ -9,6 +9,10 @@ from ..distributions import MixtureOfGPs
 from ._omgp_base import INITIALISATIONS, OMGPAssignments, OMGPBase
 from .base import PolicyModel
 
+#: The paper's EM schedule (section 5.1.3), the default of the OMGP-based models' ``cg.fit``.
+EM_FIT_DEFAULTS = {"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9,
+                   "e_step_max_iters": 100, "e_step_tol": 1e-6}
+
 __all__ = ["SparseOMGP"]
 
 
@@ -45,8 +49,7 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
 
     training_procedure = "em"
     supports_minibatch = True
-    fit_defaults = {"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9,
-                    "e_step_max_iters": 100, "e_step_tol": 1e-6}
+    fit_defaults = EM_FIT_DEFAULTS
 
     def __init__(self, train_x, train_y, num_modes: int = 2, *, num_inducing: int | None = None,
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,

@@ -130,7 +130,8 @@ def test_q_z_update_is_the_exact_optimum():
 
     (grad,) = torch.autograd.grad(bound(logits), logits)
     assert grad.abs().max() < 1e-8
-    assert float(bound(logits + 0.1 * torch.randn_like(logits))) < float(bound(logits))
+    with torch.no_grad():
+        assert float(bound(logits + 0.1 * torch.randn_like(logits))) < float(bound(logits))
 
 
 @pytest.mark.parametrize("learn_weights", [True, False])
