@@ -5,6 +5,7 @@ last-good-state recovery, a tqdm progress bar and optional, resumable checkpoint
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Any
 
@@ -105,10 +106,23 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     checkpoint_every = check_positive_float("checkpoint_every", checkpoint_every, allow_zero=True)
     if resume and not checkpoint:
         raise ValueError("`resume=True` needs the `checkpoint` path of the run to continue.")
+    if checkpoint:
+        _check_checkpoint_path(checkpoint)
     trainer = _Trainer(model, opts, progress, checkpoint, checkpoint_every, callback)
     if resume:
         trainer.load(checkpoint)
     return trainer.run()
+
+
+def _check_checkpoint_path(path) -> None:
+    """Refuse a checkpoint path that could not be written, before any training is done."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise ValueError(f"`checkpoint` must be a file path, got {path!r}.")
+    if os.path.isdir(path):
+        raise ValueError(f"`checkpoint` {os.fspath(path)!r} is a folder; give a file path in it.")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"`checkpoint`: the folder {folder!r} does not exist.")
 
 
 class _Trainer:

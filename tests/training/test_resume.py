@@ -134,3 +134,15 @@ def test_resume_restores_a_raised_jitter(tmp_path, monkeypatch):
     assert resume.jitters(second) != raised
     cg.fit(second, rounds=1, m_steps=4, progress=False, checkpoint=path, resume=True)
     assert resume.jitters(second) == raised
+
+
+@pytest.mark.parametrize("where, match", [("missing/run.pt", "folder .* does not exist"),
+                                          (".", "is a folder"), (3, "file path")])
+def test_a_checkpoint_path_that_cannot_be_written_is_refused_before_training(where, match, tmp_path):
+    x, y = _data()
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    path = tmp_path / where if isinstance(where, str) else where
+    with pytest.raises(ValueError, match=f"`checkpoint`.*{match}"):
+        cg.fit(model, rounds=1, m_steps=2, progress=False, checkpoint=path)
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in before.items())  # nothing trained
