@@ -167,8 +167,8 @@ class _Trainer:
         state = _resume.training_state(
             opts=self.opts, period=period, step=step, period_seconds=period_seconds,
             total_seconds=self.start[4] + time.perf_counter() - self.run_start,
-            total_cpu_seconds=self._cpu_seconds(), history=self.history, best=self.best, optimizer=optimizer, generator=self.generator,
-            model=self.model)
+            total_cpu_seconds=self._cpu_seconds(), history=self.history, best=self.best,
+            optimizer=optimizer, generator=self.generator, model=self.model)
         save(self.model, self.checkpoint, training=state)
 
     def _cpu_seconds(self) -> float:
