@@ -96,8 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--quiet", action="store_true", help="no progress output")
     rep.add_argument("--resume", action="store_true",
                      help="grasping and object-swiping: continue an earlier, interrupted run with "
-                          "the same options under --out (grasping: each training from its "
-                          "checkpoint; object-swiping: the trainings not yet finished)")
+                          "the same options under --out, each unfinished training from its "
+                          "checkpoint (object-swiping: finished trainings are kept, and the grid "
+                          "may grow: more --trainings, --modes, --tolerances or --depths)")
     shared = rep.add_argument_group("ball-shooting and grasping")
     shared.add_argument("--seeds", type=int, default=None, help="independent repetitions (mean and spread)")
     shared.add_argument("--models", nargs="+", default=None, help="subset, e.g. --models OMGP CGP-Flow")
