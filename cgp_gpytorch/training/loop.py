@@ -52,8 +52,10 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     :param progress: show a tqdm progress bar.
     :param checkpoint: a path; the model is saved there after every round (every decay period
         of an MLE model) and, within one, every ``checkpoint_every`` seconds, together with the
-        run's state (schedule position, optimiser moments, random states, best state, history).
-        :func:`cgp_gpytorch.load` reads the model from it.
+        run's state (schedule position, optimiser moments, random states, best state, history),
+        and once more at the end. :func:`cgp_gpytorch.load` reads the model from it: the model
+        as it was at the last checkpoint, and after the run the model ``fit`` returned (with
+        ``keep_best`` and the final E-step).
     :param checkpoint_every: seconds between checkpoints within a round (at step boundaries; 0:
         after every step).
     :param resume: continue the run stored in ``checkpoint`` (after a crash, a kill or the end of a
@@ -208,6 +210,8 @@ class _Trainer:
             raise
         else:
             self._finish()
+            if self.checkpoint:  # the file of a finished run holds the model fit returns
+                self._save(len(periods), 0, None, 0.0)
         finally:
             bar.close()
             self.history.total_seconds = self.start[4] + time.perf_counter() - self.run_start

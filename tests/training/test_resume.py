@@ -81,6 +81,9 @@ def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(tmp_path, 
     schedule = {"rounds": 2, "m_steps": 3}
     first = cg.fit(model, progress=False, checkpoint=path, resume=True, **schedule)
     assert len(first.objective) == 6
+    stored = cg.load(path)  # after the run, the file holds the model fit returned
+    for key, value in model.state_dict().items():
+        assert torch.equal(stored.state_dict()[key], value), key
     again = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
     _kill_at(monkeypatch, cg.SparseOMGP, 1)  # a finished run must not evaluate its objective
     second = cg.fit(again, progress=False, checkpoint=path, resume=True, **schedule)
