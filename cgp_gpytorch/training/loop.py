@@ -247,11 +247,11 @@ class _Trainer:
                     and time.perf_counter() - last_save >= self.checkpoint_every):
                 self._save(index, step + 1, optimizer, time.perf_counter() - t0)
                 last_save = time.perf_counter()
-        if hasattr(model, "round_extras"):
-            for name, val in model.round_extras().items():
-                history.record_extra(name, val)
         if self.keep_best:
             value = self._state_value(value)
+        if hasattr(model, "round_extras"):  # after keep_best's evaluation: its NFE are this round's
+            for name, val in model.round_extras().items():
+                history.record_extra(name, val)
         history.round_seconds.append(time.perf_counter() - t0)
         history.round_objective.append(value)
         if self.keep_best and math.isfinite(value) and (self.best is None or value > self.best[0]):

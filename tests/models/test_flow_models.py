@@ -178,3 +178,34 @@ def test_flow_models_built_alike_are_alike_and_leave_the_global_generator(data, 
     other = cls(*data, seed=6, **extra, **SMALL)
     weight = "head.flow.odefunc.dynamics.layers.0.linear.weight"
     assert not torch.equal(other.state_dict()[weight], a.state_dict()[weight])
+
+
+@pytest.mark.parametrize("cls, kwargs, schedule", [
+    (cg.CGPFlow, {"num_modes": 2, "num_inducing": 12}, {"rounds": 2, "m_steps": 3}),
+    (cg.NGGP, {}, {"steps": 6, "decay_every": 3}),
+])
+def test_round_nfe_records_count_every_training_evaluation(cls, kwargs, schedule, data, monkeypatch):
+    """``History.extras`` NFE per round add up to every flow evaluation of ``fit`` except the one
+    solve of the training points that ends it (the final E-step's or the NGGP's cached latents)."""
+    from cgp_gpytorch.flows.odefunc import CNFODEFunc
+
+    tally = [0, 0]
+    reset = CNFODEFunc.reset_nfe
+
+    def counting_reset(self):
+        tally[0] += self.nfe_forward
+        tally[1] += self.nfe_backward
+        reset(self)
+
+    model = cls(*data, **kwargs, **SMALL)
+    monkeypatch.setattr(CNFODEFunc, "reset_nfe", counting_reset)
+    model.head.flow.reset_nfe()  # construction's evaluations
+    tally[:] = [0, 0]
+    history = cg.fit(model, lr=0.01, progress=False, **schedule)
+    assert sum(history.extras["nfe_forward"]) == tally[0]
+    assert sum(history.extras["nfe_backward"]) == tally[1]
+    after = (model.head.flow.nfe_forward, model.head.flow.nfe_backward)  # after the last round
+    model.head.flow.reset_nfe()
+    with torch.no_grad():  # what fit does after it: one solve of the training points
+        model.head.inverse(model.train_targets, model.train_x)
+    assert after == (model.head.flow.nfe_forward, 0)
