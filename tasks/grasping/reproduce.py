@@ -36,7 +36,9 @@ choice is marked *:
   OMGP M = 4 92.2 % → 88.8 %, within the noise).
 * every model learns in the ``"task"`` units of :mod:`tasks.grasping.policy`* (x, y, z share one
   length scale; the library's per-dimension standardisation would blow the expert's 2 mm height
-  jitter up to the spread of the legs).
+  jitter up to the spread of the legs).  The paper's σ values are in the units of its own
+  (unstated) scaling; ``flow_noise_std`` starts the CGP-Flow base elsewhere (seed 0, 400
+  executions, CGP-Flow M = 3: σ = 0.02 → 37.8 %, the preset's 0.1 → 82.8 %, 0.2 → 90.0 %).
 
 ``quick`` (≈ 7 min on a shared 2-core CPU): the same models with a 2 × 64 cCNF at tolerance 1e-3;
 OMGPs 5 × 100 steps at lr 1e-2; CGP-Flows 12 × 100 steps at lr 5e-3 starting from the OMGP's
