@@ -688,8 +688,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     save_dataset(os.path.join(out, "demonstrations.npz"), states, actions, seed=int(data_seed),
                  settings=dataset_settings(cfg.demonstrations), episode=info["episode"],
                  step=info["step"], rewards=info["rewards"])
-    checkpoints = os.path.join(out, "checkpoints")
-    os.makedirs(checkpoints, exist_ok=True)
+    checkpoints = os.path.join(out, "checkpoints")  # made by run_cell, where the training runs
     cells = [replace(c, checkpoint=os.path.join(checkpoints, _checkpoint_name(c)), resume=bool(resume))
              for c in build_cells(cfg, states, actions, encoding=encoding, seed=int(seed))]
     log = os.path.join(out, "cells.jsonl")

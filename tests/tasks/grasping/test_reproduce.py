@@ -314,9 +314,9 @@ def test_flow_modes_replace_the_cgp_flow_rows(tmp_path, monkeypatch):
 def test_flow_noise_std_reaches_the_flows_only():
     from tasks.grasping.reproduce import _select_specs
 
-    specs = _select_specs("paper", None, None, None, flow_noise_std=0.02)
+    specs = _select_specs("paper", None, None, None, flow_noise_std=0.05)  # no preset's value
     assert {s.name: s.model_kwargs["noise_std"] for s in specs} == {
-        "OMGP (M=3)": 0.02, "OMGP (M=4)": 0.02, "NGGP": 0.1, "CGP-Flow (M=2)": 0.02,
-        "CGP-Flow (M=3)": 0.02}
+        "OMGP (M=3)": 0.02, "OMGP (M=4)": 0.02, "NGGP": 0.1, "CGP-Flow (M=2)": 0.05,
+        "CGP-Flow (M=3)": 0.05}
     with pytest.raises(ValueError, match="flow_noise_std"):
         _select_specs("paper", None, None, None, flow_noise_std=0.0)
