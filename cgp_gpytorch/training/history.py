@@ -23,7 +23,10 @@ class History:
         (:func:`time.process_time`, all its threads): with one torch thread, the wall time the
         run would take on an idle core. Both totals include the earlier parts of a resumed run
         (NaN for the CPU time when those were written before it was recorded).
+    :ivar best_round: the round (EM) or decay period (MLE) whose state ``keep_best`` kept, if any.
     :ivar stopped_early: why training ended before the schedule, if it did.
+
+    ``repr`` is a one-line summary; the fields hold the records (``to_dict()`` all of them).
     """
 
     objective: list[float] = field(default_factory=list)
@@ -42,3 +45,17 @@ class History:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def __repr__(self) -> str:
+        parts = [f"steps={len(self.objective)}", f"rounds={len(self.round_seconds)}"]
+        if self.objective:
+            parts.append(f"final_objective={self.objective[-1]:.6g}")
+        if self.best_round is not None:
+            parts.append(f"best_round={self.best_round}")
+        parts.append(f"total_seconds={self.total_seconds:.1f}")
+        parts.append(f"total_cpu_seconds={self.total_cpu_seconds:.1f}")
+        if self.extras:
+            parts.append(f"extras={sorted(self.extras)}")
+        if self.stopped_early is not None:
+            parts.append(f"stopped_early={self.stopped_early!r}")
+        return f"History({', '.join(parts)})"
