@@ -47,12 +47,12 @@ from dataclasses import dataclass
 import torch
 
 from .._linalg import psd_cholesky
-from ._collapsed_core import collapsed_core, whitened_data_core
+from ._collapsed_core import collapsed_core
 from ._rbf_statistics import rbf_weighted_statistics
 
 __all__ = ["KernelTerms", "kernel_terms", "kernel_matrices", "inducing_kernel_matrix",
            "cross_kernel_matrices", "inducing_cholesky", "weighted_statistics", "posterior_terms",
-           "collapsed_bound", "uncollapsed_data_term",
+           "collapsed_bound", "whitened_collapsed_bound", "uncollapsed_data_term",
            "predictive_moments", "whitened_kl",
            "expected_log_likelihood", "assignment_kl"]
 
@@ -188,79 +188,95 @@ def inducing_cholesky(kernel, inducing_points: torch.Tensor, jitter: float,
 
 
 def weighted_statistics(kernel, inducing_points: torch.Tensor, x: torch.Tensor,
-                        responsibilities: torch.Tensor, y: torch.Tensor):
-    r"""What the collapsed bound needs of a batch-[M] kernel: ``K_uu`` ``[M, P, P]``,
-    :math:`\mathbf K_{\bar XX}\mathrm{diag}(\mathbf r_m)\mathbf K_{X\bar X}` ``[M, P, P]``,
-    :math:`\mathbf K_{\bar XX}\mathrm{diag}(\mathbf r_m)\mathbf Y` ``[M, P, D]`` and
-    ``diag K_ff`` ``[M, N]``, for responsibilities ``[N, M]`` and targets ``[N, D]``.
+                        responsibilities: torch.Tensor, y: torch.Tensor, jitter: float):
+    r"""What the bounds need of a batch-[M] kernel, whitened by the factor ``L`` of ``K_uu``
+    (+ ``jitter``): :math:`\tilde{\mathbf S} = \tilde{\mathbf A}\mathrm{diag}(\mathbf r_m)
+    \tilde{\mathbf A}^\top` ``[M, P, P]``, :math:`\tilde{\mathbf c} = \tilde{\mathbf A}
+    \mathrm{diag}(\mathbf r_m)\mathbf Y` ``[M, P, D]`` (:math:`\tilde{\mathbf A} = \mathbf L^{-1}
+    \mathbf K_{\bar XX}`) and ``diag K_ff`` ``[M, N]``, for responsibilities ``[N, M]`` and
+    targets ``[N, D]``; differentiable in everything (``L`` through autograd's Cholesky).
 
     The default scaled RBF goes through the fused statistics of :mod:`._rbf_statistics` (same
-    values, hand-written backward: the M-step's hot path); any other kernel through autograd."""
+    values, hand-written backward: the M-step's hot path; why whitened: its docstring); any
+    other kernel through autograd."""
     hyper = scaled_rbf_hyperparameters(kernel)
     r = responsibilities.mT  # [M, N]
     if hyper is not None:
         lengthscale, outputscale = hyper
         k_uu = scaled_rbf(lengthscale, outputscale, inducing_points, inducing_points)
-        stat, c = rbf_weighted_statistics(lengthscale, outputscale, inducing_points, x, r, y)
+        chol = psd_cholesky(k_uu, jitter=jitter, what="The inducing-point covariance K_uu")
+        stat, c = rbf_weighted_statistics(lengthscale, outputscale, inducing_points, chol, x, r, y)
         k_ff_diag = outputscale.unsqueeze(-1).expand(outputscale.shape[0], x.shape[-2])
-        return k_uu, stat, c, k_ff_diag
+        return stat, c, k_ff_diag
     k_uu, k_uf, k_ff_diag = kernel_matrices(kernel, inducing_points, x)
-    kr = k_uf * r.unsqueeze(-2)
-    return k_uu, kr @ k_uf.mT, kr @ y, k_ff_diag
+    chol = psd_cholesky(k_uu, jitter=jitter, what="The inducing-point covariance K_uu")
+    a = torch.linalg.solve_triangular(chol, k_uf, upper=False)
+    ar = a * r.unsqueeze(-2)
+    return ar @ a.mT, ar @ y, k_ff_diag
 
 
-def collapsed_bound(k_uu: torch.Tensor, weighted_cov: torch.Tensor, weighted_targets: torch.Tensor,
-                    k_ff_diag: torch.Tensor, responsibilities: torch.Tensor,
-                    mixing_weights: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
-                    jitter: float) -> torch.Tensor:
-    r"""The collapsed sparse OMGP bound :math:`J^*` (a scalar); see the module docstring.
-
-    Takes the statistics of :func:`weighted_statistics` (``weighted_cov`` =
-    :math:`\mathbf K_{\bar XX}\mathrm{diag}(\mathbf r_m)\mathbf K_{X\bar X}`, ``weighted_targets`` =
-    :math:`\mathbf K_{\bar XX}\mathrm{diag}(\mathbf r_m)\mathbf Y`) and works in the unwhitened
-    :math:`\mathbf S_m = \mathbf K_{\bar XX}\mathbf B_m\mathbf K_{X\bar X}` and
-    :math:`\mathbf c_m = \mathbf K_{\bar XX}\mathbf B_m\mathbf Y`, which needs no ``[P, N]``
-    triangular solve: :math:`\log|\tilde{\mathbf Q}| = \log|\mathbf K + \mathbf S| - \log|\mathbf K|`,
-    :math:`\|\mathbf v\|^2 = \mathbf c^\top(\mathbf K + \mathbf S)^{-1}\mathbf c` and
-    :math:`\sum_n B_n\lambda_n = \sum_n B_n k_{nn} - \operatorname{tr}(\mathbf K^{-1}\mathbf S)`.
-    """
+def _collapsed_from_pieces(log_det_q: torch.Tensor, quad: torch.Tensor, b_lambda: torch.Tensor,
+                           responsibilities: torch.Tensor, mixing_weights: torch.Tensor,
+                           y: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    r""":math:`J^*` from :math:`\sum_m\log|\tilde{\mathbf Q}_m|`, :math:`\sum_m\lVert\mathbf v_m\rVert^2`
+    and :math:`\sum_{mn} b_{mn}\lambda_{mn}` (the module docstring's formula)."""
     d = y.shape[-1]
     r = responsibilities
-    b = r.mT / noise  # [M, N]
-    log_det, quad, tr_k_inv_s = collapsed_core(k_uu, weighted_cov / noise, weighted_targets / noise,
-                                               jitter).unbind()
-    fit = (b * y.square().sum(-1)).sum() - quad
-    trace = (b * k_ff_diag).sum() - tr_k_inv_s
+    fit = (r.mT / noise * y.square().sum(-1)).sum() - quad
     normaliser = r.sum() * torch.log(2 * math.pi * noise)
-    return (-0.5 * d * log_det - 0.5 * d * normaliser - 0.5 * fit - 0.5 * d * trace
+    return (-0.5 * d * log_det_q - 0.5 * d * normaliser - 0.5 * fit - 0.5 * d * b_lambda
             - assignment_kl(r, mixing_weights)).reshape(())
 
 
-def uncollapsed_data_term(k_uu: torch.Tensor, weighted_cov: torch.Tensor,
-                          weighted_targets: torch.Tensor, k_ff_diag: torch.Tensor,
-                          responsibilities: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
-                          whitened_mean: torch.Tensor, whitened_chol: torch.Tensor,
-                          jitter: float) -> torch.Tensor:
+def collapsed_bound(weighted_cov: torch.Tensor, weighted_targets: torch.Tensor,
+                    k_ff_diag: torch.Tensor, responsibilities: torch.Tensor, mixing_weights: torch.Tensor, y: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    r"""The collapsed sparse OMGP bound :math:`J^*` (a scalar); see the module docstring.
+
+    Takes the whitened statistics of :func:`weighted_statistics` (``weighted_cov`` =
+    :math:`\tilde{\mathbf S}`, ``weighted_targets`` = :math:`\tilde{\mathbf c}`):
+    :math:`\tilde{\mathbf Q} = \mathbf I + \tilde{\mathbf S}/\sigma^2`,
+    :math:`\|\mathbf v\|^2 = \tilde{\mathbf c}^\top\tilde{\mathbf Q}^{-1}\tilde{\mathbf c}/\sigma^4` and
+    :math:`\sum_n B_n\lambda_n = \sum_n B_n k_{nn} - \operatorname{tr}\tilde{\mathbf S}/\sigma^2`.
+    """
+    log_det, quad, tr_s = collapsed_core(weighted_cov / noise, weighted_targets / noise).unbind()
+    b_lambda = (responsibilities.mT / noise * k_ff_diag).sum() - tr_s
+    return _collapsed_from_pieces(log_det, quad, b_lambda, responsibilities, mixing_weights, y, noise)
+
+
+def whitened_collapsed_bound(kt: KernelTerms, pt: PosteriorTerms, responsibilities: torch.Tensor,
+                             mixing_weights: torch.Tensor, y: torch.Tensor,
+                             noise: torch.Tensor) -> torch.Tensor:
+    r""":math:`J^*` (a scalar) from the E-step's pieces, :func:`kernel_terms` and
+    :func:`posterior_terms`: the value of :func:`collapsed_bound` without forming the statistics
+    again (:math:`\log|\tilde{\mathbf Q}| = 2\log|\mathbf R|`, :math:`\mathbf v`, and λ directly)."""
+    log_det = 2.0 * pt.chol_q.diagonal(dim1=-2, dim2=-1).log().sum()
+    return _collapsed_from_pieces(log_det, pt.v.square().sum(), (pt.b * kt.lam).sum(),
+                                  responsibilities, mixing_weights, y, noise)
+
+
+def uncollapsed_data_term(weighted_cov: torch.Tensor, weighted_targets: torch.Tensor,
+                          k_ff_diag: torch.Tensor, responsibilities: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
+                          whitened_mean: torch.Tensor, whitened_chol: torch.Tensor) -> torch.Tensor:
     r""":math:`\sum_{nm} r_{nm}\,\mathbb E_{q(f^{(m)}_n)}\log\mathcal N(\mathbf y_n\mid\mathbf f^{(m)}_n,
     \sigma^2\mathbf I)` (a scalar) for a fixed whitened q(f̄) (mean ``[M, P, D]``, covariance
-    Cholesky ``[M, P, P]``), from the statistics of :func:`weighted_statistics`.
+    Cholesky ``[M, P, P]``), from the whitened statistics of :func:`weighted_statistics`.
 
-    With :math:`\tilde{\mathbf S} = \mathbf L^{-1}\mathbf K_{\bar XX}\mathbf R\mathbf K_{X\bar X}\mathbf L^{-\top}`
-    and :math:`\tilde{\mathbf c} = \mathbf L^{-1}\mathbf K_{\bar XX}\mathbf R\mathbf Y` per component,
-    the per-point moments of :func:`predictive_moments` sum to
+    With :math:`\tilde{\mathbf S} = \tilde{\mathbf A}\mathbf R\tilde{\mathbf A}^\top` and
+    :math:`\tilde{\mathbf c} = \tilde{\mathbf A}\mathbf R\mathbf Y` per component, the per-point
+    moments of :func:`predictive_moments` sum to
     :math:`\sum_n r_n\|\mathbf y_n - \mathbf m^\top\tilde{\mathbf a}_n\|^2 = \sum_n r_n\|\mathbf y_n\|^2
     - 2\operatorname{tr}(\mathbf m^\top\tilde{\mathbf c}) + \operatorname{tr}(\mathbf m^\top\tilde{\mathbf S}\mathbf m)` and
     :math:`\sum_n r_n v_n = \sum_n r_n k_{nn} - \operatorname{tr}\tilde{\mathbf S}
     + \operatorname{tr}(\mathbf C^\top\tilde{\mathbf S}\mathbf C)`, so a mini-batch costs the
-    ``[M, P, B]`` kernel and two products, not a ``[P, B]`` triangular solve per component
-    (the ``[P, P]`` algebra and its backward are :func:`._collapsed_core.whitened_data_core`).
+    ``[M, P, B]`` statistics and a few ``[P, P]`` products.
     """
     d = y.shape[-1]
     r = responsibilities
-    coupled_residual, coupled_variance = whitened_data_core(
-        k_uu, weighted_cov, weighted_targets, whitened_mean, whitened_chol, jitter).unbind()
-    residual = (r * y.square().sum(-1, keepdim=True)).sum() + coupled_residual
-    variance = (r.mT * k_ff_diag).sum() + coupled_variance
+    mean, chol_q = whitened_mean, whitened_chol
+    residual = ((r * y.square().sum(-1, keepdim=True)).sum()
+                + (mean * (weighted_cov @ mean - 2.0 * weighted_targets)).sum())
+    variance = ((r.mT * k_ff_diag).sum() - weighted_cov.diagonal(dim1=-2, dim2=-1).sum()
+                + (chol_q * (weighted_cov @ chol_q)).sum())
     return (-0.5 * d * r.sum() * torch.log(2 * math.pi * noise)
             - 0.5 * (residual + d * variance) / noise).reshape(())
 

@@ -1,28 +1,43 @@
-r"""The weighted cross-covariance statistics of the sparse OMGP bounds (collapsed and mini-batch),
-fused for the default scaled RBF kernel, with a hand-written backward pass.
+r"""The whitened weighted cross-covariance statistics of the sparse OMGP bounds (collapsed and
+mini-batch), fused for the default scaled RBF kernel, with a hand-written backward pass.
 
 For one component m (batch ``[M]``), inducing inputs :math:`\bar{\mathbf x}_p` ``[P, Dx]``, data
-:math:`\mathbf x_n` ``[N, Dx]``, weights :math:`w_n` ``[N]`` and targets :math:`\mathbf y_n` ``[N, D]``:
+:math:`\mathbf x_n` ``[N, Dx]``, weights :math:`w_n` ``[N]``, targets :math:`\mathbf y_n` ``[N, D]``
+and the Cholesky factor :math:`\mathbf L` of :math:`\mathbf K_{\bar X\bar X}` (+ jitter):
 
 .. math::
-    K_{pn} = s\exp\!\big(-\tfrac12\textstyle\sum_d (\bar x_{pd} - x_{nd})^2/\ell_d^2\big),\qquad
-    \mathbf S = \mathbf K\,\mathrm{diag}(\mathbf w)\,\mathbf K^\top\ \ ``[P, P]``,\qquad
-    \mathbf c = \mathbf K\,\mathrm{diag}(\mathbf w)\,\mathbf Y\ \ ``[P, D]``.
+    K_{pn} = s\exp\!\big(-\tfrac12\textstyle\sum_d (\bar x_{pd} - x_{nd})^2/\ell_d^2\big),\quad
+    \tilde{\mathbf A} = \mathbf L^{-1}\mathbf K,\quad
+    \tilde{\mathbf S} = \tilde{\mathbf A}\,\mathrm{diag}(\mathbf w)\,\tilde{\mathbf A}^\top\ \ ``[P, P]``,\quad
+    \tilde{\mathbf c} = \tilde{\mathbf A}\,\mathrm{diag}(\mathbf w)\,\mathbf Y\ \ ``[P, D]``.
+
+Whitening K before the products, not the products after, is what keeps the bounds accurate
+when :math:`\mathbf K_{\bar X\bar X}` is ill-conditioned (redundant inducing inputs, long
+lengthscales): the unwhitened :math:`\mathbf S = \mathbf K\mathrm{diag}(\mathbf w)\mathbf K^\top`
+keeps only :math:`\epsilon\lVert\mathbf S\rVert` of absolute accuracy, and every use of it goes
+through :math:`\mathbf K_{\bar X\bar X}^{-1}`, which multiplies that error by the condition number
+(at 50 inducing inputs on a line with lengthscale 4 the bound then moved by ~1e-3 and the
+inducing inputs' gradient by more than its own size under a 1e-13 change of q(Z)).
 
 These are the only places the ``[M, P, N]`` matrix enters the bound, and the M-step's cost is
-passes over it. Autograd through :func:`~._omgp_math.scaled_rbf` and two products makes about
-twenty such passes per step (each elementwise op and its backward); here the backward is
+passes over it. Autograd through :func:`~._omgp_math.scaled_rbf`, the triangular solve and two
+products makes about twenty such passes per step (each elementwise op and its backward); here
+the backward is, with :math:`[\mathbf G_S\,|\,\mathbf G_c]` the output gradients,
 
 .. math::
-    \mathbf E = \big((\mathbf G_S + \mathbf G_S^\top)\,\mathbf K + \mathbf G_c\mathbf Y^\top\big)
-    \odot \mathbf K\,\mathrm{diag}(\mathbf w) = \frac{\partial J}{\partial \mathbf K}\odot\mathbf K,
+    \bar{\mathbf A} = \big((\mathbf G_S + \mathbf G_S^\top)\,\tilde{\mathbf A} + \mathbf G_c\mathbf Y^\top\big)\,
+    \mathrm{diag}(\mathbf w),\quad
+    \frac{\partial J}{\partial\mathbf K} = \mathbf L^{-\top}\bar{\mathbf A},\quad
+    \frac{\partial J}{\partial\mathbf L} = -\operatorname{tril}\Big(\frac{\partial J}{\partial\mathbf K}\,\tilde{\mathbf A}^\top\Big),\quad
+    \mathbf E = \frac{\partial J}{\partial\mathbf K}\odot\mathbf K,
 
-one product and one multiply, after which every parameter's gradient is a reduction of
-:math:`\mathbf E` against :math:`[\mathbf x, \mathbf x^{\odot 2}, 1]` (one more product):
+after which every kernel parameter's gradient is a reduction of :math:`\mathbf E` against
+:math:`[\mathbf x, \mathbf x^{\odot 2}, 1]` (one more product):
 :math:`\partial J/\partial\bar x_{pd} = (\sum_n E_{pn}x_{nd} - \bar x_{pd}\sum_n E_{pn})/\ell_d^2`,
 :math:`\partial J/\partial\ell_d = \sum_{pn}E_{pn}(\bar x_{pd}-x_{nd})^2/\ell_d^3`,
 :math:`\partial J/\partial s = \sum_{pn}E_{pn}/s`. The targets' gradient (the flow's latents in
-CGP-Flow) is :math:`\sum_m \mathrm{diag}(\mathbf w)\mathbf K^\top\mathbf G_c`.
+CGP-Flow) is :math:`\sum_m \mathrm{diag}(\mathbf w)\tilde{\mathbf A}^\top\mathbf G_c`; the
+factor's reaches :math:`\mathbf K_{\bar X\bar X}` through autograd's Cholesky backward.
 
 Points a component does not own are skipped. After a few EM rounds most responsibilities
 :math:`r_{nm}` of well-separated modes underflow to exactly zero (or below
@@ -54,16 +69,18 @@ _COMPACT_BELOW = 0.8
 
 
 def rbf_weighted_statistics(lengthscale: torch.Tensor, outputscale: torch.Tensor,
-                            inducing_points: torch.Tensor, x: torch.Tensor, weights: torch.Tensor,
-                            y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    r"""``(S [M, P, P], c [M, P, D])`` for ``lengthscale`` ``[M, 1, Dx]`` (or ``[M, 1, 1]``),
-    ``outputscale`` ``[M]``, ``inducing_points`` ``[M, P, Dx]``, ``x`` ``[N, Dx]``, ``weights``
-    ``[M, N]`` and ``y`` ``[N, D]``; differentiable in all of them (see the module docstring)."""
+                            inducing_points: torch.Tensor, chol_uu: torch.Tensor, x: torch.Tensor,
+                            weights: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""``(S̃ [M, P, P], c̃ [M, P, D])`` for ``lengthscale`` ``[M, 1, Dx]`` (or ``[M, 1, 1]``),
+    ``outputscale`` ``[M]``, ``inducing_points`` ``[M, P, Dx]``, the lower factor ``chol_uu``
+    ``[M, P, P]`` of their covariance, ``x`` ``[N, Dx]``, ``weights`` ``[M, N]`` and ``y``
+    ``[N, D]``; differentiable in all of them (see the module docstring)."""
     order = _owned_points(weights)
     if order is not None:  # each component over its own points (only zero terms go)
         x, y = x[order], y[order]  # [M, N_max, Dx], [M, N_max, D]
         weights = weights.gather(-1, order)
-    return _RBFWeightedStatistics.apply(lengthscale, outputscale, inducing_points, x, weights, y)
+    return _RBFWeightedStatistics.apply(lengthscale, outputscale, inducing_points, chol_uu, x,
+                                        weights, y)
 
 
 def _owned_points(weights: torch.Tensor) -> torch.Tensor | None:
@@ -101,29 +118,40 @@ def _cross_kernel_into(out, lengthscale, outputscale, z, x):
 
 class _RBFWeightedStatistics(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, lengthscale, outputscale, z, x, weights, y):
+    def forward(ctx, lengthscale, outputscale, z, chol, x, weights, y):
         m, p, n, d = z.shape[0], z.shape[-2], x.shape[-2], y.shape[-1]
-        # K and Yᵀ in one buffer, so that one product gives both statistics,
-        # K diag(w) [K; Yᵀ]ᵀ = [S | c], and one product the backward's ∂J/∂K
-        k_aug = torch.empty(m, p + d, n, dtype=z.dtype, device=z.device)
-        k_aug[:, p:].copy_(y.mT)
-        k = _cross_kernel_into(k_aug[:, :p], lengthscale, outputscale, z, x)
-        kw = k * flush_negligible(weights).unsqueeze(-2)  # [M, P, N]
-        sc = kw @ k_aug.mT  # [M, P, P + D]
-        ctx.save_for_backward(lengthscale, outputscale, z, x, weights, y, k_aug, kw)
+        k = _cross_kernel_into(torch.empty(m, p, n, dtype=z.dtype, device=z.device),
+                               lengthscale, outputscale, z, x)
+        # Ã and Yᵀ in one buffer, so that one product gives both statistics,
+        # Ã diag(w) [Ã; Yᵀ]ᵀ = [S̃ | c̃], and one product the backward's ∂J/∂Ã
+        a_aug = torch.empty(m, p + d, n, dtype=z.dtype, device=z.device)
+        a_aug[:, p:].copy_(y.mT)
+        # Ã = L⁻¹ K as a product with the [P, P] inverse: a GEMM is ≈ 2x faster than the
+        # triangular solve on [P, N] here and as accurate for these tests' ill-conditioned K_uu
+        chol_inv = torch.linalg.solve_triangular(
+            chol, torch.eye(p, dtype=z.dtype, device=z.device).expand_as(chol), upper=False)
+        torch.matmul(chol_inv, k, out=a_aug[:, :p])
+        aw = a_aug[:, :p] * flush_negligible(weights).unsqueeze(-2)  # [M, P, N]
+        sc = aw @ a_aug.mT  # [M, P, P + D]
+        ctx.save_for_backward(lengthscale, outputscale, z, chol_inv, x, weights, y, k, a_aug, aw)
         return sc[..., :p], sc[..., p:]
 
     @staticmethod
     def backward(ctx, g_stat, g_c):
-        lengthscale, outputscale, z, x, weights, y, k_aug, kw = ctx.saved_tensors
-        need_ls, need_os, need_z, need_x, need_w, need_y = ctx.needs_input_grad
+        lengthscale, outputscale, z, chol_inv, x, weights, y, k, a_aug, aw = ctx.saved_tensors
+        need_ls, need_os, need_z, need_chol, need_x, need_w, need_y = ctx.needs_input_grad
         p = z.shape[-2]
+        a = a_aug[..., :p, :]
         # (an unused output arrives as zeros: autograd materialises them for Functions)
-        grads = [None] * 6
-        if need_ls or need_os or need_z or need_x:
-            # E = ∂J/∂K ⊙ K, with ∂J/∂K = ((G_S + G_Sᵀ) K + G_c Yᵀ) diag(w)
-            e = torch.cat([g_stat + g_stat.mT, g_c], dim=-1) @ k_aug
-            e.mul_(kw)
+        grads = [None] * 7
+        if need_ls or need_os or need_z or need_chol or need_x:
+            # ∂J/∂Ã = ((G_S + G_Sᵀ) Ã + G_c Yᵀ) diag(w), then ∂J/∂K = L⁻ᵀ ∂J/∂Ã
+            g_a = torch.cat([g_stat + g_stat.mT, g_c], dim=-1) @ a_aug
+            g_a.mul_(flush_negligible(weights).unsqueeze(-2))
+            g_k = chol_inv.mT @ g_a
+            if need_chol:
+                grads[3] = -(g_k @ a.mT).tril()
+            e = g_k.mul_(k)  # E = ∂J/∂K ⊙ K, in g_k's memory
             inv_sq = lengthscale.reciprocal().square()  # [M, 1, Dx]
             x_aug = torch.cat([x, x.square(), torch.ones_like(x[..., :1])], dim=-1)  # [(M,) N, 2Dx+1]
             red = e @ x_aug  # [M, P, 2Dx+1]
@@ -139,13 +167,12 @@ class _RBFWeightedStatistics(torch.autograd.Function):
                 grads[1] = erow.sum((-2, -1)) / outputscale
             if need_x:
                 col = e.sum(-2).unsqueeze(-1)  # [M, N, 1]
-                grads[3] = _reduce_shared((e.mT @ (z * inv_sq)) - x * col * inv_sq, x)
+                grads[4] = _reduce_shared((e.mT @ (z * inv_sq)) - x * col * inv_sq, x)
         if need_w:
-            # ∂S/∂w_n = k_n k_nᵀ, ∂c/∂w_n = k_n y_nᵀ
-            k = k_aug[..., :p, :]
-            grads[4] = (k * (torch.cat([g_stat, g_c], dim=-1) @ k_aug)).sum(-2)
+            # ∂S̃/∂w_n = ã_n ã_nᵀ, ∂c̃/∂w_n = ã_n y_nᵀ
+            grads[5] = (a * (torch.cat([g_stat, g_c], dim=-1) @ a_aug)).sum(-2)
         if need_y:
-            grads[5] = _reduce_shared(kw.mT @ g_c, y)
+            grads[6] = _reduce_shared(aw.mT @ g_c, y)
         return tuple(grads)
 
 

@@ -178,13 +178,15 @@ class OMGPVariationalStrategy(Module):
         it at B = N (see :class:`cgp_gpytorch.settings.minibatch_bound`)."""
         r, mixing = self.responsibilities, self.mixing_matrix(x)
         if batch is None:
-            stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x, r, y)
-            return om.collapsed_bound(*stats, r, mixing, y, noise, self.jitter)
+            stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x, r, y,
+                                           self.jitter)
+            return om.collapsed_bound(*stats, r, mixing, y, noise)
         r = r[batch]
         s = self.responsibilities.shape[0] / batch.shape[0]
-        stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x, s * r, y)
+        stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x, s * r, y,
+                                       self.jitter)
         # collapsed_bound subtracts KL(s r) = s KL(r) + s log(s) sum(r); keep s KL(r)
-        return (om.collapsed_bound(*stats, s * r, mixing, y, noise, self.jitter)
+        return (om.collapsed_bound(*stats, s * r, mixing, y, noise)
                 + s * math.log(s) * r.sum())
 
     def elbo(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
@@ -206,18 +208,23 @@ class OMGPVariationalStrategy(Module):
             r = r[batch]
             scale = self.responsibilities.shape[0] / batch.shape[0]
         mean, chol = (t.detach() for t in self.whitened_inducing_distribution())
-        stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x, r, y)
-        data = (om.uncollapsed_data_term(*stats, r, y, noise, mean, chol, self.jitter)
+        stats = om.weighted_statistics(self.model.covar_module, self.inducing_points, x, r, y,
+                                       self.jitter)
+        data = (om.uncollapsed_data_term(*stats, r, y, noise, mean, chol)
                 - om.assignment_kl(r, self.mixing_matrix(x)))
         return scale * data - om.whitened_kl(mean, chol)
 
     # ------------------------------------------------------------------ E-step
     @torch.no_grad()
     def update_inducing_distribution(self, x, y, noise, kt: om.KernelTerms | None = None):
-        """q(f̄) ← its exact optimum given q(Z) (paper Eq. B.1). Returns the bound after it."""
+        """q(f̄) ← its exact optimum given q(Z) (paper Eq. B.1). Returns the bound after it, J*,
+        from the whitened pieces (:func:`~._omgp_math.whitened_collapsed_bound`: the value of
+        :meth:`collapsed_bound`, with less round-off when K_uu is ill-conditioned)."""
         kt = kt if kt is not None else self.kernel_terms(x)
-        self.set_inducing_distribution(om.posterior_terms(kt, self.responsibilities, y, noise))
-        return self.collapsed_bound(x, y, noise)
+        pt = om.posterior_terms(kt, self.responsibilities, y, noise)
+        self.set_inducing_distribution(pt)
+        return om.whitened_collapsed_bound(kt, pt, self.responsibilities, self.mixing_matrix(x), y,
+                                           noise)
 
     @torch.no_grad()
     def update_responsibilities(self, x, y, noise, kt: om.KernelTerms | None = None) -> None:

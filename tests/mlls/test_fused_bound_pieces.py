@@ -1,9 +1,10 @@
 """The hand-written backward passes of the M-step's hot path, checked against autograd.
 
-``_rbf_statistics`` (the [M, P, N] kernel statistics) and ``_collapsed_core`` (the [P, P] algebra
-of the collapsed and the mini-batch bounds) replace autograd with closed-form gradients; each is
+``_rbf_statistics`` (the whitened [M, P, N] kernel statistics) and ``_collapsed_core`` (the
+[P, P] algebra of the collapsed bound) replace autograd with closed-form gradients; each is
 compared with finite differences (gradcheck) and with the plain autograd formula it replaces, and
-the whole bound with the generic-kernel path that does not use them.
+the whole bound with the generic-kernel path that does not use them. The last tests check that
+the bound and its gradients stay accurate where K_uu is ill-conditioned.
 """
 
 import copy
@@ -15,7 +16,7 @@ import torch
 import cgp_gpytorch as cg
 from cgp_gpytorch._linalg import negligible
 from cgp_gpytorch.variational import _omgp_math as om
-from cgp_gpytorch.variational._collapsed_core import collapsed_core, whitened_data_core
+from cgp_gpytorch.variational._collapsed_core import collapsed_core
 from cgp_gpytorch.variational._rbf_statistics import rbf_weighted_statistics
 from tests.conftest import crossing_lines
 
@@ -32,14 +33,22 @@ def test_rbf_statistics_values_and_gradients(num_inputs, ard):
     x = torch.randn(n, num_inputs, dtype=F64, requires_grad=True)
     w = torch.rand(m, n, dtype=F64, requires_grad=True)
     y = torch.randn(n, d, dtype=F64, requires_grad=True)
-    inputs = (lengthscale, outputscale, z, x, w, y)
+    chol = _lower_factor(m, p, seed=num_inputs).requires_grad_()
+    inputs = (lengthscale, outputscale, z, chol, x, w, y)
     assert torch.autograd.gradcheck(rbf_weighted_statistics, inputs)
 
     stat, c = rbf_weighted_statistics(*inputs)
-    k = om.scaled_rbf(lengthscale, outputscale, z, x)
-    kw = k * w.unsqueeze(-2)
-    torch.testing.assert_close(stat, kw @ k.mT, rtol=1e-12, atol=1e-14)
-    torch.testing.assert_close(c, kw @ y, rtol=1e-12, atol=1e-14)
+    a = torch.linalg.solve_triangular(chol, om.scaled_rbf(lengthscale, outputscale, z, x), upper=False)
+    aw = a * w.unsqueeze(-2)
+    torch.testing.assert_close(stat, aw @ a.mT, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(c, aw @ y, rtol=1e-12, atol=1e-14)
+
+
+def _lower_factor(m, p, seed):
+    """A well-conditioned lower-triangular factor ``[m, p, p]`` (positive diagonal)."""
+    gen = torch.Generator().manual_seed(100 + seed)
+    low = 0.3 * torch.randn(m, p, p, generator=gen, dtype=F64).tril(-1)
+    return low + torch.diag_embed(torch.rand(m, p, generator=gen, dtype=F64) + 0.8)
 
 
 @pytest.mark.parametrize("num_inputs", [1, 2])
@@ -62,14 +71,16 @@ def test_rbf_statistics_skip_the_points_a_component_does_not_own(num_inputs):
     w[2] = 0.0  # an empty component
     order = _owned_points(w)
     assert order is not None and order.shape == (m, 12)  # 10 own + 2 shared; 30 in all
-    params = (lengthscale, outputscale, z, x, y)
+    chol = _lower_factor(m, p, seed=num_inputs).requires_grad_()
+    params = (lengthscale, outputscale, z, chol, x, y)
 
-    def fused(ls, os_, z, x, y):
-        return rbf_weighted_statistics(ls, os_, z, x, w, y)
+    def fused(ls, os_, z, chol, x, y):
+        return rbf_weighted_statistics(ls, os_, z, chol, x, w, y)
 
-    def plain(ls, os_, z, x, y):
-        kw = om.scaled_rbf(ls, os_, z, x) * w.unsqueeze(-2)
-        return kw @ om.scaled_rbf(ls, os_, z, x).mT, kw @ y
+    def plain(ls, os_, z, chol, x, y):
+        a = torch.linalg.solve_triangular(chol, om.scaled_rbf(ls, os_, z, x), upper=False)
+        aw = a * w.unsqueeze(-2)
+        return aw @ a.mT, aw @ y
 
     assert torch.autograd.gradcheck(fused, params)
     got, want = fused(*params), plain(*params)
@@ -84,54 +95,23 @@ def test_rbf_statistics_skip_the_points_a_component_does_not_own(num_inputs):
         assert _owned_points(w) is None
 
 
-def _spd(m, p, seed):
-    gen = torch.Generator().manual_seed(seed)
-    a = torch.randn(m, p, p, generator=gen, dtype=F64)
-    return a, torch.randn(m, p, 2 * p, generator=gen, dtype=F64)
-
-
 def test_collapsed_core_matches_finite_differences_and_direct_formula():
     m, p, d = 2, 5, 3
-    a, b = _spd(m, p, 0)
-    c = torch.randn(m, p, d, dtype=F64)
+    gen = torch.Generator().manual_seed(0)
+    b = torch.randn(m, p, 2 * p, generator=gen, dtype=F64)
+    c = torch.randn(m, p, d, generator=gen, dtype=F64)
 
-    def core(a, b, c):  # K and S from unconstrained factors, so gradcheck stays in the SPD cone
-        return collapsed_core(a @ a.mT + 0.5 * torch.eye(p, dtype=F64), b @ b.mT, c, 1e-6)
+    def core(b, c):  # S̃ from an unconstrained factor, so gradcheck stays in the PSD cone
+        return collapsed_core(b @ b.mT, c)
 
-    args = tuple(t.clone().requires_grad_() for t in (a, b, c))
+    args = tuple(t.clone().requires_grad_() for t in (b, c))
     assert torch.autograd.gradcheck(core, args)
 
-    k = a @ a.mT + (0.5 + 1e-6) * torch.eye(p, dtype=F64)
     s = b @ b.mT
-    sigma = k + s
-    expected = torch.stack([torch.logdet(sigma).sum() - torch.logdet(k).sum(),
-                            (c * torch.linalg.solve(sigma, c)).sum(),
-                            torch.linalg.solve(k, s).diagonal(dim1=-2, dim2=-1).sum()])
-    torch.testing.assert_close(core(a, b, c), expected, rtol=1e-10, atol=1e-10)
-
-
-def test_whitened_data_core_matches_finite_differences_and_direct_formula():
-    m, p, d = 2, 5, 3
-    a, b = _spd(m, p, 1)
-    c = torch.randn(m, p, d, dtype=F64)
-    mean = torch.randn(m, p, d, dtype=F64)
-    chol_q = torch.randn(m, p, p, dtype=F64).tril()
-
-    def core(a, b, c):
-        return whitened_data_core(a @ a.mT + 0.5 * torch.eye(p, dtype=F64), b @ b.mT, c, mean,
-                                  chol_q, 1e-6)
-
-    args = tuple(t.clone().requires_grad_() for t in (a, b, c))
-    assert torch.autograd.gradcheck(core, args)
-
-    chol = torch.linalg.cholesky(a @ a.mT + (0.5 + 1e-6) * torch.eye(p, dtype=F64))
-    half = torch.linalg.solve_triangular(chol, b @ b.mT, upper=False)
-    s_tilde = torch.linalg.solve_triangular(chol, half.mT, upper=False)
-    c_tilde = torch.linalg.solve_triangular(chol, c, upper=False)
-    expected = torch.stack([
-        -2 * (mean * c_tilde).sum() + (mean * (s_tilde @ mean)).sum(),
-        (chol_q * (s_tilde @ chol_q)).sum() - s_tilde.diagonal(dim1=-2, dim2=-1).sum()])
-    torch.testing.assert_close(core(a, b, c), expected, rtol=1e-10, atol=1e-10)
+    q = torch.eye(p, dtype=F64) + s
+    expected = torch.stack([torch.logdet(q).sum(), (c * torch.linalg.solve(q, c)).sum(),
+                            s.diagonal(dim1=-2, dim2=-1).sum()])
+    torch.testing.assert_close(core(b, c), expected, rtol=1e-10, atol=1e-10)
 
 
 def _trained_state(seed=0):
@@ -211,9 +191,10 @@ def test_subnormal_responsibilities_are_flushed():
     w_zero = w.clone()
     w_zero[:, ::7] = 0.0
     with torch.no_grad():
-        tiny = rbf_weighted_statistics(ls, os_, strategy.inducing_points, model.train_inputs,
+        chol = strategy.kernel_terms(model.train_inputs).chol_uu
+        tiny = rbf_weighted_statistics(ls, os_, strategy.inducing_points, chol, model.train_inputs,
                                        w_tiny, model.train_targets)
-        zero = rbf_weighted_statistics(ls, os_, strategy.inducing_points, model.train_inputs,
+        zero = rbf_weighted_statistics(ls, os_, strategy.inducing_points, chol, model.train_inputs,
                                        w_zero, model.train_targets)
     for a, b in zip(tiny, zero, strict=True):
         assert torch.equal(a, b)
@@ -256,19 +237,66 @@ def test_rbf_statistics_backward_when_one_output_is_unused_and_the_batch_is_smal
     x = torch.randn(n, 1, dtype=F64)
     w = torch.rand(m, n, dtype=F64)
     y = torch.randn(n, d, dtype=F64, requires_grad=True)
+    chol = _lower_factor(m, p, seed=7).requires_grad_()
     pick = 0 if used == "stat" else 1
 
     def loss(*params):
-        return rbf_weighted_statistics(*params[:3], x, w, params[3])[pick].square().sum()
+        return rbf_weighted_statistics(*params[:4], x, w, params[4])[pick].square().sum()
 
     def reference(*params):
-        k = om.scaled_rbf(*params[:3], x)
-        kw = k * w.unsqueeze(-2)
-        return (kw @ k.mT if pick == 0 else kw @ params[3]).square().sum()
+        a = torch.linalg.solve_triangular(params[3], om.scaled_rbf(*params[:3], x), upper=False)
+        aw = a * w.unsqueeze(-2)
+        return (aw @ a.mT if pick == 0 else aw @ params[4]).square().sum()
 
-    params = (lengthscale, outputscale, z, y)
+    params = (lengthscale, outputscale, z, chol, y)
     got = torch.autograd.grad(loss(*params), params, allow_unused=True, materialize_grads=True)
     want = torch.autograd.grad(reference(*params), params, allow_unused=True,
                                materialize_grads=True)
     for a, b in zip(got, want, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def _redundant_inducing_state():
+    """50 inducing inputs on a line with lengthscale 4 (where the README's crossing-lines OMGP
+    ends up after training): K_uu has cond ≈ 1e9 with the jitter."""
+    x, y, _ = cg.datasets.crossing_lines(n=100)
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=50)
+    with torch.no_grad():
+        model.base.gp.covar_module.base_kernel.lengthscale = torch.tensor(4.0, dtype=F64)
+        model.likelihood.noise = torch.tensor(0.03, dtype=F64)
+    model.e_step(max_iters=5)
+    return model
+
+
+def test_bound_and_gradients_are_accurate_with_redundant_inducing_inputs():
+    """A 1e-13 relative change of q(Z) moves the bound by round-off, not by 1e-3, and every
+    hyperparameter's gradient by a small part of itself or by 1e-8 (the inducing inputs' is
+    ≈ 2e-6 here; with the unwhitened statistics it moved by ≈ 5e5 and came out at ≈ 2e5)."""
+    model = _redundant_inducing_state()
+    strategy = model.base.strategy
+    x, y = model.train_inputs, model.train_targets
+    params = model.base.hyperparameters()
+    r = strategy.responsibilities.clone()
+    gen = torch.Generator().manual_seed(0)
+    values, grads = [], []
+    for _ in range(4):
+        with torch.no_grad():
+            strategy.responsibilities.copy_(r * (1 + 1e-13 * torch.rand(r.shape, generator=gen, dtype=F64)))
+        value = strategy.collapsed_bound(x, y, model.likelihood.noise)
+        grads.append(torch.autograd.grad(value, params))
+        values.append(float(value))
+    assert max(values) - min(values) < 1e-9 * abs(values[0])
+    for per_param in zip(*grads, strict=True):
+        stacked = torch.stack(per_param)
+        spread = (stacked.max(0).values - stacked.min(0).values).norm()
+        assert spread <= 1e-4 * stacked[0].norm() + 1e-8, (spread, stacked[0].norm())
+
+
+def test_e_step_is_monotone_and_agrees_with_the_m_step_bound_with_redundant_inducing_inputs():
+    model = _redundant_inducing_state()
+    strategy, noise = model.base.strategy, model.likelihood.noise
+    bounds = torch.tensor(model.e_step(max_iters=30, tol=0.0), dtype=F64)
+    assert (bounds.diff() >= -1e-10 * bounds[-1].abs()).all(), bounds.diff().min()
+    with torch.no_grad():
+        m_step = float(strategy.collapsed_bound(model.train_inputs, model.train_targets, noise))
+    assert m_step == pytest.approx(float(bounds[-1]), rel=1e-10)
