@@ -23,6 +23,7 @@ from ..evaluation import (
     action_latency,
     chi2_test,
     mean_and_spread,
+    provenance,
     train_policy,
     wilson_interval,
     with_model_options,
@@ -136,7 +137,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/ball
                 _figures(out, spec.name, model, states, actions, evaluation)
     summary = _summarise(specs, runs)
     report = {"preset": preset, "seeds": seeds, "rnode": rnode, "mixing": mixing, "runs": rows, "summary": summary,
-              "specs": [asdict(s) for s in specs]}
+              "specs": [asdict(s) for s in specs], "provenance": provenance()}
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(report, f, indent=2, default=str)
     with open(os.path.join(out, "results.csv"), "w", newline="") as f:

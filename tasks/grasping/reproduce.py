@@ -75,6 +75,7 @@ from ..evaluation import (
     action_latency,
     chi2_test,
     mean_and_spread,
+    provenance,
     wilson_interval,
     with_model_options,
 )
@@ -476,7 +477,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),
               "wall_seconds": time.perf_counter() - start, "runs": rows, "summary": summary,
-              "paper_table": PAPER_TABLE, "specs": [asdict(s) for s in specs]}
+              "paper_table": PAPER_TABLE, "specs": [asdict(s) for s in specs],
+              "provenance": provenance()}
     _write_outputs(out, report, results)
     if figures:
         seed0 = [(r["run"]["model"], r["figure"]) for r in results if r["run"]["seed"] == 0]

@@ -76,7 +76,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
-from ..evaluation import ModelSpec, mean_and_spread, train_policy
+from ..evaluation import ModelSpec, mean_and_spread, provenance, train_policy
 from ..evaluation.parallel import CONTEXTS, ray_handle, run_jobs
 from .condition import ENCODINGS, RemainingObjectsCondition
 from .dataset import dataset_settings, make_dataset, save_dataset
@@ -263,7 +263,7 @@ def run_cell(cell: Cell) -> dict:
                                             "condition": RemainingObjectsCondition(cell.encoding)})
     row = {"model": cell.model, "num_modes": cell.num_modes, "depth": cell.depth, "tol": cell.tol,
            "training": cell.training, "seed": cell.seed, "encoding": cell.encoding,
-           "error": None}
+           "error": None, "provenance": provenance()}
     nan = float("nan")
     # CPU seconds of the earlier, interrupted part of a resumed training (its model
     # construction, a fraction of a second, is not counted)
@@ -731,7 +731,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         "seed": seed, "demonstrations": int(len(states)),
         "expert_score": float(np.mean(info["scores"])), "runner": runner,
         "workers": workers, "wall_seconds": wall, "cells": rows, "summary": summary,
-        "table2": t2, "targets": targets, "figures": paths,
+        "table2": t2, "targets": targets, "figures": paths, "provenance": provenance(),
     }
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(_jsonable(report), f, indent=1)

@@ -4,6 +4,7 @@ import json
 import os
 
 import pytest
+import torch
 
 from tasks.ball_shooting.reproduce import PRESETS, format_table, reproduce
 from tasks.cli import build_parser, main
@@ -22,6 +23,7 @@ def test_tiny_pipeline_writes_table_json_csv_and_figures(tmp_path):
             assert 0 <= s["p_vs_cgp_flow"] <= 1
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["preset"] == "tiny" and len(saved["runs"]) == 2 * len(names)
+    assert saved["provenance"]["torch"] == torch.__version__
     lines = (tmp_path / "results.csv").read_text().strip().splitlines()
     assert len(lines) == 1 + 2 * len(names)
     pngs = sorted(p.name for p in tmp_path.glob("policy_*.png"))

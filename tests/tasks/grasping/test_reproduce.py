@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import cgp_gpytorch as cg
 from tasks.grasping.expert import num_modes
 from tasks.grasping.reproduce import (
     FIGURE_STATE,
@@ -43,6 +44,7 @@ def test_tiny_pipeline_writes_json_csv_and_figure(tmp_path):
     assert runs[REFERENCE_MODEL]["batch_size"] == 32
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["preset"] == "tiny" and len(saved["runs"]) == len(names)
+    assert saved["provenance"]["cgp_gpytorch"] == cg.__version__
     assert os.path.basename(saved["figure"]) == "fig14_grasps.png"
     with open(tmp_path / "results.csv") as f:
         rows = list(csv.DictReader(f))

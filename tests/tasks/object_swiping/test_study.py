@@ -8,6 +8,7 @@ import os
 import numpy as np
 import pytest
 
+import cgp_gpytorch as cg
 from tasks.evaluation.parallel import run_jobs
 from tasks.object_swiping.study import (
     PRESETS,
@@ -80,6 +81,8 @@ def test_tiny_study_writes_csv_json_and_figures(tiny_run):
         assert np.asarray(r["fig_actions"]).shape == (cfg.fig_samples, 2)
     saved = json.loads((out / "results.json").read_text())
     assert saved["preset"] == "tiny" and len(saved["cells"]) == n_cells
+    assert saved["provenance"]["cgp_gpytorch"] == cg.__version__
+    assert {c["provenance"]["git_commit"] for c in saved["cells"]} == {saved["provenance"]["git_commit"]}
     assert saved["demonstrations"] == 5 * cfg.demonstrations
     with open(out / "cells.csv") as f:
         assert len(list(csv.DictReader(f))) == n_cells
