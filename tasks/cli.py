@@ -67,6 +67,7 @@ def _reproduce(args) -> int:
                            minibatch_bound=args.minibatch_bound,
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
                            flow_modes=args.modes, flow_noise_std=args.flow_noise_std,
+                           trace=args.trace,
                            progress=not args.quiet,
                            figures=not args.no_figures, resume=args.resume)
         return 0
@@ -120,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "or uncollapsed")
     shared.add_argument("--flow-noise-std", type=float, default=None,
                         help="grasping: initial noise σ of the CGP-Flow base (paper preset 0.1)")
+    shared.add_argument("--trace", default=None, choices=["auto", "exact", "hutchinson"],
+                        help="grasping: the flow models' trace estimator in training solves "
+                             "(default: auto, exact for D <= 4)")
     shared.add_argument("--full-batch-rounds", type=int, default=None,
                         help="grasping: the last K EM rounds of the mini-batched models take "
                              "full-batch M-steps (default 0)")

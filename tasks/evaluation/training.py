@@ -35,19 +35,25 @@ class ModelSpec:
             raise ValueError(f"`kind` must be one of {sorted(MODEL_CLASSES)}, got {self.kind!r}.")
 
 
-def with_model_options(specs, *, rnode: float | None = None, mixing: str | None = None) -> list[ModelSpec]:
+def with_model_options(specs, *, rnode: float | None = None, mixing: str | None = None,
+                       trace: str | None = None) -> list[ModelSpec]:
     """``specs`` with command-line model options added to the constructor arguments that take
-    them: ``rnode`` (λ >= 0) for the flow models, ``mixing`` (``"constant"``/``"state"``) for the
-    OMGP-based models. ``None`` leaves a spec as it is."""
+    them: ``rnode`` (λ >= 0) and ``trace`` (``"auto"``/``"exact"``/``"hutchinson"``, the
+    log-determinant's trace in training solves) for the flow models, ``mixing``
+    (``"constant"``/``"state"``) for the OMGP-based models. ``None`` leaves a spec as it is."""
     if rnode is not None and (isinstance(rnode, bool) or not isinstance(rnode, (int, float)) or rnode < 0):
         raise ValueError(f"`rnode` must be None or a float >= 0, got {rnode!r}.")
     if mixing is not None and mixing not in ("constant", "state"):
         raise ValueError(f"`mixing` must be None, 'constant' or 'state', got {mixing!r}.")
+    if trace is not None and trace not in ("auto", "exact", "hutchinson"):
+        raise ValueError(f"`trace` must be None, 'auto', 'exact' or 'hutchinson', got {trace!r}.")
     out = []
     for spec in specs:
         extra = {}
         if rnode is not None and spec.kind in ("NGGP", "CGP-Flow"):
             extra["rnode"] = float(rnode)
+        if trace is not None and spec.kind in ("NGGP", "CGP-Flow"):
+            extra["trace"] = trace
         if mixing is not None and spec.kind in ("OMGP", "CGP-Flow"):
             extra["mixing"] = mixing
         out.append(ModelSpec(spec.name, spec.kind, {**spec.model_kwargs, **extra}, spec.fit_kwargs)

@@ -191,7 +191,7 @@ def _check_count(name: str, value, minimum: int = 1) -> int:
 
 def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=None,
                   m_steps=None, lr_decay=None, full_batch_rounds=None,
-                  flow_modes=None, flow_noise_std=None) -> list[ModelSpec]:
+                  flow_modes=None, flow_noise_std=None, trace=None) -> list[ModelSpec]:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     specs = list(PRESETS[preset]["models"])
@@ -225,7 +225,7 @@ def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=No
     if full_batch_rounds is not None:
         full_batch_rounds = _check_count("full_batch_rounds", full_batch_rounds, minimum=0)
         specs = [_with_full_batch_rounds(s, full_batch_rounds) for s in specs]
-    return with_model_options(specs, rnode=rnode, mixing=mixing)
+    return with_model_options(specs, rnode=rnode, mixing=mixing, trace=trace)
 
 
 def _with_flow_modes(specs: list[ModelSpec], modes) -> list[ModelSpec]:
@@ -379,7 +379,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               rounds: int | None = None, m_steps: int | None = None,
               lr_decay: float | None = None,
               minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
-              flow_modes=None, flow_noise_std: float | None = None, workers: int = 0,
+              flow_modes=None, flow_noise_std: float | None = None, trace: str | None = None,
+              workers: int = 0,
               progress: bool = True,
               figures: bool = True, resume: bool = False) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
@@ -419,6 +420,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         preset's CGP-Flow (M = 3) with another ``num_modes``; ``models`` then picks among them.
     :param flow_noise_std: the CGP-Flow base's initial noise σ (``None``: the preset's; paper
         0.1, the OMGPs' 0.02).
+    :param trace: the flow models' trace estimator in training solves (``"exact"``,
+        ``"hutchinson"``; ``None``: the library's ``"auto"``, exact for this 4-D action).
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
@@ -427,7 +430,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :returns: the report written to ``results.json``.
     """
     specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay,
-                          full_batch_rounds, flow_modes, flow_noise_std)
+                          full_batch_rounds, flow_modes, flow_noise_std, trace)
     if minibatch_bound is None:  # the preset's, else the library's
         minibatch_bound = PRESETS[preset].get("minibatch_bound", cg.settings.minibatch_bound.default)
     minibatch_bound = cg.settings.minibatch_bound.check(minibatch_bound)  # before any training
@@ -472,7 +475,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               "mixing": mixing, "rounds": rounds, "m_steps": m_steps, "lr_decay": lr_decay,
               "minibatch_bound": minibatch_bound, "full_batch_rounds": full_batch_rounds,
               "flow_modes": None if flow_modes is None else [int(m) for m in flow_modes],
-              "flow_noise_std": flow_noise_std,
+              "flow_noise_std": flow_noise_std, "trace": trace,
               "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),

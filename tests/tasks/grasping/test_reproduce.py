@@ -322,3 +322,17 @@ def test_flow_noise_std_reaches_the_flows_only():
         "CGP-Flow (M=3)": 0.05}
     with pytest.raises(ValueError, match="flow_noise_std"):
         _select_specs("paper", None, None, None, flow_noise_std=0.0)
+
+
+def test_trace_reaches_the_flow_models_only_and_is_checked():
+    from tasks.cli import build_parser
+    from tasks.grasping.reproduce import _select_specs
+
+    specs = _select_specs("paper", None, None, None, trace="hutchinson")
+    assert {s.name: s.model_kwargs.get("trace") for s in specs} == {
+        "OMGP (M=3)": None, "OMGP (M=4)": None, "NGGP": "hutchinson",
+        "CGP-Flow (M=2)": "hutchinson", "CGP-Flow (M=3)": "hutchinson"}
+    with pytest.raises(ValueError, match="trace"):
+        _select_specs("paper", None, None, None, trace="brute")
+    args = build_parser().parse_args(["reproduce", "grasping", "--trace", "hutchinson"])
+    assert args.trace == "hutchinson"
