@@ -229,7 +229,8 @@ def _collapsed_from_pieces(log_det_q: torch.Tensor, quad: torch.Tensor, b_lambda
 
 
 def collapsed_bound(weighted_cov: torch.Tensor, weighted_targets: torch.Tensor,
-                    k_ff_diag: torch.Tensor, responsibilities: torch.Tensor, mixing_weights: torch.Tensor, y: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+                    k_ff_diag: torch.Tensor, responsibilities: torch.Tensor,
+                    mixing_weights: torch.Tensor, y: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
     r"""The collapsed sparse OMGP bound :math:`J^*` (a scalar); see the module docstring.
 
     Takes the whitened statistics of :func:`weighted_statistics` (``weighted_cov`` =
@@ -255,8 +256,9 @@ def whitened_collapsed_bound(kt: KernelTerms, pt: PosteriorTerms, responsibiliti
 
 
 def uncollapsed_data_term(weighted_cov: torch.Tensor, weighted_targets: torch.Tensor,
-                          k_ff_diag: torch.Tensor, responsibilities: torch.Tensor, y: torch.Tensor, noise: torch.Tensor,
-                          whitened_mean: torch.Tensor, whitened_chol: torch.Tensor) -> torch.Tensor:
+                          k_ff_diag: torch.Tensor, responsibilities: torch.Tensor, y: torch.Tensor,
+                          noise: torch.Tensor, whitened_mean: torch.Tensor,
+                          whitened_chol: torch.Tensor) -> torch.Tensor:
     r""":math:`\sum_{nm} r_{nm}\,\mathbb E_{q(f^{(m)}_n)}\log\mathcal N(\mathbf y_n\mid\mathbf f^{(m)}_n,
     \sigma^2\mathbf I)` (a scalar) for a fixed whitened q(f̄) (mean ``[M, P, D]``, covariance
     Cholesky ``[M, P, P]``), from the whitened statistics of :func:`weighted_statistics`.
