@@ -284,7 +284,7 @@ def test_bound_and_gradients_are_accurate_with_redundant_inducing_inputs():
             strategy.responsibilities.copy_(r * (1 + 1e-13 * torch.rand(r.shape, generator=gen, dtype=F64)))
         value = strategy.collapsed_bound(x, y, model.likelihood.noise)
         grads.append(torch.autograd.grad(value, params))
-        values.append(float(value))
+        values.append(float(value.detach()))
     assert max(values) - min(values) < 1e-9 * abs(values[0])
     for per_param in zip(*grads, strict=True):
         stacked = torch.stack(per_param)

@@ -161,8 +161,8 @@ def test_empty_component_contributes_nothing():
     for noise in (1e-1, 1e-3, 1e-5):
         one.likelihood.noise = noise
         two.likelihood.noise = noise
-        expected = float(one.objective()) + 30 * math.log(0.9)
-        assert float(two.objective()) == pytest.approx(expected, rel=1e-9)
+        expected = float(one.objective().detach()) + 30 * math.log(0.9)
+        assert float(two.objective().detach()) == pytest.approx(expected, rel=1e-9)
 
 
 def test_learned_noise_stays_finite_and_sensible(lines):
