@@ -19,6 +19,8 @@ Run from the repository root::
    three tasks' shapes (ball shooting N = 100, D = 1, 3x256, tol 1e-5; grasping mini-batch
    N = 256, D = 4, 2x180, tol 1e-5; object swiping N = 250, D = 2, 3x8 with a 5-D condition,
    tol 1e-4), the two alternating, medians.
+5. The exact trace against Hutchinson's estimator (one Rademacher probe per solve), both fused,
+   at the two multi-dimensional shapes of section 4: a training solve + backward.
 
 Section 2's library variant solves with fused evaluations, the other two per operation (their
 replacement trace is only seen by that path).
@@ -279,17 +281,43 @@ def bench_fused(repeats: int) -> None:
               f"({plain / fused:4.2f}x, NFE {flow.nfe_forward} + {flow.nfe_backward})")
 
 
+def bench_trace_estimators(repeats: int) -> None:
+    print(f"== 5. exact trace vs Hutchinson (one Rademacher probe per solve), fused, training "
+          f"solve + backward, {repeats} alternating repeats")
+    for name, n, dim, cdim, hidden, tol in TASK_SHAPES:
+        if dim < 2:  # one dimension: the exact trace is the only column
+            continue
+        flows = {}
+        for trace in ("exact", "hutchinson"):
+            torch.manual_seed(0)
+            flows[trace] = ConditionalODEFlow(dim, cdim, hidden, "silu", rtol=tol, atol=tol, trace=trace)
+            flows[trace].dynamics.layers[-1].linear.reset_parameters()  # non-trivial dynamics
+        flows["hutchinson"].load_state_dict(flows["exact"].state_dict())
+        y, c = torch.randn(n, dim), torch.randn(n, cdim)
+        times = {k: [] for k in flows}
+        for flow in flows.values():
+            _timed_solve(flow, y, c, True)  # warm-up
+        for _ in range(repeats):
+            for trace, flow in flows.items():
+                times[trace].append(_timed_solve(flow, y, c, True))
+        exact, hutch = (1e3 * statistics.median(times[k]) for k in ("exact", "hutchinson"))
+        nfe = {k: f"{f.nfe_forward} + {f.nfe_backward}" for k, f in flows.items()}
+        print(f"  {name:15s} exact {exact:7.1f} ms (NFE {nfe['exact']})  Hutchinson {hutch:7.1f} ms "
+              f"(NFE {nfe['hutchinson']})  ({exact / hutch:4.2f}x)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--train-steps", type=int, default=150)
-    parser.add_argument("--only", type=int, nargs="*", default=None, help="sections to run (1 2 3 4)")
+    parser.add_argument("--only", type=int, nargs="*", default=None, help="sections to run (1 2 3 4 5)")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float32, CPU")
     sections = {1: lambda: bench_solves(args.repeats, args.train_steps),
                 2: lambda: bench_trace(args.repeats),
                 3: lambda: bench_integrators(args.repeats, args.train_steps),
-                4: lambda: bench_fused(args.repeats)}
+                4: lambda: bench_fused(args.repeats),
+                5: lambda: bench_trace_estimators(args.repeats)}
     for number, run in sections.items():
         if args.only is None or number in args.only:
             run()
