@@ -58,11 +58,18 @@ def _reproduce(args) -> int:
 
         return run_from_args(args)
     if args.task == "grasping":
+        from tasks.grasping.reproduce import estimate_training_time
         from tasks.grasping.reproduce import reproduce as reproduce_grasping
 
+        if args.estimate:
+            est = estimate_training_time(args.preset, models=args.models,
+                                         batch_size=args.batch_size, progress=not args.quiet)
+            total = sum(e["estimated_seconds"] for e in est.values())
+            print(f"estimated training time of the {args.preset} preset: {total / 60:.1f} min")
+            return 0
         reproduce_grasping(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
                            batch_size=args.batch_size, executions=args.executions,
-                           rnode=args.rnode, mixing=args.mixing, rounds=args.rounds,
+                           scaling=args.scaling, rnode=args.rnode, mixing=args.mixing, rounds=args.rounds,
                            m_steps=args.m_steps, lr_decay=args.lr_decay,
                            minibatch_bound=args.minibatch_bound,
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
@@ -124,6 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--trace", default=None, choices=["auto", "exact", "hutchinson"],
                         help="grasping: the flow models' trace estimator in training solves "
                              "(default: auto, exact for D <= 4)")
+    shared.add_argument("--scaling", default=None, choices=["task", "standardize"],
+                        help="grasping: the units the models learn in (default: the preset's, task)")
+    shared.add_argument("--estimate", action="store_true",
+                        help="grasping: only extrapolate the preset's training times from a few "
+                             "timed steps")
     shared.add_argument("--full-batch-rounds", type=int, default=None,
                         help="grasping: the last K EM rounds of the mini-batched models take "
                              "full-batch M-steps (default 0)")

@@ -716,38 +716,13 @@ def estimate_training_time(preset: str = "paper", *, models: list[str] | None = 
 
 # ------------------------------------------------------------------------------ command line
 def main(argv: list[str] | None = None) -> int:
-    """``python -m tasks.grasping.reproduce`` (the same options as
-    ``cgp-flows reproduce grasping``)."""
-    import argparse
+    """``python -m tasks.grasping.reproduce ARGS`` is ``cgp-flows reproduce grasping ARGS``
+    (:mod:`tasks.cli`: every option, ``--estimate`` for the extrapolated training times)."""
+    import sys
 
-    ap = argparse.ArgumentParser(prog="python -m tasks.grasping.reproduce",
-                                 description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
-    ap.add_argument("--seeds", type=int, default=1)
-    ap.add_argument("--out", default="results/grasping")
-    ap.add_argument("--models", nargs="+", default=None,
-                    help="names or kinds, e.g. --models OMGP 'CGP-Flow (M=3)'")
-    ap.add_argument("--batch-size", type=int, default=None,
-                    help="mini-batch size of the OMGP/CGP-Flow M-steps; 0 = full batch")
-    ap.add_argument("--executions", type=int, default=None)
-    ap.add_argument("--scaling", default=None, choices=SCALINGS)
-    ap.add_argument("--rnode", type=float, default=None)
-    ap.add_argument("--workers", type=int, default=0, help="training processes (0 = serial)")
-    ap.add_argument("--estimate", action="store_true",
-                    help="only extrapolate the preset's training times from a few timed steps")
-    ap.add_argument("--quiet", action="store_true")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(1)
-    if args.estimate:
-        est = estimate_training_time(args.preset, models=args.models, batch_size=args.batch_size,
-                                     progress=not args.quiet)
-        total = sum(e["estimated_seconds"] for e in est.values())
-        print(f"estimated training time of the {args.preset} preset: {total / 60:.1f} min")
-        return 0
-    reproduce(args.preset, seeds=args.seeds, out=args.out, models=args.models,
-              batch_size=args.batch_size, executions=args.executions, scaling=args.scaling,
-              rnode=args.rnode, workers=args.workers, progress=not args.quiet)
-    return 0
+    from tasks.cli import main as cli_main
+
+    return cli_main(["reproduce", "grasping", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

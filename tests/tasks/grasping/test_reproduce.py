@@ -336,3 +336,31 @@ def test_trace_reaches_the_flow_models_only_and_is_checked():
         _select_specs("paper", None, None, None, trace="brute")
     args = build_parser().parse_args(["reproduce", "grasping", "--trace", "hutchinson"])
     assert args.trace == "hutchinson"
+
+
+def test_module_entry_point_is_the_cli_with_scaling_and_estimate(monkeypatch):
+    import tasks.cli as cli
+    import tasks.grasping.reproduce as rep
+
+    seen = {}
+    monkeypatch.setattr(cli, "_reproduce", lambda args: seen.update(vars(args)) or 0)
+    assert rep.main(["--preset", "tiny", "--scaling", "standardize", "--estimate",
+                     "--trace", "exact"]) == 0
+    assert seen["task"] == "grasping" and seen["preset"] == "tiny"
+    assert seen["scaling"] == "standardize" and seen["estimate"] and seen["trace"] == "exact"
+
+
+def test_cli_estimate_prints_the_extrapolated_time(monkeypatch, capsys):
+    import tasks.grasping.reproduce as rep
+    from tasks.cli import main
+
+    calls = []
+
+    def fake(preset, **kwargs):
+        calls.append((preset, kwargs))
+        return {"OMGP (M=3)": {"estimated_seconds": 90.0}, "NGGP": {"estimated_seconds": 30.0}}
+
+    monkeypatch.setattr(rep, "estimate_training_time", fake)
+    assert main(["reproduce", "grasping", "--preset", "paper", "--estimate", "--quiet"]) == 0
+    assert calls == [("paper", {"models": None, "batch_size": None, "progress": False})]
+    assert "estimated training time of the paper preset: 2.0 min" in capsys.readouterr().out
