@@ -80,7 +80,11 @@ class ConditionalODEFlow(nn.Module):
     :param rtol: relative tolerance of adaptive solvers (paper: 1e-5).
     :param atol: absolute tolerance of adaptive solvers (paper: 1e-5).
     :param trace: ``"auto"`` (exact for :math:`D \\le 4`, Hutchinson above), ``"exact"`` or
-        ``"hutchinson"``; :class:`cgp_gpytorch.settings.trace_estimator` overrides it.
+        ``"hutchinson"``; :class:`cgp_gpytorch.settings.trace_estimator` overrides it. The exact
+        trace carries D tangent columns through the net, Hutchinson's one probe (noise-free
+        against unbiased): for a wide net at D = 4 Hutchinson's training solve is ≈ 1.9× faster
+        (2 × 180, ``python -m tasks.benchmarks.flows_bench --only 5``), for a small one the
+        two cost the same (3 × 8 at D = 2: per-operation overhead dominates).
     :param adjoint: use ``torchdiffeq.odeint_adjoint`` (constant memory; measured 1.5-2.8x slower
         here, hence off) instead of backprop through the solver.
     :param regularization: ``None`` or an :class:`RNODE`.
