@@ -153,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     swipe.add_argument("--depths", type=int, nargs="+", default=None)
     swipe.add_argument("--episodes", type=int, default=None, help="evaluation episodes per training")
     swipe.add_argument("--no-nggp", action="store_true")
+    swipe.add_argument("--report", action="store_true",
+                       help="object-swiping: train nothing; summarise the trainings of the grid "
+                            "that --out/cells.jsonl already holds (also while a run is going)")
     swipe.add_argument("--data-seed", type=int, default=0)
     swipe.add_argument("--seed", type=int, default=0)
     swipe.add_argument("--no-figures", action="store_true", help="also grasping's")

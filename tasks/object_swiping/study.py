@@ -594,7 +594,15 @@ def _finished_rows(path: str, header: dict) -> dict[str, dict]:
     if not os.path.exists(path):
         return {}
     with open(path) as f:
-        lines = [json.loads(line) for line in f if line.strip()]
+        text = [line for line in f if line.strip()]
+    lines = []
+    for i, line in enumerate(text):
+        try:
+            lines.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i < len(text) - 1:
+                raise
+            # the last row being appended by a running call (or cut off when one was killed)
     stored = lines[0].get("header", {}) if lines else {}
     if stored != header:
         differ = sorted(k for k in header.keys() | stored.keys() if stored.get(k) != header.get(k))
@@ -616,7 +624,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
               context: str = "spawn", encoding: str = "mask", modes=None, tolerances=None,
               depths=None, episodes: int | None = None, nggp: bool | None = None,
               data_seed: int = 0, seed: int = 0, progress: bool = True,
-              figures: bool = True, resume: bool = False) -> dict:
+              figures: bool = True, resume: bool = False, train: bool = True) -> dict:
     """Run the object-swiping study and write its results under ``out``.
 
     :param preset: ``"quick"``, ``"paper"`` or ``"tiny"`` (see :data:`PRESETS`).
@@ -645,6 +653,9 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         The grid may grow between calls (more ``modes``, ``tolerances``, ``depths``,
         ``trainings``, or NGGP added: :data:`GRID_SETTINGS`); a ``cells.jsonl`` written with
         other training settings (schedule, episodes, encoding, seeds, ...) is refused.
+    :param train: ``False`` trains nothing: the outputs summarise the grid's trainings that
+        ``cells.jsonl`` under ``out`` already holds (e.g. while another call is still running
+        the grid; ``cells.jsonl`` is only read).
     :returns: the report written to ``results.json`` (as a dict).
     :raises ValueError: a bad argument, named in the message.
     """
@@ -696,10 +707,18 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     training_settings = {k: v for k, v in asdict(cfg).items() if k not in GRID_SETTINGS}
     header = _jsonable({"preset": preset, "settings": training_settings, "encoding": encoding,
                         "data_seed": int(data_seed), "seed": int(seed)})
-    finished = _finished_rows(log, header) if resume else {}
-    if not finished:
+    if not isinstance(train, bool):
+        raise ValueError(f"`train` must be a bool, got {train!r}.")
+    finished = _finished_rows(log, header) if resume or not train else {}
+    if not train:
+        cells = [c for c in cells if _cell_id(c) in finished]
+        if not cells:
+            raise ValueError(f"`train=False`: {log} holds no finished training of this grid.")
+    else:  # a fresh log, or the finished rows again (without a row cut off by a kill)
         with open(log, "w") as f:
             f.write(json.dumps({"header": header}) + "\n")
+            for row in finished.values():
+                f.write(json.dumps(row, default=_numpy_item) + "\n")
     todo = [c for c in cells if _cell_id(c) not in finished]
 
     def record(index: int, row: dict) -> None:
@@ -751,7 +770,8 @@ def run_from_args(args) -> int:
     """Entry point for ``cgp-flows reproduce object-swiping``: calls :func:`reproduce` with the
     attributes of an ``argparse.Namespace`` (any of ``preset``, ``out``, ``trainings``,
     ``workers``, ``ray``, ``context``, ``encoding``, ``modes``, ``tolerances``, ``depths``,
-    ``episodes``, ``no_nggp``, ``data_seed``, ``seed``, ``quiet``, ``no_figures``; missing ones
+    ``episodes``, ``no_nggp``, ``data_seed``, ``seed``, ``quiet``, ``no_figures``, ``resume``,
+    ``report``; missing ones
     take the defaults)."""
     get = lambda name, default=None: getattr(args, name, default)  # noqa: E731
     reproduce(get("preset", "quick"), out=get("out") or "results/object_swiping",
@@ -761,5 +781,5 @@ def run_from_args(args) -> int:
               episodes=get("episodes"), nggp=False if get("no_nggp", False) else None,
               data_seed=get("data_seed") or 0, seed=get("seed") or 0,
               progress=not get("quiet", False), figures=not get("no_figures", False),
-              resume=get("resume", False))
+              resume=get("resume", False), train=not get("report", False))
     return 0

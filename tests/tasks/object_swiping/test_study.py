@@ -257,6 +257,32 @@ def test_resume_continues_a_training_killed_mid_round(tiny_run, tmp_path, monkey
     assert all(r["train_cpu_seconds"] > 0 for r in resumed["cells"])
 
 
+def test_report_summarises_the_finished_trainings_without_training(tiny_run, tmp_path, monkeypatch):
+    """``train=False`` on a grid half done (its last row cut off mid-write, as by a kill or a
+    running call): the finished trainings are summarised, nothing trains, cells.jsonl is only
+    read; a resumed run drops the cut-off row and finishes the grid."""
+    import tasks.object_swiping.study as study
+
+    full_out, report = tiny_run
+    lines = (full_out / "cells.jsonl").read_text().splitlines()
+    log = tmp_path / "cells.jsonl"
+    log.write_text("\n".join(lines[:2]) + "\n" + lines[2][:40])  # one row and a partial second
+    before = log.read_text()
+    monkeypatch.setattr(study, "run_cell", lambda cell: pytest.fail("trained"))
+    partial = reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False,
+                        train=False, trainings=2)  # a larger grid: only what is finished
+    assert log.read_text() == before
+    assert _numbers(partial["cells"]) == _numbers(report["cells"][:1])
+    assert (tmp_path / "results.json").exists() and (tmp_path / "table2.csv").exists()
+    with pytest.raises(ValueError, match="no finished training"):
+        reproduce("tiny", out=str(tmp_path / "empty"), workers=0, progress=False, train=False)
+    monkeypatch.undo()
+    resumed = reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False,
+                        resume=True)
+    assert _numbers(resumed["cells"]) == _numbers(report["cells"])
+    assert len(log.read_text().splitlines()) == 1 + len(report["cells"])
+
+
 def test_cli_carries_resume(tmp_path, monkeypatch):
     import tasks.object_swiping.study as study
     from tasks.cli import main
@@ -264,6 +290,8 @@ def test_cli_carries_resume(tmp_path, monkeypatch):
     seen = {}
     monkeypatch.setattr(study, "reproduce", lambda *a, **k: seen.update(k) or {})
     assert main(["reproduce", "object-swiping", "--preset", "tiny", "--resume", "--out", str(tmp_path)]) == 0
-    assert seen["resume"] is True
+    assert seen["resume"] is True and seen["train"] is True
+    assert main(["reproduce", "object-swiping", "--report", "--out", str(tmp_path)]) == 0
+    assert seen["train"] is False
     with pytest.raises(SystemExit, match="no --resume"):
         main(["reproduce", "ball-shooting", "--preset", "tiny", "--resume", "--out", str(tmp_path)])
