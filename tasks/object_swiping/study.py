@@ -368,13 +368,14 @@ def table2(summary: list[dict], column: str = "train_cpu_seconds") -> list[dict]
         workers share cores) or ``"train_seconds"`` (wall time).
     """
     modes = sorted({s["num_modes"] for s in summary if s["model"] == "CGP-Flow"})
+    any_nggp = any(s["model"] == "NGGP" for s in summary)
     rows = []
     for depth in sorted({s["depth"] for s in summary}):
         for tol in sorted({s["tol"] for s in summary}, reverse=True):
             row = {"depth": depth, "tol": tol}
             ng = _lookup(summary, "NGGP", None, depth, tol)
-            if ng is not None:
-                row["NGGP"] = ng.get(column, float("nan"))
+            if any_nggp:  # the same columns in every row, whatever a partial grid holds
+                row["NGGP"] = ng.get(column, float("nan")) if ng else float("nan")
             for m in modes:
                 s = _lookup(summary, "CGP-Flow", m, depth, tol)
                 row[f"M={m}"] = s.get(column, float("nan")) if s else float("nan")
@@ -743,7 +744,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         _write_csv(os.path.join(out, "summary.csv"), summary, list(summary[0]))
     if t2:
         _write_csv(os.path.join(out, "table2.csv"), t2, list(t2[0]))
-    runner = ("ray" if ray is not None else
+    runner = ("none (a report of finished trainings)" if not train else
+              "ray" if ray is not None else
               "serial" if workers == 0 or len(cells) <= 1 else f"{context} processes")
     report = {
         "preset": preset, "settings": asdict(cfg), "encoding": encoding, "data_seed": data_seed,

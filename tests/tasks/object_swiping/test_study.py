@@ -128,6 +128,12 @@ def test_summary_spread_and_table2_from_rows():
     assert ng["failed"] == 1 and math.isnan(ng["score_mean"])
     t2 = table2(summary)
     assert t2[0]["M=3"] == 2.0 and math.isnan(t2[0]["NGGP"])
+    # a partial grid: NGGP only at a later (depth, tol); every row still has its column
+    partial = summarise([dict(rows[0], tol=1e-3), dict(rows[1], tol=1e-3),
+                         dict(rows[0], model="NGGP", num_modes=None, tol=1e-2)])
+    t2 = table2(partial)
+    assert [set(r) for r in t2] == [{"depth", "tol", "NGGP", "M=3"}] * 2
+    assert "NGGP" in format_table2(t2).splitlines()[0]
 
 
 def test_evaluate_policy_scores_a_perfect_policy():
