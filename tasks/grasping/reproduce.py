@@ -39,6 +39,9 @@ choice is marked *:
   jitter up to the spread of the legs).  The paper's σ values are in the units of its own
   (unstated) scaling; ``flow_noise_std`` starts the CGP-Flow base elsewhere (seed 0, 400
   executions, CGP-Flow M = 3: σ = 0.02 → 37.8 %, the preset's 0.1 → 82.8 %, 0.2 → 90.0 %).
+* the flows train with the exact trace (the library's choice for D ≤ 4); ``trace="hutchinson"``
+  is 1.9× faster per solve at this 2 × 180 net and, with σ = 0.2, as successful (two seeds,
+  800 executions: 89.6 % against 89.5 %, in 911 / 917 against 1587 / 1531 CPU s of training).
 
 ``quick`` (≈ 7 min on a shared 2-core CPU): the same models with a 2 × 64 cCNF at tolerance 1e-3;
 OMGPs 5 × 100 steps at lr 1e-2; CGP-Flows 12 × 100 steps at lr 5e-3 starting from the OMGP's
