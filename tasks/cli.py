@@ -69,7 +69,8 @@ def _reproduce(args) -> int:
             return 0
         reproduce_grasping(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
                            batch_size=args.batch_size, executions=args.executions,
-                           scaling=args.scaling, rnode=args.rnode, mixing=args.mixing, rounds=args.rounds,
+                           scaling=args.scaling, rnode=args.rnode, mixing=args.mixing,
+                           rounds=args.rounds,
                            m_steps=args.m_steps, lr_decay=args.lr_decay,
                            minibatch_bound=args.minibatch_bound,
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,

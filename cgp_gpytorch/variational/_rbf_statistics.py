@@ -131,7 +131,8 @@ class _RBFWeightedStatistics(torch.autograd.Function):
         chol_inv = torch.linalg.solve_triangular(
             chol, torch.eye(p, dtype=z.dtype, device=z.device).expand_as(chol), upper=False)
         torch.matmul(chol_inv, k, out=a_aug[:, :p])
-        aw = a_aug[:, :p] * flush_negligible(weights).unsqueeze(-2)  # [M, P, N]
+        weights = flush_negligible(weights)
+        aw = a_aug[:, :p] * weights.unsqueeze(-2)  # [M, P, N]
         sc = aw @ a_aug.mT  # [M, P, P + D]
         ctx.save_for_backward(lengthscale, outputscale, z, chol_inv, x, weights, y, k, a_aug, aw)
         return sc[..., :p], sc[..., p:]
@@ -147,7 +148,7 @@ class _RBFWeightedStatistics(torch.autograd.Function):
         if need_ls or need_os or need_z or need_chol or need_x:
             # ∂J/∂Ã = ((G_S + G_Sᵀ) Ã + G_c Yᵀ) diag(w), then ∂J/∂K = L⁻ᵀ ∂J/∂Ã
             g_a = torch.cat([g_stat + g_stat.mT, g_c], dim=-1) @ a_aug
-            g_a.mul_(flush_negligible(weights).unsqueeze(-2))
+            g_a.mul_(weights.unsqueeze(-2))  # (flushed in the forward)
             g_k = chol_inv.mT @ g_a
             if need_chol:
                 grads[3] = -(g_k @ a.mT).tril()

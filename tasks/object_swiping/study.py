@@ -673,6 +673,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     for name, value in (("data_seed", data_seed), ("seed", seed)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
             raise ValueError(f"`{name}` must be an integer >= 0, got {value!r}.")
+    if not isinstance(train, bool):
+        raise ValueError(f"`train` must be a bool, got {train!r}.")
     if ray is not None:
         ray = ray_handle(ray)
     cfg = PRESETS[preset]
@@ -697,9 +699,10 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
 
     start = time.perf_counter()
     states, actions, info = make_dataset(cfg.demonstrations, seed=int(data_seed), return_info=True)
-    save_dataset(os.path.join(out, "demonstrations.npz"), states, actions, seed=int(data_seed),
-                 settings=dataset_settings(cfg.demonstrations), episode=info["episode"],
-                 step=info["step"], rewards=info["rewards"])
+    if train:  # a report leaves the run's files as they are (cells.jsonl is only read)
+        save_dataset(os.path.join(out, "demonstrations.npz"), states, actions, seed=int(data_seed),
+                     settings=dataset_settings(cfg.demonstrations), episode=info["episode"],
+                     step=info["step"], rewards=info["rewards"])
     checkpoints = os.path.join(out, "checkpoints")  # made by run_cell, where the training runs
     cells = [replace(c, checkpoint=os.path.join(checkpoints, _checkpoint_name(c)), resume=bool(resume))
              for c in build_cells(cfg, states, actions, encoding=encoding, seed=int(seed))]
@@ -708,8 +711,6 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     training_settings = {k: v for k, v in asdict(cfg).items() if k not in GRID_SETTINGS}
     header = _jsonable({"preset": preset, "settings": training_settings, "encoding": encoding,
                         "data_seed": int(data_seed), "seed": int(seed)})
-    if not isinstance(train, bool):
-        raise ValueError(f"`train` must be a bool, got {train!r}.")
     finished = _finished_rows(log, header) if resume or not train else {}
     if not train:
         cells = [c for c in cells if _cell_id(c) in finished]
@@ -727,7 +728,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
             f.write(json.dumps(row, default=_numpy_item) + "\n")
 
     new = iter(run_jobs(run_cell, todo, workers=workers, ray=ray, context=context, threads=1,
-                        progress=progress, desc="object-swiping trainings", on_result=record))
+                        progress=progress and bool(todo), desc="object-swiping trainings",
+                        on_result=record))
     rows = [finished[_cell_id(c)] if _cell_id(c) in finished else next(new) for c in cells]
     wall = time.perf_counter() - start
     summary = summarise(rows)

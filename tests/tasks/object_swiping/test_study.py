@@ -277,7 +277,7 @@ def test_report_summarises_the_finished_trainings_without_training(tiny_run, tmp
     monkeypatch.setattr(study, "run_cell", lambda cell: pytest.fail("trained"))
     partial = reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False,
                         train=False, trainings=2)  # a larger grid: only what is finished
-    assert log.read_text() == before
+    assert log.read_text() == before and not (tmp_path / "demonstrations.npz").exists()
     assert _numbers(partial["cells"]) == _numbers(report["cells"][:1])
     assert (tmp_path / "results.json").exists() and (tmp_path / "table2.csv").exists()
     with pytest.raises(ValueError, match="no finished training"):
