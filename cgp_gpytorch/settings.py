@@ -12,7 +12,7 @@ import threading
 from contextlib import contextmanager
 
 __all__ = ["cholesky_jitter", "ode_tolerance", "trace_estimator", "max_jitter_tries",
-           "skip_unowned_points", "fused_dynamics", "fused_exact_gp"]
+           "skip_unowned_points", "fused_dynamics", "native_dynamics", "fused_exact_gp"]
 
 _state = threading.local()
 
@@ -113,6 +113,16 @@ class fused_dynamics(_Setting):
     solve, or to time the difference."""
 
     name = "fused_dynamics"
+    default = True
+
+
+class native_dynamics(_Setting):
+    """Whether a fused evaluation of a small flow net on CPU runs in the C++ kernel of
+    :mod:`cgp_gpytorch.flows.native` (default True; built on first use, and skipped with a
+    warning where no compiler is found). ``False`` keeps the tensor-operation path of
+    :mod:`cgp_gpytorch.flows.fused`, which computes the same values and gradients."""
+
+    name = "native_dynamics"
     default = True
 
 

@@ -39,6 +39,8 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from .native import native_function
+
 __all__ = ["augmented_dynamics"]
 
 _PER_LAYER = 6  # w_t, bias, gate_c, gate_t, shift_c (or None), shift_t
@@ -59,8 +61,9 @@ def augmented_dynamics(bound, t: float, l: Tensor, noise: Tensor | None,  # noqa
     params: list[Tensor | None] = []
     for w_t, bias, (gate_c, gate_t, shift_c, shift_t) in bound.layers:
         params += [w_t, bias, gate_c, gate_t, shift_c, shift_t]
-    return _AugmentedDynamics.apply(bound, float(t), bool(kinetic), bool(jacobian), l, noise,
-                                    *params)
+    # a small net on CPU: the same function by the C++ kernel of flows/native.py
+    function = native_function(bound, l) or _AugmentedDynamics
+    return function.apply(bound, float(t), bool(kinetic), bool(jacobian), l, noise, *params)
 
 
 def _reduce_to(grad: Tensor, like: Tensor) -> Tensor:

@@ -21,6 +21,12 @@ Run from the repository root::
    tol 1e-4), the two alternating, medians.
 5. The exact trace against Hutchinson's estimator (one Rademacher probe per solve), both fused,
    at the two multi-dimensional shapes of section 4: a training solve + backward.
+6. The fused evaluations by the C++ kernel (``cgp_gpytorch.flows.native``, the default for nets
+   of at most ``MAX_WIDTH`` units) against the tensor-operation path
+   (``cg.settings.native_dynamics(False)``): a training solve + backward and a sampling solve at
+   the object-swiping shape, and the training solve at wider nets (where the crossover lies).
+7. The same two paths over a whole object-swiping CGP-Flow training (one EM round of
+   ``--train-steps`` M-steps; CPU seconds).
 
 Section 2's library variant solves with fused evaluations, the other two per operation (their
 replacement trace is only seen by that path).
@@ -252,14 +258,24 @@ TASK_SHAPES = (("ball shooting", 100, 1, 1, (256, 256, 256), 1e-5),
                ("object swiping", 250, 2, 5, (8, 8, 8), 1e-4))
 
 
-def _timed_solve(flow: ConditionalODEFlow, y: torch.Tensor, c: torch.Tensor, fused: bool) -> float:
+def _timed_solve(flow: ConditionalODEFlow, y: torch.Tensor, c: torch.Tensor, fused: bool,
+                 native: bool = True) -> float:
     """Seconds of one training solve (y -> l with log-det) and its backward pass."""
     flow.zero_grad()
     flow.reset_nfe()
     t0 = time.perf_counter()
-    with settings.fused_dynamics(fused):
+    with settings.fused_dynamics(fused), settings.native_dynamics(native):
         lat, logdet = flow.inverse(y, c)
-    (lat.pow(2).sum() + logdet.sum()).backward()
+        (lat.pow(2).sum() + logdet.sum()).backward()
+    return time.perf_counter() - t0
+
+
+def _timed_sample(flow: ConditionalODEFlow, lat: torch.Tensor, c: torch.Tensor,
+                  native: bool) -> float:
+    """Seconds of one sampling solve (l -> y, no trace, no gradients)."""
+    t0 = time.perf_counter()
+    with torch.no_grad(), settings.native_dynamics(native):
+        flow(lat, c)
     return time.perf_counter() - t0
 
 
@@ -306,18 +322,98 @@ def bench_trace_estimators(repeats: int) -> None:
               f"(NFE {nfe['hutchinson']})  ({exact / hutch:4.2f}x)")
 
 
+def bench_native(repeats: int) -> None:
+    from cgp_gpytorch.flows import native
+
+    print(f"== 6. C++ kernel vs tensor operations (fused both), {repeats} alternating repeats; "
+          f"the library uses the kernel for nets up to {native.MAX_WIDTH} units (it is forced "
+          "on here for the wider ones, to show where that limit comes from)")
+    if not native.native_available():
+        print("  the kernel does not build here (see the warning); nothing to compare")
+        return
+    limit, native.MAX_WIDTH = native.MAX_WIDTH, 64
+    try:
+        _bench_native_shapes(repeats)
+    finally:
+        native.MAX_WIDTH = limit
+
+
+def _bench_native_shapes(repeats: int) -> None:
+    shapes = [("object swiping", 250, 2, 5, (8, 8, 8), 1e-4)]
+    shapes += [(f"width {w}", 250, 2, 5, (w, w, w), 1e-4) for w in (16, 32, 64)]
+    for name, n, dim, cdim, hidden, tol in shapes:
+        torch.manual_seed(0)
+        flow = ConditionalODEFlow(dim, cdim, hidden, "silu", rtol=tol, atol=tol)
+        flow.dynamics.layers[-1].linear.reset_parameters()  # non-trivial dynamics
+        y, c = torch.randn(n, dim), torch.randn(n, cdim)
+        times = {True: [], False: []}
+        for native in (True, False):
+            _timed_solve(flow, y, c, True, native)  # warm-up (and the kernel's build)
+        for _ in range(repeats):
+            for native in (True, False):
+                times[native].append(_timed_solve(flow, y, c, True, native))
+        fast, plain = (1e3 * statistics.median(times[k]) for k in (True, False))
+        line = (f"  {name:15s} training solve: kernel {fast:7.1f} ms  tensor ops {plain:7.1f} ms "
+                f"({plain / fast:4.2f}x, NFE {flow.nfe_forward} + {flow.nfe_backward})")
+        if name == "object swiping":
+            samples = {True: [], False: []}
+            for _ in range(repeats):
+                for native in (True, False):
+                    samples[native].append(_timed_sample(flow, y, c, native))
+            fast, plain = (1e3 * statistics.median(samples[k]) for k in (True, False))
+            line += f"; sampling solve: {fast:.1f} against {plain:.1f} ms ({plain / fast:4.2f}x)"
+        print(line)
+
+
+def bench_native_mstep(repeats: int, steps: int) -> None:
+    """CPU seconds of a whole object-swiping CGP-Flow training, the kernel on and off."""
+    from dataclasses import replace
+
+    from cgp_gpytorch.flows.native import native_available
+    from tasks.evaluation import train_policy
+    from tasks.object_swiping.condition import RemainingObjectsCondition
+    from tasks.object_swiping.dataset import make_dataset
+    from tasks.object_swiping.study import PRESETS, _spec
+
+    print(f"== 7. an object-swiping M-step (CGP-Flow M = 3, depth 3, tol 1e-2, one round of {steps} "
+          f"steps), the C++ kernel on and off, CPU seconds, {repeats} alternating repeats")
+    if not native_available():
+        print("  the kernel does not build here (see the warning); nothing to compare")
+        return
+    states, actions = make_dataset(50, seed=0)[:2]
+    spec = _spec("CGP-Flow", 3, 1e-2, 3, PRESETS["paper"])
+    spec = replace(spec, model_kwargs={**spec.model_kwargs,
+                                       "condition": RemainingObjectsCondition("mask")},
+                   fit_kwargs={**spec.fit_kwargs, "rounds": 1, "m_steps": steps})
+    warm_up = replace(spec, fit_kwargs={**spec.fit_kwargs, "m_steps": 2})
+    train_policy(warm_up, states, actions, seed=0, progress=False)
+    times, objectives = {True: [], False: []}, {}
+    for _ in range(repeats):
+        for native in (True, False):
+            with settings.native_dynamics(native):
+                start = time.process_time()
+                _, history, _ = train_policy(spec, states, actions, seed=0, progress=False)
+                times[native].append(time.process_time() - start)
+            objectives[native] = history.objective[-1]
+    fast, plain = (statistics.median(times[k]) for k in (True, False))
+    print(f"  kernel {fast:6.2f} s  tensor ops {plain:6.2f} s ({plain / fast:4.2f}x); final "
+          f"objective {objectives[True]:.4f} against {objectives[False]:.4f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--train-steps", type=int, default=150)
-    parser.add_argument("--only", type=int, nargs="*", default=None, help="sections to run (1 2 3 4 5)")
+    parser.add_argument("--only", type=int, nargs="*", default=None, help="sections to run (1 2 3 4 5 6 7)")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float32, CPU")
     sections = {1: lambda: bench_solves(args.repeats, args.train_steps),
                 2: lambda: bench_trace(args.repeats),
                 3: lambda: bench_integrators(args.repeats, args.train_steps),
                 4: lambda: bench_fused(args.repeats),
-                5: lambda: bench_trace_estimators(args.repeats)}
+                5: lambda: bench_trace_estimators(args.repeats),
+                6: lambda: bench_native(args.repeats),
+                7: lambda: bench_native_mstep(min(args.repeats, 3), args.train_steps)}
     for number, run in sections.items():
         if args.only is None or number in args.only:
             run()

@@ -1,0 +1,570 @@
+// The augmented CNF dynamics of a small ConcatSquash net in plain loops over blocks of points.
+//
+// The same function and hand-written backward pass as cgp_gpytorch/flows/fused.py (whose
+// docstring has the equations; the names here follow it), for CPU tensors. A 3 x 8 net on a
+// few hundred points is some sixty tensor operations per evaluation, each a few microseconds of
+// dispatch for a few hundred flops; here one evaluation is one call. The points are independent
+// and are taken kBlock at a time, every intermediate stored as [features][kBlock], so that the
+// innermost loops run over the block's points with a constant trip count (and vectorise). The
+// forward pass keeps a block's intermediates in a workspace (one row of a cache when a backward
+// pass will follow); the backward pass reads them back and accumulates the parameters'
+// gradients over the points. Loaded on demand by cgp_gpytorch/flows/native.py.
+#include <torch/extension.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+namespace {
+
+// the activation ids of native.py's _ACTIVATION_IDS
+enum Activation { kSilu = 0, kTanh = 1, kSoftplus = 2, kRelu = 3, kElu = 4 };
+
+struct ActivationSpec {
+  int64_t kind;
+  double beta, threshold, alpha;
+};
+
+// exp(x) in plain arithmetic, so that loops over it vectorise (std::exp is an opaque call):
+// x = k ln 2 + r with |r| <= ln 2 / 2 (Cody-Waite, ln 2 split in two), exp(r) by its Taylor
+// series in Horner form (to r^7 in float, r^12 in double: relative error below 1e-7 and 1e-15;
+// the coefficients 1/i! are constants, so no division), 2^k by the exponent bits. x is clamped
+// where exp over- or underflows.
+constexpr double kInverseFactorials[13] = {
+    1.0, 1.0, 1.0 / 2, 1.0 / 6, 1.0 / 24, 1.0 / 120, 1.0 / 720, 1.0 / 5040, 1.0 / 40320,
+    1.0 / 362880, 1.0 / 3628800, 1.0 / 39916800, 1.0 / 479001600};
+
+template <typename T>
+struct ExpConstants;
+template <>
+struct ExpConstants<float> {
+  using Int = int32_t;
+  static constexpr int kTerms = 7, kMantissa = 23, kBias = 127;
+  static constexpr float kLow = -87.0f, kHigh = 88.0f;
+  static constexpr float kShifter = 12582912.0f;  // 1.5 * 2^23: x + it - it rounds x to an integer
+};
+template <>
+struct ExpConstants<double> {
+  using Int = int64_t;
+  static constexpr int kTerms = 12, kMantissa = 52, kBias = 1023;
+  static constexpr double kLow = -708.0, kHigh = 709.0;
+  static constexpr double kShifter = 6755399441055744.0;  // 1.5 * 2^52
+};
+
+// no branches and no inner loop left after unrolling: a loop over points that calls this vectorises
+template <typename T>
+inline T fast_exp(T x) {
+  using C = ExpConstants<T>;
+  using Int = typename C::Int;
+  x = std::min(std::max(x, T(C::kLow)), T(C::kHigh));
+  const T k = (x * T(1.4426950408889634) + T(C::kShifter)) - T(C::kShifter);  // round(x / ln 2)
+  const T r = (x - k * T(0.693145751953125)) - k * T(1.428606820309417232e-6);
+  T p = T(kInverseFactorials[C::kTerms]);
+#pragma GCC unroll 16
+  for (int i = C::kTerms - 1; i >= 0; --i) p = p * r + T(kInverseFactorials[i]);
+  const Int bits = (static_cast<Int>(k) + C::kBias) << C::kMantissa;
+  T scale;
+  std::memcpy(&scale, &bits, sizeof(T));
+  return p * scale;
+}
+
+template <typename T>
+inline T sigmoid(T x) {
+  return T(1) / (T(1) + fast_exp(-x));
+}
+
+// sigma(x) into y, sigma'(x) into d (activations.py's value_and_derivative); silu also keeps its
+// sigmoid in s, for the second derivative
+template <typename T>
+inline void activate(const ActivationSpec& a, T x, T& y, T& d, T& s) {
+  switch (a.kind) {
+    case kSilu: {
+      s = sigmoid(x);
+      y = x * s;
+      d = s + y - y * s;
+      return;
+    }
+    case kTanh:
+      y = std::tanh(x);
+      d = T(1) - y * y;
+      return;
+    case kSoftplus: {
+      const T bx = T(a.beta) * x;
+      if (bx > T(a.threshold)) {
+        y = x;
+        d = T(1);
+      } else {
+        y = std::log1p(std::exp(bx)) / T(a.beta);
+        d = sigmoid(bx);
+      }
+      return;
+    }
+    case kRelu:
+      y = x > T(0) ? x : T(0);
+      d = x > T(0) ? T(1) : T(0);
+      return;
+    default:  // elu
+      if (x > T(0)) {
+        y = x;
+        d = T(1);
+      } else {
+        y = T(a.alpha) * std::expm1(x);
+        d = y + T(a.alpha);
+      }
+  }
+}
+
+// sigma''(x) given y = sigma(x), d = sigma'(x) and activate()'s s (activations.py's
+// second_derivative)
+template <typename T>
+inline T second_derivative(const ActivationSpec& a, T x, T y, T d, T s) {
+  switch (a.kind) {
+    case kSilu:
+      return (s - s * s) * (x - T(2) * y + T(2));
+    case kTanh:
+      return T(-2) * y * d;
+    case kSoftplus:
+      return T(a.beta) * d * (T(1) - d);
+    case kRelu:
+      return T(0);
+    default:
+      return x > T(0) ? T(0) : d;
+  }
+}
+
+
+constexpr int64_t kBlock = 8;  // points per block (one AVX register of floats)
+
+// The elementwise steps of a layer's forward pass as functions of restrict pointers, the form in
+// which the compiler vectorises their loops (with fast_exp inlined).
+
+// gate <- sigmoid(gate), z <- a gate + z, over n values (on entry gate holds the gate's
+// pre-activation, z the shift)
+template <typename T>
+void gate_block(const T* __restrict a, T* __restrict gate, T* __restrict z, int64_t n) {
+  for (int64_t q = 0; q < n; ++q) {
+    const T g = sigmoid(gate[q]);
+    gate[q] = g;
+    z[q] = a[q] * g + z[q];
+  }
+}
+
+// y = silu(z), d = silu'(z), s = sigmoid(z), m = gate d, over n values
+template <typename T>
+void silu_block(const T* __restrict z, const T* __restrict gate, T* __restrict y,
+                T* __restrict d, T* __restrict s, T* __restrict m, int64_t n) {
+  for (int64_t q = 0; q < n; ++q) {
+    const T sg = sigmoid(z[q]), yq = z[q] * sg, dq = sg + yq - yq * sg;
+    s[q] = sg;
+    y[q] = yq;
+    d[q] = dq;
+    m[q] = gate[q] * dq;
+  }
+}
+
+template <typename T>
+struct Layer {
+  const T* w;         // W^T [in, out]
+  const T* bias;      // [out]
+  const T* gate_c;    // [N, out], or [out] when gate_c_shared
+  const T* gate_t;    // [out]
+  const T* shift_c;   // [N, out] or nullptr
+  const T* shift_t;   // [out]
+  bool gate_c_shared;
+  int64_t in, out;
+  // offsets of this layer's intermediates in a block's workspace, each [features][kBlock]
+  int64_t h, a, gate, z, y, d, s, m, u, v;
+};
+
+// The net, bound to one call's inputs, with the workspace layout of one block of points.
+template <typename T>
+struct Net {
+  std::vector<Layer<T>> layers;
+  int64_t dim, tangents, workspace, u_out, max_width;
+  bool exact;
+  ActivationSpec activation;
+
+  Net(const std::vector<torch::Tensor>& params, int64_t dim_, bool exact_, ActivationSpec act)
+      : dim(dim_), tangents(exact_ ? dim_ : 1), exact(exact_), activation(act) {
+    TORCH_CHECK(params.size() % 6 == 0, "augmented_dynamics: 6 tensors per layer expected");
+    int64_t offset = 0, in = dim;
+    max_width = dim;
+    for (size_t k = 0; k < params.size(); k += 6) {
+      Layer<T> L;
+      const auto& w = params[k];
+      TORCH_CHECK(w.dim() == 2 && w.size(0) == in, "augmented_dynamics: layer widths do not chain");
+      L.in = in;
+      L.out = w.size(1);
+      L.w = w.data_ptr<T>();
+      L.bias = params[k + 1].data_ptr<T>();
+      L.gate_c = params[k + 2].data_ptr<T>();
+      L.gate_c_shared = params[k + 2].dim() == 1;
+      L.gate_t = params[k + 3].data_ptr<T>();
+      L.shift_c = params[k + 4].numel() ? params[k + 4].data_ptr<T>() : nullptr;
+      L.shift_t = params[k + 5].data_ptr<T>();
+      const int64_t b = kBlock;
+      L.h = offset;
+      offset += L.in * b;
+      L.a = offset;
+      L.gate = offset + L.out * b;
+      L.z = offset + 2 * L.out * b;
+      L.y = offset + 3 * L.out * b;
+      L.d = offset + 4 * L.out * b;
+      L.s = offset + 5 * L.out * b;
+      L.m = offset + 6 * L.out * b;
+      offset += 7 * L.out * b;
+      L.u = offset;
+      offset += tangents * L.in * b;
+      L.v = offset;
+      offset += tangents * L.out * b;
+      layers.push_back(L);
+      in = L.out;
+      max_width = std::max(max_width, L.out);
+    }
+    TORCH_CHECK(in == dim, "augmented_dynamics: the last layer must have the state's width");
+    u_out = offset;
+    workspace = offset + tangents * dim * kBlock;
+  }
+
+  // The forward pass of the points n0 .. n0 + count - 1 (count <= kBlock; the block's other
+  // lanes compute on zeros and are never read). Afterwards g is ws + layers.back().y and
+  // u [tangents][D][kBlock] ws + u_out.
+  void forward(int64_t n0, int64_t count, T t, const T* l, const T* noise, T* ws) const {
+    constexpr int64_t B = kBlock;
+    const size_t last = layers.size() - 1;
+    // layer 0's input, and its tangents for Hutchinson (the probe)
+    T* h0 = ws + layers[0].h;
+    T* u0 = ws + layers[0].u;
+    for (int64_t i = 0; i < dim; ++i) {
+      for (int64_t p = 0; p < B; ++p) {
+        h0[i * B + p] = p < count ? l[(n0 + p) * dim + i] : T(0);
+        if (!exact) u0[i * B + p] = p < count ? noise[(n0 + p) * dim + i] : T(0);
+      }
+    }
+    for (size_t k = 0; k < layers.size(); ++k) {
+      const Layer<T>& L = layers[k];
+      const int64_t in = L.in, out = L.out;
+      T* __restrict h = ws + L.h;
+      T* __restrict a = ws + L.a;
+      T* __restrict gate = ws + L.gate;
+      T* __restrict z = ws + L.z;
+      T* __restrict y = ws + L.y;
+      T* __restrict d = ws + L.d;
+      T* __restrict sa = ws + L.s;
+      T* __restrict m = ws + L.m;
+      T* __restrict u_in = ws + L.u;
+      T* __restrict v = ws + L.v;
+      if (k > 0) std::memcpy(h, ws + layers[k - 1].y, sizeof(T) * in * B);
+      for (int64_t o = 0; o < out; ++o) {
+        T acc[B];
+        for (int64_t p = 0; p < B; ++p) acc[p] = L.bias[o];
+        for (int64_t i = 0; i < in; ++i) {
+          const T wio = L.w[i * out + o];
+          for (int64_t p = 0; p < B; ++p) acc[p] += h[i * B + p] * wio;
+        }
+        for (int64_t p = 0; p < B; ++p) a[o * B + p] = acc[p];
+        // the gate's pre-activation and the shift, for gate_block
+        const T gt = t * L.gate_t[o], st = t * L.shift_t[o];
+        for (int64_t p = 0; p < B; ++p) {
+          const int64_t n = p < count ? n0 + p : n0;
+          gate[o * B + p] = (L.gate_c_shared ? L.gate_c[o] : L.gate_c[n * out + o]) + gt;
+          z[o * B + p] = (L.shift_c ? L.shift_c[n * out + o] : T(0)) + st;
+        }
+      }
+      const int64_t n_out = out * B;
+      gate_block(a, gate, z, n_out);
+      if (k == last) {
+        for (int64_t q = 0; q < n_out; ++q) {
+          y[q] = z[q];
+          d[q] = T(0);
+          sa[q] = T(0);
+          m[q] = gate[q];
+        }
+      } else if (activation.kind == kSilu) {
+        silu_block(z, gate, y, d, sa, m, n_out);
+      } else {
+        for (int64_t q = 0; q < n_out; ++q) {
+          activate(activation, z[q], y[q], d[q], sa[q]);
+          m[q] = gate[q] * d[q];
+        }
+      }
+      // v = u_in W^T (W^T itself for the identity tangents of the exact trace); u_out = v * m
+      T* __restrict u_next = k == last ? ws + u_out : ws + layers[k + 1].u;
+      for (int64_t j = 0; j < tangents; ++j) {
+        for (int64_t o = 0; o < out; ++o) {
+          T acc[B];
+          if (k == 0 && exact) {
+            for (int64_t p = 0; p < B; ++p) acc[p] = L.w[j * out + o];
+          } else {
+            for (int64_t p = 0; p < B; ++p) acc[p] = T(0);
+            for (int64_t i = 0; i < in; ++i) {
+              const T wio = L.w[i * out + o];
+              const T* uji = u_in + (j * in + i) * B;
+              for (int64_t p = 0; p < B; ++p) acc[p] += uji[p] * wio;
+            }
+          }
+          T* vjo = v + (j * out + o) * B;
+          T* ujo = u_next + (j * out + o) * B;
+          const T* mo = m + o * B;
+          for (int64_t p = 0; p < B; ++p) {
+            vjo[p] = acc[p];
+            ujo[p] = acc[p] * mo[p];
+          }
+        }
+      }
+    }
+  }
+};
+
+std::vector<torch::Tensor> checked(const std::vector<torch::Tensor>& params,
+                                   const torch::Tensor& l) {
+  TORCH_CHECK(l.dim() == 2 && l.device().is_cpu() && l.is_contiguous(),
+              "augmented_dynamics: l must be a contiguous [N, D] CPU tensor");
+  for (const auto& p : params) {
+    TORCH_CHECK(!p.numel() || (p.device().is_cpu() && p.is_contiguous() &&
+                               p.scalar_type() == l.scalar_type()),
+                "augmented_dynamics: parameters must be contiguous CPU tensors of the state's dtype");
+  }
+  return params;
+}
+
+int64_t blocks_of(int64_t n) { return (n + kBlock - 1) / kBlock; }
+
+// [out [N, D + 1 + R], cache]: with keep, cache [blocks, workspace] holds every block's
+// intermediates for backward() (else it is empty)
+std::vector<torch::Tensor> forward(double t, torch::Tensor l, torch::Tensor noise, bool kinetic,
+                                   bool jacobian, int64_t kind, double beta, double threshold,
+                                   double alpha, std::vector<torch::Tensor> params, bool keep) {
+  checked(params, l);
+  const bool exact = noise.numel() == 0;
+  const int64_t n_points = l.size(0), dim = l.size(1);
+  const int64_t columns = dim + 1 + int64_t(kinetic) + int64_t(jacobian);
+  auto out = torch::empty({n_points, columns}, l.options());
+  torch::Tensor cache;
+  AT_DISPATCH_FLOATING_TYPES(l.scalar_type(), "augmented_dynamics_forward", [&] {
+    using T = scalar_t;
+    constexpr int64_t B = kBlock;
+    const Net<T> net(params, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
+    cache = torch::empty({keep ? blocks_of(n_points) : 0, net.workspace}, l.options());
+    std::vector<T> scratch(keep ? 0 : net.workspace);
+    const T* lp = l.data_ptr<T>();
+    const T* np = exact ? nullptr : noise.data_ptr<T>();
+    T* op = out.data_ptr<T>();
+    const T tt = T(t);
+    for (int64_t blk = 0; blk * B < n_points; ++blk) {
+      const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
+      T* ws = keep ? cache.data_ptr<T>() + blk * net.workspace : scratch.data();
+      net.forward(n0, count, tt, lp, np, ws);
+      const T* g = ws + net.layers.back().y;  // [D][B]
+      const T* u = ws + net.u_out;            // [tangents][D][B]
+      for (int64_t p = 0; p < count; ++p) {
+        T* row = op + (n0 + p) * columns;
+        T tr = T(0);
+        for (int64_t i = 0; i < dim; ++i) {
+          row[i] = g[i * B + p];
+          tr += exact ? u[(i * dim + i) * B + p] : u[i * B + p] * np[(n0 + p) * dim + i];
+        }
+        row[dim] = -tr;
+        int64_t col = dim + 1;
+        if (kinetic) {
+          T sq = T(0);
+          for (int64_t i = 0; i < dim; ++i) sq += g[i * B + p] * g[i * B + p];
+          row[col++] = sq;
+        }
+        if (jacobian) {
+          T sq = T(0);
+          for (int64_t j = 0; j < net.tangents * dim; ++j) sq += u[j * B + p] * u[j * B + p];
+          row[col] = sq;
+        }
+      }
+    }
+  });
+  return {out, cache};
+}
+
+// [grad_l, then per layer: w_t, bias, gate_c, gate_t, shift_c (empty if none), shift_t]
+std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noise, bool kinetic,
+                                    bool jacobian, int64_t kind, double beta, double threshold,
+                                    double alpha, std::vector<torch::Tensor> params,
+                                    torch::Tensor grad_out, torch::Tensor cache) {
+  checked(params, l);
+  grad_out = grad_out.contiguous();
+  const bool exact = noise.numel() == 0;
+  const int64_t n_points = l.size(0), dim = l.size(1);
+  const int64_t columns = dim + 1 + int64_t(kinetic) + int64_t(jacobian);
+  TORCH_CHECK(grad_out.size(0) == n_points && grad_out.size(1) == columns,
+              "augmented_dynamics: the output gradient has the wrong shape");
+  std::vector<torch::Tensor> grads;
+  grads.push_back(torch::empty_like(l));
+  for (size_t k = 0; k < params.size(); ++k) {
+    grads.push_back(params[k].numel() ? torch::zeros_like(params[k]) : torch::Tensor());
+  }
+  AT_DISPATCH_FLOATING_TYPES(l.scalar_type(), "augmented_dynamics_backward", [&] {
+    using T = scalar_t;
+    constexpr int64_t B = kBlock;
+    const Net<T> net(params, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
+    const int64_t tan = net.tangents, width = net.max_width;
+    const bool cached = cache.numel() > 0;
+    TORCH_CHECK(!cached || (cache.size(0) == blocks_of(n_points) && cache.size(1) == net.workspace),
+                "augmented_dynamics: the cache does not match these inputs");
+    std::vector<T> scratch(cached ? 0 : net.workspace);
+    // adjoints, [features][B] (grad_u [tangents][features][B])
+    std::vector<T> grad_u(tan * width * B), grad_u_prev(tan * width * B), grad_v(tan * width * B);
+    std::vector<T> grad_h(width * B), grad_h_prev(width * B), grad_m(width * B),
+        grad_a(width * B), grad_p(width * B), grad_z(width * B);
+    const T* lp = l.data_ptr<T>();
+    const T* np = exact ? nullptr : noise.data_ptr<T>();
+    const T* gop = grad_out.data_ptr<T>();
+    T* glp = grads[0].data_ptr<T>();
+    const T tt = T(t);
+    const int64_t last = int64_t(net.layers.size()) - 1;
+    for (int64_t blk = 0; blk * B < n_points; ++blk) {
+      const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
+      T* ws = cached ? cache.data_ptr<T>() + blk * net.workspace : scratch.data();
+      if (!cached) net.forward(n0, count, tt, lp, np, ws);
+      const T* g = ws + net.layers.back().y;
+      const T* u = ws + net.u_out;
+      // the output's adjoint; the padding lanes get zero, so they add nothing below
+      auto gcol = [&](int64_t p, int64_t c) -> T {
+        return p < count ? gop[(n0 + p) * columns + c] : T(0);
+      };
+      for (int64_t i = 0; i < dim; ++i)
+        for (int64_t p = 0; p < B; ++p) grad_h[i * B + p] = gcol(p, i);
+      int64_t col = dim + 1;
+      if (kinetic) {
+        for (int64_t p = 0; p < B; ++p) {
+          const T c = T(2) * gcol(p, col);
+          for (int64_t i = 0; i < dim; ++i) grad_h[i * B + p] += c * g[i * B + p];
+        }
+        ++col;
+      }
+      std::fill(grad_u.begin(), grad_u.begin() + tan * dim * B, T(0));
+      for (int64_t p = 0; p < B; ++p) {
+        const T grad_tr = -gcol(p, dim);
+        for (int64_t i = 0; i < dim; ++i) {
+          if (exact) {
+            grad_u[(i * dim + i) * B + p] = grad_tr;
+          } else {
+            grad_u[i * B + p] = p < count ? grad_tr * np[(n0 + p) * dim + i] : T(0);
+          }
+        }
+        if (jacobian) {
+          const T c = T(2) * gcol(p, col);
+          for (int64_t j = 0; j < tan * dim; ++j) grad_u[j * B + p] += c * u[j * B + p];
+        }
+      }
+      for (int64_t k = last; k >= 0; --k) {
+        const Layer<T>& L = net.layers[k];
+        const int64_t in = L.in, out = L.out;
+        const T *h = ws + L.h, *a = ws + L.a, *gate = ws + L.gate, *z = ws + L.z, *y = ws + L.y,
+                *d = ws + L.d, *sa = ws + L.s, *m = ws + L.m, *u_in = ws + L.u, *v = ws + L.v;
+        T* gw = grads[1 + 6 * k].data_ptr<T>();
+        T* gb = grads[2 + 6 * k].data_ptr<T>();
+        T* ggc = grads[3 + 6 * k].data_ptr<T>();
+        T* ggt = grads[4 + 6 * k].data_ptr<T>();
+        T* gsc = L.shift_c ? grads[5 + 6 * k].data_ptr<T>() : nullptr;
+        T* gst = grads[6 + 6 * k].data_ptr<T>();
+        // u_out = v * m
+        std::fill(grad_m.begin(), grad_m.begin() + out * B, T(0));
+        for (int64_t j = 0; j < tan; ++j) {
+          for (int64_t q = 0; q < out * B; ++q) {
+            const T gu = grad_u[j * out * B + q];
+            grad_v[j * out * B + q] = gu * m[q];
+            grad_m[q] += gu * v[j * out * B + q];
+          }
+        }
+        // v = u_in W^T (W^T itself for identity tangents)
+        for (int64_t j = 0; j < tan; ++j) {
+          for (int64_t i = 0; i < (k == 0 && exact ? 0 : in); ++i) {
+            const T* uji = u_in + (j * in + i) * B;
+            T acc[B];
+            for (int64_t p = 0; p < B; ++p) acc[p] = T(0);
+            for (int64_t o = 0; o < out; ++o) {
+              const T* gvjo = grad_v.data() + (j * out + o) * B;
+              const T wio = L.w[i * out + o];
+              T sum = T(0);
+              for (int64_t p = 0; p < B; ++p) {
+                sum += uji[p] * gvjo[p];
+                acc[p] += gvjo[p] * wio;
+              }
+              gw[i * out + o] += sum;
+            }
+            for (int64_t p = 0; p < B; ++p) grad_u_prev[(j * in + i) * B + p] = acc[p];
+          }
+        }
+        if (k == 0 && exact) {
+          for (int64_t j = 0; j < tan * out; ++j) {
+            T sum = T(0);
+            for (int64_t p = 0; p < B; ++p) sum += grad_v[j * B + p];
+            gw[j] += sum;
+          }
+        }
+        // m = gate sigma'(z) (hidden) or gate (last); y = sigma(z) or z; z = a gate + shift
+        for (int64_t q = 0; q < out * B; ++q) {
+          T gs, gz;
+          if (k < last) {
+            gs = grad_m[q] * d[q];
+            gz = grad_h[q] * d[q] +
+                 grad_m[q] * gate[q] * second_derivative(net.activation, z[q], y[q], d[q], sa[q]);
+          } else {
+            gs = grad_m[q];
+            gz = grad_h[q];
+          }
+          grad_a[q] = gz * gate[q];
+          gs += gz * a[q];
+          grad_p[q] = gs * (gate[q] - gate[q] * gate[q]);
+          grad_z[q] = gz;
+        }
+        for (int64_t o = 0; o < out; ++o) {
+          T sa_ = T(0), sp = T(0), sz = T(0);
+          for (int64_t p = 0; p < B; ++p) {
+            sa_ += grad_a[o * B + p];
+            sp += grad_p[o * B + p];
+            sz += grad_z[o * B + p];
+          }
+          gb[o] += sa_;
+          ggt[o] += sp * tt;
+          gst[o] += sz * tt;
+          if (L.gate_c_shared) {
+            ggc[o] += sp;
+          } else {
+            for (int64_t p = 0; p < count; ++p) ggc[(n0 + p) * out + o] = grad_p[o * B + p];
+          }
+          if (gsc) {
+            for (int64_t p = 0; p < count; ++p) gsc[(n0 + p) * out + o] = grad_z[o * B + p];
+          }
+        }
+        for (int64_t i = 0; i < in; ++i) {
+          const T* hi = h + i * B;
+          T acc[B];
+          for (int64_t p = 0; p < B; ++p) acc[p] = T(0);
+          for (int64_t o = 0; o < out; ++o) {
+            const T* gao = grad_a.data() + o * B;
+            const T wio = L.w[i * out + o];
+            T sum = T(0);
+            for (int64_t p = 0; p < B; ++p) {
+              sum += hi[p] * gao[p];
+              acc[p] += gao[p] * wio;
+            }
+            gw[i * out + o] += sum;
+          }
+          for (int64_t p = 0; p < B; ++p) grad_h_prev[i * B + p] = acc[p];
+        }
+        std::swap(grad_h, grad_h_prev);
+        if (!(k == 0 && exact)) std::swap(grad_u, grad_u_prev);
+      }
+      for (int64_t p = 0; p < count; ++p)
+        for (int64_t i = 0; i < dim; ++i) glp[(n0 + p) * dim + i] = grad_h[i * B + p];
+    }
+  });
+  return grads;
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &forward, "the augmented CNF dynamics [N, D + 1 + R] and the backward's cache");
+  m.def("backward", &backward, "their gradients: [l, then 6 per layer]");
+}

@@ -1,0 +1,139 @@
+"""The fused augmented dynamics of a small ConcatSquash net as a C++ kernel (CPU).
+
+:mod:`~cgp_gpytorch.flows.fused` already makes each evaluation of the augmented ODE one autograd
+node, but inside it a 3 x 8 net on a few hundred points still runs some sixty forward and ninety
+backward tensor operations of a few hundred flops each, and on CPU each costs its few
+microseconds of dispatch and allocation: the object-swiping M-step spent three quarters of its
+time there. ``csrc/augmented_dynamics.cpp`` computes the same values and the same hand-written
+backward in one call each way, over blocks of 8 points whose intermediates are laid out
+[features][8] so that the compiler vectorises the loops over a block's points (the exponentials
+included, by a polynomial ``fast_exp``: relative error ~1e-7 in float32, 1e-15 in float64); the
+forward keeps each block's intermediates for the backward when one can follow. A training solve
+of the object-swiping net is ~1.9x faster, its whole M-step ~1.5x (the rest is the solver's and
+the bound's own work).
+
+Used by :func:`~cgp_gpytorch.flows.fused.augmented_dynamics` when all of these hold, else the
+tensor-operation path runs, with the same results to round-off:
+
+* ``cg.settings.native_dynamics`` is on (the default);
+* the state is a float32 or float64 ``[N, D]`` CPU tensor and every layer is at most
+  :data:`MAX_WIDTH` wide (wider nets are bound by arithmetic, which BLAS does better);
+* the activation is one of :mod:`~cgp_gpytorch.flows.activations`;
+* the kernel builds: it is compiled with :func:`torch.utils.cpp_extension.load` on first use
+  (about a minute; cached under ``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``).
+  Where that fails (no C++ compiler or ninja) a warning says so once and the tensor path is used.
+
+``tests/flows/test_flow_native.py`` checks values and gradients against the tensor path and by
+``gradcheck``; ``tasks/benchmarks/flows_bench.py --only 6`` times the two.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import platform
+import warnings
+
+import torch
+from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+from .. import settings
+
+__all__ = ["MAX_WIDTH", "extension", "native_available"]
+
+#: The widest layer the kernel takes: a training solve of the swiping net is 1.9x faster in it,
+#: of 16-unit layers 1.15x, of 32-unit layers 0.7x (``flows_bench --only 6``): from there the
+#: tensor path's BLAS products beat its loops.
+MAX_WIDTH = 16
+
+#: The kernel's activation ids (``enum Activation`` in the C++ source).
+_ACTIVATION_IDS = {"silu": 0, "tanh": 1, "softplus": 2, "relu": 3, "elu": 4}
+
+_SOURCE = os.path.join(os.path.dirname(__file__), "csrc", "augmented_dynamics.cpp")
+
+
+def _build_name() -> str:
+    """The extension's name, unique to this CPU's instruction sets: it is built for the machine
+    it runs on (``-march=native``), and a build cached in a home directory shared by machines of
+    other CPUs must not be loaded there."""
+    features = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            features += next((line for line in cpuinfo if line.startswith("flags")), "")
+    except OSError:
+        pass
+    return f"cgp_gpytorch_augmented_dynamics_{hashlib.sha1(features.encode()).hexdigest()[:10]}"
+
+
+@functools.cache
+def extension():
+    """The compiled kernel module, or ``None`` (with one warning) if it cannot be built here."""
+    try:
+        from torch.utils.cpp_extension import load
+
+        return load(name=_build_name(), sources=[_SOURCE], extra_cflags=["-O3", "-march=native"],
+                    verbose=False)
+    except Exception as error:  # noqa: BLE001 - any build failure means: use the tensor path
+        warnings.warn("cgp_gpytorch: the C++ kernel of the flow dynamics could not be built "
+                      f"({type(error).__name__}: {str(error).strip()[:500]}); using the "
+                      "tensor-operation path instead (same results, slower for small nets on "
+                      "CPU). cg.settings.native_dynamics(False) silences this.", stacklevel=3)
+        return None
+
+
+def native_available() -> bool:
+    """Whether the kernel builds (and loads) on this machine."""
+    return extension() is not None
+
+
+def native_function(bound, l: Tensor):  # noqa: E741
+    """The autograd function of the kernel if it applies to this evaluation, else ``None``."""
+    if not settings.native_dynamics.value():
+        return None
+    if l.device.type != "cpu" or l.dtype not in (torch.float32, torch.float64) or l.dim() != 2:
+        return None
+    if getattr(bound.activation, "name", None) not in _ACTIVATION_IDS:
+        return None
+    if max(w_t.shape[-1] for w_t, _, _ in bound.layers) > MAX_WIDTH:
+        return None
+    if extension() is None:
+        return None
+    return _NativeAugmentedDynamics
+
+
+def _activation_spec(activation) -> tuple[int, float, float, float]:
+    return (_ACTIVATION_IDS[activation.name], activation.beta, activation.threshold,
+            activation.alpha)
+
+
+class _NativeAugmentedDynamics(torch.autograd.Function):
+    """:class:`~cgp_gpytorch.flows.fused._AugmentedDynamics` by the C++ kernel (same inputs)."""
+
+    @staticmethod
+    def forward(ctx, bound, t, kinetic, jacobian, l, noise, *params):  # noqa: E741
+        empty = l.new_empty(0)
+        # the kernel reads raw memory: contiguous inputs, and an empty tensor for a None
+        inputs = [empty if p is None else p.contiguous() for p in params]
+        l, probe = l.contiguous(), empty if noise is None else noise.contiguous()  # noqa: E741
+        spec = _activation_spec(bound.activation)
+        # keep each point's intermediates for the backward pass if one can follow
+        keep = torch.is_grad_enabled() and any(ctx.needs_input_grad[4:])
+        out, cache = extension().forward(t, l, probe, kinetic, jacobian, *spec, inputs, keep)
+        ctx.args = (t, kinetic, jacobian, spec)
+        ctx.save_for_backward(l, probe, cache, *inputs)
+        return out
+
+    @staticmethod
+    @once_differentiable  # as the tensor path: first order only
+    def backward(ctx, grad_out):
+        t, kinetic, jacobian, spec = ctx.args
+        l, probe, cache, *inputs = ctx.saved_tensors  # noqa: E741
+        grads = extension().backward(t, l, probe, kinetic, jacobian, *spec, inputs, grad_out,
+                                     cache)
+        needs = ctx.needs_input_grad
+        grad_l = grads[0] if needs[4] else None
+        params = [None if not needs[6 + i] or p.numel() == 0 else g
+                  for i, (p, g) in enumerate(zip(inputs, grads[1:], strict=True))]
+        return (None, None, None, None, grad_l, None, *params)

@@ -1,0 +1,77 @@
+"""The C++ kernel of the fused dynamics (flows/native.py) against the tensor-operation path."""
+
+import pytest
+import torch
+
+import cgp_gpytorch as cg
+from cgp_gpytorch.flows.dynamics import ConditionalDynamics
+from cgp_gpytorch.flows.fused import augmented_dynamics
+from cgp_gpytorch.flows.native import native_available
+
+pytestmark = pytest.mark.skipif(not native_available(), reason="the C++ kernel does not build here")
+
+
+def _evaluate(dyn, context, t, l, noise, kinetic, jacobian, native):  # noqa: E741
+    """The augmented derivative and the gradients of a fixed random functional of it."""
+    dyn.zero_grad()
+    l = l.clone().requires_grad_(True)  # noqa: E741
+    with cg.settings.native_dynamics(native):
+        out = augmented_dynamics(dyn.bind(context), t, l, noise, kinetic, jacobian)
+    weights = torch.linspace(-1.0, 2.0, out.numel(), dtype=out.dtype).reshape(out.shape)
+    (out * weights).sum().backward()
+    grads = [l.grad] + [p.grad if p.grad is not None else torch.zeros_like(p)
+                        for p in dyn.parameters()]
+    return out.detach(), grads
+
+
+@pytest.mark.parametrize("activation", ["silu", "tanh", "softplus", "relu", "elu"])
+@pytest.mark.parametrize("case", ["exact", "hutchinson", "no-context", "regularised", "one-dim"])
+def test_kernel_matches_tensor_path(activation, case):
+    torch.manual_seed(0)
+    dim = 1 if case == "one-dim" else 3
+    cdim = 0 if case == "no-context" else 4
+    n = 21  # not a multiple of the kernel's block of 8 points
+    dyn = ConditionalDynamics(dim, cdim, (8, 5, 16), activation, init_scale=1.0).double()
+    l = torch.randn(n, dim, dtype=torch.float64)  # noqa: E741
+    context = torch.randn(n, cdim, dtype=torch.float64) if cdim else None
+    noise = torch.randn(n, dim, dtype=torch.float64).sign() if case == "hutchinson" else None
+    regularised = case == "regularised"
+    native = _evaluate(dyn, context, 0.37, l, noise, regularised, regularised, True)
+    plain = _evaluate(dyn, context, 0.37, l, noise, regularised, regularised, False)
+    torch.testing.assert_close(native[0], plain[0], rtol=1e-12, atol=1e-12)
+    for g_native, g_plain in zip(native[1], plain[1], strict=True):
+        torch.testing.assert_close(g_native, g_plain, rtol=1e-10, atol=1e-12)
+
+
+def test_kernel_float32_and_a_solve():
+    """float32 (the fast exp at its float precision) and a whole training solve."""
+    torch.manual_seed(1)
+    flow = cg.flows.ConditionalODEFlow(2, 5, (8, 8, 8), "silu", rtol=1e-5, atol=1e-5)
+    flow.dynamics.layers[-1].linear.reset_parameters()
+    y, c = torch.randn(37, 2), torch.randn(37, 5)
+    results = []
+    for native in (True, False):
+        flow.zero_grad()
+        with cg.settings.native_dynamics(native):
+            latent, log_det = flow.inverse(y, c)
+            loss = latent.square().sum() + log_det.sum()
+        loss.backward()
+        results.append((loss.detach(), [p.grad.clone() for p in flow.parameters()]))
+    torch.testing.assert_close(results[0][0], results[1][0], rtol=1e-4, atol=1e-3)
+    for a, b in zip(results[0][1], results[1][1], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)
+
+
+def test_kernel_gradcheck():
+    """The kernel's backward against finite differences of its own forward (float64)."""
+    torch.manual_seed(2)
+    dyn = ConditionalDynamics(2, 3, (6, 6), "silu", init_scale=1.0).double()
+    context = torch.randn(5, 3, dtype=torch.float64)
+    l = torch.randn(5, 2, dtype=torch.float64, requires_grad=True)  # noqa: E741
+    params = list(dyn.parameters())
+
+    def f(l, *_params):  # noqa: E741 - the parameters enter through dyn, bound afresh
+        return augmented_dynamics(dyn.bind(context), 0.6, l, None, True, True)
+
+    with cg.settings.native_dynamics(True):
+        assert torch.autograd.gradcheck(f, (l, *params), eps=1e-6, atol=1e-6)
