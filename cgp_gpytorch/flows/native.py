@@ -9,7 +9,7 @@ backward in one call each way, over blocks of 8 points whose intermediates are l
 [features][8] so that the compiler vectorises the loops over a block's points (the exponentials
 included, by a polynomial ``fast_exp``: relative error ~1e-7 in float32, 1e-15 in float64); the
 forward keeps each block's intermediates for the backward when one can follow. A training solve
-of the object-swiping net is ~1.9x faster, its whole M-step ~1.5x (the rest is the solver's and
+of the object-swiping net is ~2.2x faster, its whole M-step ~1.7x (the rest is the solver's and
 the bound's own work).
 
 Used by :func:`~cgp_gpytorch.flows.fused.augmented_dynamics` when all of these hold, else the
@@ -43,10 +43,10 @@ from .. import settings
 
 __all__ = ["MAX_WIDTH", "extension", "native_available"]
 
-#: The widest layer the kernel takes: a training solve of the swiping net is 1.9x faster in it,
-#: of 16-unit layers 1.15x, of 32-unit layers 0.7x (``flows_bench --only 6``): from there the
+#: The widest layer the kernel takes: a training solve of the swiping 3 x 8 net is 2.2x faster in
+#: it, of 3 x 16 1.3x, of 3 x 32 1.14x, of 3 x 64 0.65x (``flows_bench --only 6``): from there the
 #: tensor path's BLAS products beat its loops.
-MAX_WIDTH = 16
+MAX_WIDTH = 32
 
 #: The kernel's activation ids (``enum Activation`` in the C++ source).
 _ACTIVATION_IDS = {"silu": 0, "tanh": 1, "softplus": 2, "relu": 3, "elu": 4}

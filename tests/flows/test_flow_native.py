@@ -75,3 +75,18 @@ def test_kernel_gradcheck():
 
     with cg.settings.native_dynamics(True):
         assert torch.autograd.gradcheck(f, (l, *params), eps=1e-6, atol=1e-6)
+
+
+def test_kernel_applies_only_where_it_pays():
+    """Small float nets on CPU go to the kernel; wider nets, other dtypes, or the setting off
+    keep the tensor path."""
+    from cgp_gpytorch.flows.native import MAX_WIDTH, native_function
+
+    l = torch.randn(4, 2)  # noqa: E741
+    small = ConditionalDynamics(2, 0, (8, 8)).bind(None)
+    wide = ConditionalDynamics(2, 0, (8, MAX_WIDTH + 1)).bind(None)
+    assert native_function(small, l) is not None
+    assert native_function(wide, l) is None
+    assert native_function(small, l.to(torch.bfloat16)) is None
+    with cg.settings.native_dynamics(False):
+        assert native_function(small, l) is None

@@ -164,6 +164,90 @@ void silu_block(const T* __restrict z, const T* __restrict gate, T* __restrict y
   }
 }
 
+// y [n_out][kBlock] = x [n_in][kBlock] W (+ bias), with W's entry (i, o) at w[i * s_in + o * s_out]
+// (W^T [in, out] itself: s_in = out, s_out = 1; its transpose: s_in = 1, s_out = out). Four
+// outputs at a time, so that four independent chains of multiply-adds are in flight.
+template <typename T>
+void matvec_block(const T* __restrict x, const T* __restrict w, int64_t s_in, int64_t s_out,
+                  int64_t n_in, int64_t n_out, const T* __restrict bias, T* __restrict y) {
+  constexpr int64_t B = kBlock;
+  int64_t o = 0;
+  for (; o + 4 <= n_out; o += 4) {
+    T a0[B], a1[B], a2[B], a3[B];
+    for (int64_t p = 0; p < B; ++p) {
+      a0[p] = bias ? bias[o] : T(0);
+      a1[p] = bias ? bias[o + 1] : T(0);
+      a2[p] = bias ? bias[o + 2] : T(0);
+      a3[p] = bias ? bias[o + 3] : T(0);
+    }
+    for (int64_t i = 0; i < n_in; ++i) {
+      const T* xi = x + i * B;
+      const T* wi = w + i * s_in + o * s_out;
+      const T w0 = wi[0], w1 = wi[s_out], w2 = wi[2 * s_out], w3 = wi[3 * s_out];
+      for (int64_t p = 0; p < B; ++p) {
+        a0[p] += xi[p] * w0;
+        a1[p] += xi[p] * w1;
+        a2[p] += xi[p] * w2;
+        a3[p] += xi[p] * w3;
+      }
+    }
+    for (int64_t p = 0; p < B; ++p) {
+      y[o * B + p] = a0[p];
+      y[(o + 1) * B + p] = a1[p];
+      y[(o + 2) * B + p] = a2[p];
+      y[(o + 3) * B + p] = a3[p];
+    }
+  }
+  for (; o < n_out; ++o) {
+    T acc[B];
+    for (int64_t p = 0; p < B; ++p) acc[p] = bias ? bias[o] : T(0);
+    for (int64_t i = 0; i < n_in; ++i) {
+      const T wio = w[i * s_in + o * s_out];
+      for (int64_t p = 0; p < B; ++p) acc[p] += x[i * B + p] * wio;
+    }
+    for (int64_t p = 0; p < B; ++p) y[o * B + p] = acc[p];
+  }
+}
+
+// lanes [n_x][n_g][kBlock] += x [n_x][kBlock] (outer) g [n_g][kBlock], point by point: a weight's
+// gradient, kept per lane and summed over the lanes once per call
+template <typename T>
+void outer_accumulate(const T* __restrict x, const T* __restrict g, int64_t n_x, int64_t n_g,
+                      T* __restrict lanes) {
+  constexpr int64_t B = kBlock;
+  for (int64_t i = 0; i < n_x; ++i) {
+    const T* xi = x + i * B;
+    T* li = lanes + i * n_g * B;
+    for (int64_t o = 0; o < n_g; ++o)
+      for (int64_t p = 0; p < B; ++p) li[o * B + p] += xi[p] * g[o * B + p];
+  }
+}
+
+// lanes [n] += g [n]
+template <typename T>
+void accumulate(const T* __restrict g, int64_t n, T* __restrict lanes) {
+  for (int64_t q = 0; q < n; ++q) lanes[q] += g[q];
+}
+
+// The adjoints of a hidden silu layer's elementwise steps (m = gate silu'(z), y = silu(z),
+// z = a gate + shift, gate = sigmoid(.)), over n values: from grad_h (of y) and grad_m to
+// grad_a, grad_p (of the gate's pre-activation) and grad_z
+template <typename T>
+void silu_adjoint_block(const T* __restrict grad_h, const T* __restrict grad_m,
+                        const T* __restrict a, const T* __restrict gate, const T* __restrict z,
+                        const T* __restrict y, const T* __restrict d, const T* __restrict s,
+                        T* __restrict grad_a, T* __restrict grad_p, T* __restrict grad_z,
+                        int64_t n) {
+  for (int64_t q = 0; q < n; ++q) {
+    const T second = (s[q] - s[q] * s[q]) * (z[q] - T(2) * y[q] + T(2));
+    const T gz = grad_h[q] * d[q] + grad_m[q] * gate[q] * second;
+    const T gs = grad_m[q] * d[q] + gz * a[q];
+    grad_a[q] = gz * gate[q];
+    grad_p[q] = gs * (gate[q] - gate[q] * gate[q]);
+    grad_z[q] = gz;
+  }
+}
+
 template <typename T>
 struct Layer {
   const T* w;         // W^T [in, out]
@@ -257,14 +341,8 @@ struct Net {
       T* __restrict u_in = ws + L.u;
       T* __restrict v = ws + L.v;
       if (k > 0) std::memcpy(h, ws + layers[k - 1].y, sizeof(T) * in * B);
+      matvec_block(h, L.w, out, 1, in, out, L.bias, a);
       for (int64_t o = 0; o < out; ++o) {
-        T acc[B];
-        for (int64_t p = 0; p < B; ++p) acc[p] = L.bias[o];
-        for (int64_t i = 0; i < in; ++i) {
-          const T wio = L.w[i * out + o];
-          for (int64_t p = 0; p < B; ++p) acc[p] += h[i * B + p] * wio;
-        }
-        for (int64_t p = 0; p < B; ++p) a[o * B + p] = acc[p];
         // the gate's pre-activation and the shift, for gate_block
         const T gt = t * L.gate_t[o], st = t * L.shift_t[o];
         for (int64_t p = 0; p < B; ++p) {
@@ -293,26 +371,15 @@ struct Net {
       // v = u_in W^T (W^T itself for the identity tangents of the exact trace); u_out = v * m
       T* __restrict u_next = k == last ? ws + u_out : ws + layers[k + 1].u;
       for (int64_t j = 0; j < tangents; ++j) {
-        for (int64_t o = 0; o < out; ++o) {
-          T acc[B];
-          if (k == 0 && exact) {
-            for (int64_t p = 0; p < B; ++p) acc[p] = L.w[j * out + o];
-          } else {
-            for (int64_t p = 0; p < B; ++p) acc[p] = T(0);
-            for (int64_t i = 0; i < in; ++i) {
-              const T wio = L.w[i * out + o];
-              const T* uji = u_in + (j * in + i) * B;
-              for (int64_t p = 0; p < B; ++p) acc[p] += uji[p] * wio;
-            }
-          }
-          T* vjo = v + (j * out + o) * B;
-          T* ujo = u_next + (j * out + o) * B;
-          const T* mo = m + o * B;
-          for (int64_t p = 0; p < B; ++p) {
-            vjo[p] = acc[p];
-            ujo[p] = acc[p] * mo[p];
-          }
+        T* vj = v + j * out * B;
+        if (k == 0 && exact) {
+          for (int64_t o = 0; o < out; ++o)
+            for (int64_t p = 0; p < B; ++p) vj[o * B + p] = L.w[j * out + o];
+        } else {
+          matvec_block(u_in + j * in * B, L.w, out, 1, in, out, static_cast<const T*>(nullptr), vj);
         }
+        T* uj = u_next + j * out * B;
+        for (int64_t q = 0; q < out * B; ++q) uj[q] = vj[q] * m[q];
       }
     }
   }
@@ -420,6 +487,15 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
     T* glp = grads[0].data_ptr<T>();
     const T tt = T(t);
     const int64_t last = int64_t(net.layers.size()) - 1;
+    // the parameters' gradients per lane, summed over the lanes after the last block: per layer
+    // W [in][out][B], then bias, the gate's and the shift's time slopes [out][B] each
+    std::vector<std::vector<T>> lanes_w, lanes_b, lanes_p, lanes_z;
+    for (const auto& L : net.layers) {
+      lanes_w.emplace_back(L.in * L.out * B, T(0));
+      lanes_b.emplace_back(L.out * B, T(0));
+      lanes_p.emplace_back(L.out * B, T(0));
+      lanes_z.emplace_back(L.out * B, T(0));
+    }
     for (int64_t blk = 0; blk * B < n_points; ++blk) {
       const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
       T* ws = cached ? cache.data_ptr<T>() + blk * net.workspace : scratch.data();
@@ -457,106 +533,95 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
       }
       for (int64_t k = last; k >= 0; --k) {
         const Layer<T>& L = net.layers[k];
-        const int64_t in = L.in, out = L.out;
+        const int64_t in = L.in, out = L.out, n_out = out * B;
+        const bool identity_tangents = k == 0 && exact;
         const T *h = ws + L.h, *a = ws + L.a, *gate = ws + L.gate, *z = ws + L.z, *y = ws + L.y,
                 *d = ws + L.d, *sa = ws + L.s, *m = ws + L.m, *u_in = ws + L.u, *v = ws + L.v;
-        T* gw = grads[1 + 6 * k].data_ptr<T>();
-        T* gb = grads[2 + 6 * k].data_ptr<T>();
+        T* lw = lanes_w[k].data();
         T* ggc = grads[3 + 6 * k].data_ptr<T>();
-        T* ggt = grads[4 + 6 * k].data_ptr<T>();
         T* gsc = L.shift_c ? grads[5 + 6 * k].data_ptr<T>() : nullptr;
-        T* gst = grads[6 + 6 * k].data_ptr<T>();
         // u_out = v * m
-        std::fill(grad_m.begin(), grad_m.begin() + out * B, T(0));
+        std::fill(grad_m.begin(), grad_m.begin() + n_out, T(0));
         for (int64_t j = 0; j < tan; ++j) {
-          for (int64_t q = 0; q < out * B; ++q) {
-            const T gu = grad_u[j * out * B + q];
-            grad_v[j * out * B + q] = gu * m[q];
-            grad_m[q] += gu * v[j * out * B + q];
+          const T* gu = grad_u.data() + j * n_out;
+          const T* vj = v + j * n_out;
+          T* gv = grad_v.data() + j * n_out;
+          for (int64_t q = 0; q < n_out; ++q) {
+            gv[q] = gu[q] * m[q];
+            grad_m[q] += gu[q] * vj[q];
           }
         }
         // v = u_in W^T (W^T itself for identity tangents)
-        for (int64_t j = 0; j < tan; ++j) {
-          for (int64_t i = 0; i < (k == 0 && exact ? 0 : in); ++i) {
-            const T* uji = u_in + (j * in + i) * B;
-            T acc[B];
-            for (int64_t p = 0; p < B; ++p) acc[p] = T(0);
-            for (int64_t o = 0; o < out; ++o) {
-              const T* gvjo = grad_v.data() + (j * out + o) * B;
-              const T wio = L.w[i * out + o];
-              T sum = T(0);
-              for (int64_t p = 0; p < B; ++p) {
-                sum += uji[p] * gvjo[p];
-                acc[p] += gvjo[p] * wio;
-              }
-              gw[i * out + o] += sum;
-            }
-            for (int64_t p = 0; p < B; ++p) grad_u_prev[(j * in + i) * B + p] = acc[p];
-          }
-        }
-        if (k == 0 && exact) {
-          for (int64_t j = 0; j < tan * out; ++j) {
-            T sum = T(0);
-            for (int64_t p = 0; p < B; ++p) sum += grad_v[j * B + p];
-            gw[j] += sum;
+        if (identity_tangents) {
+          accumulate(grad_v.data(), tan * n_out, lw);  // tan = in here: lanes [in][out][B]
+        } else {
+          for (int64_t j = 0; j < tan; ++j) {
+            outer_accumulate(u_in + j * in * B, grad_v.data() + j * n_out, in, out, lw);
+            matvec_block(grad_v.data() + j * n_out, L.w, int64_t(1), out, out, in,
+                         static_cast<const T*>(nullptr), grad_u_prev.data() + j * in * B);
           }
         }
         // m = gate sigma'(z) (hidden) or gate (last); y = sigma(z) or z; z = a gate + shift
-        for (int64_t q = 0; q < out * B; ++q) {
-          T gs, gz;
-          if (k < last) {
-            gs = grad_m[q] * d[q];
-            gz = grad_h[q] * d[q] +
-                 grad_m[q] * gate[q] * second_derivative(net.activation, z[q], y[q], d[q], sa[q]);
-          } else {
-            gs = grad_m[q];
-            gz = grad_h[q];
+        if (k < last && net.activation.kind == kSilu) {
+          silu_adjoint_block(grad_h.data(), grad_m.data(), a, gate, z, y, d, sa, grad_a.data(),
+                             grad_p.data(), grad_z.data(), n_out);
+        } else {
+          for (int64_t q = 0; q < n_out; ++q) {
+            T gs, gz;
+            if (k < last) {
+              gs = grad_m[q] * d[q];
+              gz = grad_h[q] * d[q] + grad_m[q] * gate[q] *
+                   second_derivative(net.activation, z[q], y[q], d[q], sa[q]);
+            } else {
+              gs = grad_m[q];
+              gz = grad_h[q];
+            }
+            grad_a[q] = gz * gate[q];
+            gs += gz * a[q];
+            grad_p[q] = gs * (gate[q] - gate[q] * gate[q]);
+            grad_z[q] = gz;
           }
-          grad_a[q] = gz * gate[q];
-          gs += gz * a[q];
-          grad_p[q] = gs * (gate[q] - gate[q] * gate[q]);
-          grad_z[q] = gz;
         }
+        accumulate(grad_a.data(), n_out, lanes_b[k].data());
+        accumulate(grad_p.data(), n_out, lanes_p[k].data());
+        accumulate(grad_z.data(), n_out, lanes_z[k].data());
         for (int64_t o = 0; o < out; ++o) {
-          T sa_ = T(0), sp = T(0), sz = T(0);
-          for (int64_t p = 0; p < B; ++p) {
-            sa_ += grad_a[o * B + p];
-            sp += grad_p[o * B + p];
-            sz += grad_z[o * B + p];
-          }
-          gb[o] += sa_;
-          ggt[o] += sp * tt;
-          gst[o] += sz * tt;
-          if (L.gate_c_shared) {
-            ggc[o] += sp;
-          } else {
+          if (!L.gate_c_shared) {
             for (int64_t p = 0; p < count; ++p) ggc[(n0 + p) * out + o] = grad_p[o * B + p];
           }
           if (gsc) {
             for (int64_t p = 0; p < count; ++p) gsc[(n0 + p) * out + o] = grad_z[o * B + p];
           }
         }
-        for (int64_t i = 0; i < in; ++i) {
-          const T* hi = h + i * B;
-          T acc[B];
-          for (int64_t p = 0; p < B; ++p) acc[p] = T(0);
-          for (int64_t o = 0; o < out; ++o) {
-            const T* gao = grad_a.data() + o * B;
-            const T wio = L.w[i * out + o];
-            T sum = T(0);
-            for (int64_t p = 0; p < B; ++p) {
-              sum += hi[p] * gao[p];
-              acc[p] += gao[p] * wio;
-            }
-            gw[i * out + o] += sum;
-          }
-          for (int64_t p = 0; p < B; ++p) grad_h_prev[i * B + p] = acc[p];
-        }
+        outer_accumulate(h, grad_a.data(), in, out, lw);
+        matvec_block(grad_a.data(), L.w, int64_t(1), out, out, in, static_cast<const T*>(nullptr),
+                     grad_h_prev.data());
         std::swap(grad_h, grad_h_prev);
-        if (!(k == 0 && exact)) std::swap(grad_u, grad_u_prev);
+        if (!identity_tangents) std::swap(grad_u, grad_u_prev);
       }
       for (int64_t p = 0; p < count; ++p)
         for (int64_t i = 0; i < dim; ++i) glp[(n0 + p) * dim + i] = grad_h[i * B + p];
+    }
+    auto lane_sum = [](const T* lanes) {
+      T sum = T(0);
+      for (int64_t p = 0; p < B; ++p) sum += lanes[p];
+      return sum;
+    };
+    for (int64_t k = 0; k <= last; ++k) {
+      const Layer<T>& L = net.layers[k];
+      T* gw = grads[1 + 6 * k].data_ptr<T>();
+      T* gb = grads[2 + 6 * k].data_ptr<T>();
+      T* ggc = grads[3 + 6 * k].data_ptr<T>();
+      T* ggt = grads[4 + 6 * k].data_ptr<T>();
+      T* gst = grads[6 + 6 * k].data_ptr<T>();
+      for (int64_t q = 0; q < L.in * L.out; ++q) gw[q] = lane_sum(lanes_w[k].data() + q * B);
+      for (int64_t o = 0; o < L.out; ++o) {
+        const T sp = lane_sum(lanes_p[k].data() + o * B);
+        gb[o] = lane_sum(lanes_b[k].data() + o * B);
+        ggt[o] = sp * tt;
+        gst[o] = lane_sum(lanes_z[k].data() + o * B) * tt;
+        if (L.gate_c_shared) ggc[o] = sp;
+      }
     }
   });
   return grads;
