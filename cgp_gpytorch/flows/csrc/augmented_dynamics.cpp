@@ -5,10 +5,12 @@
 // few hundred points is some sixty tensor operations per evaluation, each a few microseconds of
 // dispatch for a few hundred flops; here one evaluation is one call. The points are independent
 // and are taken kBlock at a time, every intermediate stored as [features][kBlock], so that the
-// innermost loops run over the block's points with a constant trip count (and vectorise). The
-// forward pass keeps a block's intermediates in a workspace (one row of a cache when a backward
-// pass will follow); the backward pass reads them back and accumulates the parameters'
-// gradients over the points. Loaded on demand by cgp_gpytorch/flows/native.py.
+// innermost loops run over the block's points (built with -O3 -march=native, gcc vectorises
+// them; the helpers below take restrict pointers and runtime trip counts where it would not
+// otherwise). The forward pass keeps a block's intermediates in a workspace (one row of a cache
+// when a backward pass will follow); the backward pass reads them back and accumulates the
+// parameters' gradients per lane, summed once after the last block. Loaded on demand by
+// cgp_gpytorch/flows/native.py.
 #include <torch/extension.h>
 
 #include <algorithm>
@@ -239,6 +241,7 @@ void silu_adjoint_block(const T* __restrict grad_h, const T* __restrict grad_m,
                         T* __restrict grad_a, T* __restrict grad_p, T* __restrict grad_z,
                         int64_t n) {
   for (int64_t q = 0; q < n; ++q) {
+    // silu''(z), as second_derivative computes it
     const T second = (s[q] - s[q] * s[q]) * (z[q] - T(2) * y[q] + T(2));
     const T gz = grad_h[q] * d[q] + grad_m[q] * gate[q] * second;
     const T gs = grad_m[q] * d[q] + gz * a[q];
