@@ -33,6 +33,7 @@ import functools
 import hashlib
 import os
 import platform
+import sys
 import warnings
 
 import torch
@@ -67,13 +68,27 @@ def _build_name() -> str:
     return f"cgp_gpytorch_augmented_dynamics_{hashlib.sha1(features.encode()).hexdigest()[:10]}"
 
 
+def _is_built(name: str) -> bool:
+    """Whether a build of ``name`` is cached (False where that cannot be told)."""
+    try:
+        from torch.utils.cpp_extension import _get_build_directory  # private: may go away
+
+        return os.path.exists(os.path.join(_get_build_directory(name, verbose=False), f"{name}.so"))
+    except Exception:  # noqa: BLE001 - only decides whether to print a message
+        return False
+
+
 @functools.cache
 def extension():
     """The compiled kernel module, or ``None`` (with one warning) if it cannot be built here."""
     try:
         from torch.utils.cpp_extension import load
 
-        return load(name=_build_name(), sources=[_SOURCE], extra_cflags=["-O3", "-march=native"],
+        name = _build_name()
+        if not _is_built(name):  # say why the first training pauses
+            sys.stderr.write("cgp_gpytorch: building the C++ kernel of the flow dynamics (once "
+                             "per machine, about a minute)...\n")
+        return load(name=name, sources=[_SOURCE], extra_cflags=["-O3", "-march=native"],
                     verbose=False)
     except Exception as error:  # noqa: BLE001 - any build failure means: use the tensor path
         warnings.warn("cgp_gpytorch: the C++ kernel of the flow dynamics could not be built "
