@@ -113,6 +113,12 @@ def native_function(bound, l: Tensor):  # noqa: E741
         return None
     if max(w_t.shape[-1] for w_t, _, _ in bound.layers) > MAX_WIDTH:
         return None
+    # the kernel reads a condition's terms row by row: [N, out] (or a shared [out]) only; other
+    # shapes broadcast in the tensor path
+    for w_t, _, (gate_c, _, shift_c, _) in bound.layers:
+        rows = (l.shape[0], w_t.shape[-1])
+        if gate_c.shape not in (rows, rows[1:]) or (shift_c is not None and shift_c.shape != rows):
+            return None
     if extension() is None:
         return None
     return _NativeAugmentedDynamics

@@ -90,3 +90,19 @@ def test_kernel_applies_only_where_it_pays():
     assert native_function(small, l.to(torch.bfloat16)) is None
     with cg.settings.native_dynamics(False):
         assert native_function(small, l) is None
+
+
+def test_broadcast_condition_terms_take_the_tensor_path():
+    """A condition of one row against many points broadcasts; the kernel reads rows, so it
+    declines and the tensor path gives the (same) answer."""
+    from cgp_gpytorch.flows.native import native_function
+
+    torch.manual_seed(3)
+    dyn = ConditionalDynamics(2, 3, (8, 8), init_scale=1.0).double()
+    l = torch.randn(6, 2, dtype=torch.float64)  # noqa: E741
+    one_row = dyn.bind(torch.randn(1, 3, dtype=torch.float64))
+    assert native_function(one_row, l) is None
+    out = augmented_dynamics(one_row, 0.2, l, None, False, False)
+    with cg.settings.native_dynamics(False):
+        plain = augmented_dynamics(one_row, 0.2, l, None, False, False)
+    torch.testing.assert_close(out, plain)

@@ -273,7 +273,8 @@ struct Net {
   bool exact;
   ActivationSpec activation;
 
-  Net(const std::vector<torch::Tensor>& params, int64_t dim_, bool exact_, ActivationSpec act)
+  Net(const std::vector<torch::Tensor>& params, int64_t n_points, int64_t dim_, bool exact_,
+      ActivationSpec act)
       : dim(dim_), tangents(exact_ ? dim_ : 1), exact(exact_), activation(act) {
     TORCH_CHECK(params.size() % 6 == 0, "augmented_dynamics: 6 tensors per layer expected");
     int64_t offset = 0, in = dim;
@@ -286,6 +287,14 @@ struct Net {
       L.out = w.size(1);
       L.w = w.data_ptr<T>();
       L.bias = params[k + 1].data_ptr<T>();
+      const auto& gate_c = params[k + 2];
+      const auto& shift_c = params[k + 4];
+      TORCH_CHECK((gate_c.dim() == 1 && gate_c.size(0) == L.out) ||
+                      (gate_c.dim() == 2 && gate_c.size(0) == n_points && gate_c.size(1) == L.out),
+                  "augmented_dynamics: a gate's condition term must be [N, out] or [out]");
+      TORCH_CHECK(!shift_c.numel() ||
+                      (shift_c.dim() == 2 && shift_c.size(0) == n_points && shift_c.size(1) == L.out),
+                  "augmented_dynamics: a shift's condition term must be [N, out]");
       L.gate_c = params[k + 2].data_ptr<T>();
       L.gate_c_shared = params[k + 2].dim() == 1;
       L.gate_t = params[k + 3].data_ptr<T>();
@@ -416,7 +425,7 @@ std::vector<torch::Tensor> forward(double t, torch::Tensor l, torch::Tensor nois
   AT_DISPATCH_FLOATING_TYPES(l.scalar_type(), "augmented_dynamics_forward", [&] {
     using T = scalar_t;
     constexpr int64_t B = kBlock;
-    const Net<T> net(params, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
+    const Net<T> net(params, n_points, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
     cache = torch::empty({keep ? blocks_of(n_points) : 0, net.workspace}, l.options());
     std::vector<T> scratch(keep ? 0 : net.workspace);
     const T* lp = l.data_ptr<T>();
@@ -474,7 +483,7 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
   AT_DISPATCH_FLOATING_TYPES(l.scalar_type(), "augmented_dynamics_backward", [&] {
     using T = scalar_t;
     constexpr int64_t B = kBlock;
-    const Net<T> net(params, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
+    const Net<T> net(params, n_points, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
     const int64_t tan = net.tangents, width = net.max_width;
     const bool cached = cache.numel() > 0;
     TORCH_CHECK(!cached || (cache.size(0) == blocks_of(n_points) && cache.size(1) == net.workspace),
