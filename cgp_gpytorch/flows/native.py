@@ -7,8 +7,10 @@ microseconds of dispatch and allocation: the object-swiping M-step spent three q
 time there. ``csrc/augmented_dynamics.cpp`` computes the same values and the same hand-written
 backward in one call each way, over blocks of 8 points whose intermediates are laid out
 [features][8] so that the compiler vectorises the loops over a block's points (the exponentials
-included, by a polynomial ``fast_exp``: relative error ~1e-7 in float32, 1e-15 in float64); the
-forward keeps each block's intermediates for the backward when one can follow. A training solve
+included, by a polynomial ``fast_exp``: relative error ~1e-7 in float32, 1e-15 in float64). The
+backward recomputes a block's forward pass before its adjoints: that is faster than keeping the
+intermediates of all blocks (0.66-0.82x, measured), which leave the caches before they are read
+back, and it needs no memory between the two passes. A training solve
 of the object-swiping net is ~2.2x faster, its whole M-step ~1.7x (the rest is the solver's and
 the bound's own work).
 
@@ -139,20 +141,17 @@ class _NativeAugmentedDynamics(torch.autograd.Function):
         inputs = [empty if p is None else p.contiguous() for p in params]
         l, probe = l.contiguous(), empty if noise is None else noise.contiguous()  # noqa: E741
         spec = _activation_spec(bound.activation)
-        # keep each point's intermediates for the backward pass if one can follow
-        keep = torch.is_grad_enabled() and any(ctx.needs_input_grad[4:])
-        out, cache = extension().forward(t, l, probe, kinetic, jacobian, *spec, inputs, keep)
+        out = extension().forward(t, l, probe, kinetic, jacobian, *spec, inputs)
         ctx.args = (t, kinetic, jacobian, spec)
-        ctx.save_for_backward(l, probe, cache, *inputs)
+        ctx.save_for_backward(l, probe, *inputs)
         return out
 
     @staticmethod
     @once_differentiable  # as the tensor path: first order only
     def backward(ctx, grad_out):
         t, kinetic, jacobian, spec = ctx.args
-        l, probe, cache, *inputs = ctx.saved_tensors  # noqa: E741
-        grads = extension().backward(t, l, probe, kinetic, jacobian, *spec, inputs, grad_out,
-                                     cache)
+        l, probe, *inputs = ctx.saved_tensors  # noqa: E741
+        grads = extension().backward(t, l, probe, kinetic, jacobian, *spec, inputs, grad_out)
         needs = ctx.needs_input_grad
         grad_l = grads[0] if needs[4] else None
         params = [None if not needs[6 + i] or p.numel() == 0 else g

@@ -7,9 +7,10 @@
 // and are taken kBlock at a time, every intermediate stored as [features][kBlock], so that the
 // innermost loops run over the block's points (built with -O3 -march=native, gcc vectorises
 // them; the helpers below take restrict pointers and runtime trip counts where it would not
-// otherwise). The forward pass keeps a block's intermediates in a workspace (one row of a cache
-// when a backward pass will follow); the backward pass reads them back and accumulates the
-// parameters' gradients per lane, summed once after the last block. Loaded on demand by
+// otherwise). A block's intermediates live in a small workspace that stays in the L1 cache; the
+// backward pass recomputes them block by block (faster than keeping every block's from the
+// forward pass, measured) and accumulates the parameters' gradients per lane, summed once after
+// the last block. Loaded on demand by
 // cgp_gpytorch/flows/native.py.
 #include <torch/extension.h>
 
@@ -409,32 +410,27 @@ std::vector<torch::Tensor> checked(const std::vector<torch::Tensor>& params,
   return params;
 }
 
-int64_t blocks_of(int64_t n) { return (n + kBlock - 1) / kBlock; }
-
-// [out [N, D + 1 + R], cache]: with keep, cache [blocks, workspace] holds every block's
-// intermediates for backward() (else it is empty)
-std::vector<torch::Tensor> forward(double t, torch::Tensor l, torch::Tensor noise, bool kinetic,
-                                   bool jacobian, int64_t kind, double beta, double threshold,
-                                   double alpha, std::vector<torch::Tensor> params, bool keep) {
+// out [N, D + 1 + R]
+torch::Tensor forward(double t, torch::Tensor l, torch::Tensor noise, bool kinetic, bool jacobian,
+                      int64_t kind, double beta, double threshold, double alpha,
+                      std::vector<torch::Tensor> params) {
   checked(params, l);
   const bool exact = noise.numel() == 0;
   const int64_t n_points = l.size(0), dim = l.size(1);
   const int64_t columns = dim + 1 + int64_t(kinetic) + int64_t(jacobian);
   auto out = torch::empty({n_points, columns}, l.options());
-  torch::Tensor cache;
   AT_DISPATCH_FLOATING_TYPES(l.scalar_type(), "augmented_dynamics_forward", [&] {
     using T = scalar_t;
     constexpr int64_t B = kBlock;
     const Net<T> net(params, n_points, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
-    cache = torch::empty({keep ? blocks_of(n_points) : 0, net.workspace}, l.options());
-    std::vector<T> scratch(keep ? 0 : net.workspace);
+    std::vector<T> workspace(net.workspace);
     const T* lp = l.data_ptr<T>();
     const T* np = exact ? nullptr : noise.data_ptr<T>();
     T* op = out.data_ptr<T>();
     const T tt = T(t);
     for (int64_t blk = 0; blk * B < n_points; ++blk) {
       const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
-      T* ws = keep ? cache.data_ptr<T>() + blk * net.workspace : scratch.data();
+      T* ws = workspace.data();
       net.forward(n0, count, tt, lp, np, ws);
       const T* g = ws + net.layers.back().y;  // [D][B]
       const T* u = ws + net.u_out;            // [tangents][D][B]
@@ -460,14 +456,14 @@ std::vector<torch::Tensor> forward(double t, torch::Tensor l, torch::Tensor nois
       }
     }
   });
-  return {out, cache};
+  return out;
 }
 
 // [grad_l, then per layer: w_t, bias, gate_c, gate_t, shift_c (empty if none), shift_t]
 std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noise, bool kinetic,
                                     bool jacobian, int64_t kind, double beta, double threshold,
                                     double alpha, std::vector<torch::Tensor> params,
-                                    torch::Tensor grad_out, torch::Tensor cache) {
+                                    torch::Tensor grad_out) {
   checked(params, l);
   grad_out = grad_out.contiguous();
   const bool exact = noise.numel() == 0;
@@ -485,10 +481,7 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
     constexpr int64_t B = kBlock;
     const Net<T> net(params, n_points, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
     const int64_t tan = net.tangents, width = net.max_width;
-    const bool cached = cache.numel() > 0;
-    TORCH_CHECK(!cached || (cache.size(0) == blocks_of(n_points) && cache.size(1) == net.workspace),
-                "augmented_dynamics: the cache does not match these inputs");
-    std::vector<T> scratch(cached ? 0 : net.workspace);
+    std::vector<T> workspace(net.workspace);
     // adjoints, [features][B] (grad_u [tangents][features][B])
     std::vector<T> grad_u(tan * width * B), grad_u_prev(tan * width * B), grad_v(tan * width * B);
     std::vector<T> grad_h(width * B), grad_h_prev(width * B), grad_m(width * B),
@@ -510,8 +503,8 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
     }
     for (int64_t blk = 0; blk * B < n_points; ++blk) {
       const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
-      T* ws = cached ? cache.data_ptr<T>() + blk * net.workspace : scratch.data();
-      if (!cached) net.forward(n0, count, tt, lp, np, ws);
+      T* ws = workspace.data();
+      net.forward(n0, count, tt, lp, np, ws);  // the block's intermediates, recomputed
       const T* g = ws + net.layers.back().y;
       const T* u = ws + net.u_out;
       // the output's adjoint; the padding lanes get zero, so they add nothing below
@@ -642,6 +635,6 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &forward, "the augmented CNF dynamics [N, D + 1 + R] and the backward's cache");
+  m.def("forward", &forward, "the augmented CNF dynamics [N, D + 1 + R]");
   m.def("backward", &backward, "their gradients: [l, then 6 per layer]");
 }
