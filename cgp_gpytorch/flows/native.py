@@ -25,6 +25,10 @@ tensor-operation path runs, with the same results to round-off:
   (about a minute; cached under ``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``).
   Where that fails (no C++ compiler or ninja) a warning says so once and the tensor path is used.
 
+The kernel runs on one thread (torch's intra-op threads are not used): it is meant for the small
+nets and one-thread processes of CPU studies; with many threads and many points, turning it off
+may be faster.
+
 ``tests/flows/test_flow_native.py`` checks values and gradients against the tensor path and by
 ``gradcheck``; ``tasks/benchmarks/flows_bench.py --only 6`` times the two.
 """
