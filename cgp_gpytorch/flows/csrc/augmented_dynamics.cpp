@@ -78,17 +78,11 @@ inline T sigmoid(T x) {
   return T(1) / (T(1) + fast_exp(-x));
 }
 
-// sigma(x) into y, sigma'(x) into d (activations.py's value_and_derivative); silu also keeps its
-// sigmoid in s, for the second derivative
+// sigma(x) into y, sigma'(x) into d (activations.py's value_and_derivative), for the activations
+// other than silu (whose loops are silu_block and silu_adjoint_block)
 template <typename T>
-inline void activate(const ActivationSpec& a, T x, T& y, T& d, T& s) {
+inline void activate(const ActivationSpec& a, T x, T& y, T& d) {
   switch (a.kind) {
-    case kSilu: {
-      s = sigmoid(x);
-      y = x * s;
-      d = s + y - y * s;
-      return;
-    }
     case kTanh:
       y = std::tanh(x);
       d = T(1) - y * y;
@@ -119,13 +113,11 @@ inline void activate(const ActivationSpec& a, T x, T& y, T& d, T& s) {
   }
 }
 
-// sigma''(x) given y = sigma(x), d = sigma'(x) and activate()'s s (activations.py's
-// second_derivative)
+// sigma''(x) given y = sigma(x) and d = sigma'(x) (activations.py's second_derivative), for the
+// activations other than silu
 template <typename T>
-inline T second_derivative(const ActivationSpec& a, T x, T y, T d, T s) {
+inline T second_derivative(const ActivationSpec& a, T x, T y, T d) {
   switch (a.kind) {
-    case kSilu:
-      return (s - s * s) * (x - T(2) * y + T(2));
     case kTanh:
       return T(-2) * y * d;
     case kSoftplus:
@@ -242,7 +234,7 @@ void silu_adjoint_block(const T* __restrict grad_h, const T* __restrict grad_m,
                         T* __restrict grad_a, T* __restrict grad_p, T* __restrict grad_z,
                         int64_t n) {
   for (int64_t q = 0; q < n; ++q) {
-    // silu''(z), as second_derivative computes it
+    // silu''(z) = s (1 - s) (z - 2 y + 2)
     const T second = (s[q] - s[q] * s[q]) * (z[q] - T(2) * y[q] + T(2));
     const T gz = grad_h[q] * d[q] + grad_m[q] * gate[q] * second;
     const T gs = grad_m[q] * d[q] + gz * a[q];
@@ -302,8 +294,12 @@ struct Net {
       L.shift_c = params[k + 4].numel() ? params[k + 4].data_ptr<T>() : nullptr;
       L.shift_t = params[k + 5].data_ptr<T>();
       const int64_t b = kBlock;
-      L.h = offset;
-      offset += L.in * b;
+      if (layers.empty()) {  // the state; a later layer's input is its predecessor's output y
+        L.h = offset;
+        offset += L.in * b;
+      } else {
+        L.h = layers.back().y;
+      }
       L.a = offset;
       L.gate = offset + L.out * b;
       L.z = offset + 2 * L.out * b;
@@ -353,7 +349,6 @@ struct Net {
       T* __restrict m = ws + L.m;
       T* __restrict u_in = ws + L.u;
       T* __restrict v = ws + L.v;
-      if (k > 0) std::memcpy(h, ws + layers[k - 1].y, sizeof(T) * in * B);
       matvec_block(h, L.w, out, 1, in, out, L.bias, a);
       for (int64_t o = 0; o < out; ++o) {
         // the gate's pre-activation and the shift, for gate_block
@@ -377,7 +372,7 @@ struct Net {
         silu_block(z, gate, y, d, sa, m, n_out);
       } else {
         for (int64_t q = 0; q < n_out; ++q) {
-          activate(activation, z[q], y[q], d[q], sa[q]);
+          activate(activation, z[q], y[q], d[q]);
           m[q] = gate[q] * d[q];
         }
       }
@@ -398,8 +393,7 @@ struct Net {
   }
 };
 
-std::vector<torch::Tensor> checked(const std::vector<torch::Tensor>& params,
-                                   const torch::Tensor& l) {
+void check_inputs(const std::vector<torch::Tensor>& params, const torch::Tensor& l) {
   TORCH_CHECK(l.dim() == 2 && l.device().is_cpu() && l.is_contiguous(),
               "augmented_dynamics: l must be a contiguous [N, D] CPU tensor");
   for (const auto& p : params) {
@@ -407,14 +401,13 @@ std::vector<torch::Tensor> checked(const std::vector<torch::Tensor>& params,
                                p.scalar_type() == l.scalar_type()),
                 "augmented_dynamics: parameters must be contiguous CPU tensors of the state's dtype");
   }
-  return params;
 }
 
 // out [N, D + 1 + R]
 torch::Tensor forward(double t, torch::Tensor l, torch::Tensor noise, bool kinetic, bool jacobian,
                       int64_t kind, double beta, double threshold, double alpha,
                       std::vector<torch::Tensor> params) {
-  checked(params, l);
+  check_inputs(params, l);
   const bool exact = noise.numel() == 0;
   const int64_t n_points = l.size(0), dim = l.size(1);
   const int64_t columns = dim + 1 + int64_t(kinetic) + int64_t(jacobian);
@@ -464,7 +457,7 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
                                     bool jacobian, int64_t kind, double beta, double threshold,
                                     double alpha, std::vector<torch::Tensor> params,
                                     torch::Tensor grad_out) {
-  checked(params, l);
+  check_inputs(params, l);
   grad_out = grad_out.contiguous();
   const bool exact = noise.numel() == 0;
   const int64_t n_points = l.size(0), dim = l.size(1);
@@ -472,9 +465,10 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
   TORCH_CHECK(grad_out.size(0) == n_points && grad_out.size(1) == columns,
               "augmented_dynamics: the output gradient has the wrong shape");
   std::vector<torch::Tensor> grads;
+  // every entry is assigned below (the weights' after the last block)
   grads.push_back(torch::empty_like(l));
   for (size_t k = 0; k < params.size(); ++k) {
-    grads.push_back(params[k].numel() ? torch::zeros_like(params[k]) : torch::Tensor());
+    grads.push_back(params[k].numel() ? torch::empty_like(params[k]) : torch::Tensor());
   }
   AT_DISPATCH_FLOATING_TYPES(l.scalar_type(), "augmented_dynamics_backward", [&] {
     using T = scalar_t;
@@ -576,7 +570,7 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
             if (k < last) {
               gs = grad_m[q] * d[q];
               gz = grad_h[q] * d[q] + grad_m[q] * gate[q] *
-                   second_derivative(net.activation, z[q], y[q], d[q], sa[q]);
+                   second_derivative(net.activation, z[q], y[q], d[q]);
             } else {
               gs = grad_m[q];
               gz = grad_h[q];
