@@ -12,7 +12,8 @@ import threading
 from contextlib import contextmanager
 
 __all__ = ["cholesky_jitter", "ode_tolerance", "trace_estimator", "max_jitter_tries",
-           "skip_unowned_points", "fused_dynamics", "native_dynamics", "fused_exact_gp"]
+           "skip_unowned_points", "fused_dynamics", "native_dynamics", "native_solver",
+           "fused_exact_gp"]
 
 _state = threading.local()
 
@@ -123,6 +124,18 @@ class native_dynamics(_Setting):
     :mod:`cgp_gpytorch.flows.fused`, which computes the same values and gradients."""
 
     name = "native_dynamics"
+    default = True
+
+
+class native_solver(_Setting):
+    """Whether a training or density solve by ``dopri5`` whose every evaluation would run in the
+    C++ kernel (see :class:`native_dynamics`) runs as one C++ call each way instead: the
+    integrator's loop and the backward pass through its steps included
+    (:func:`cgp_gpytorch.flows.native.native_dopri5`; default True). ``False`` keeps the Python
+    integrator of :mod:`cgp_gpytorch.flows.solvers` around the kernel, with the same steps and
+    results to round-off."""
+
+    name = "native_solver"
     default = True
 
 

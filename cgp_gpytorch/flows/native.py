@@ -14,8 +14,17 @@ back, and it needs no memory between the two passes. A training solve
 of the object-swiping net is ~2.2x faster, its whole M-step ~1.7x (the rest is the solver's and
 the bound's own work).
 
-Used by :func:`~cgp_gpytorch.flows.fused.augmented_dynamics` when all of these hold, else the
-tensor-operation path runs, with the same results to round-off:
+With the per-evaluation work in C++, the Python integrator around it (its stage combinations,
+error norms and step control, and one autograd node per evaluation) became most of a training
+solve, so :func:`native_dopri5` runs the whole dopri5 solve of the augmented ODE as one C++ call,
+and its backward pass through the accepted steps as another (the same steps, NFE and results as
+:func:`~cgp_gpytorch.flows.solvers.dopri5` around the kernel, to round-off): a training solve of
+the object-swiping net another ~2.3x faster. ``cg.settings.native_solver(False)`` keeps the
+Python integrator (with the kernel's evaluations).
+
+The kernel is used by :func:`~cgp_gpytorch.flows.fused.augmented_dynamics` (and the C++ solve by
+``ConditionalODEFlow`` for ``method="dopri5"``) when all of these hold, else the tensor-operation
+path runs, with the same results to round-off:
 
 * ``cg.settings.native_dynamics`` is on (the default);
 * the state is a float32 or float64 ``[N, D]`` CPU tensor and every layer is at most
@@ -30,7 +39,8 @@ nets and one-thread processes of CPU studies; with many threads and many points,
 may be faster.
 
 ``tests/flows/test_flow_native.py`` checks values and gradients against the tensor path and by
-``gradcheck``; ``tasks/benchmarks/flows_bench.py --only 6`` times the two.
+``gradcheck``, and the C++ solve's steps, NFE, end points and gradients against the Python
+integrator's; ``tasks/benchmarks/flows_bench.py --only 6 7`` times the three paths.
 """
 
 from __future__ import annotations
@@ -48,7 +58,7 @@ from torch.autograd.function import once_differentiable
 
 from .. import settings
 
-__all__ = ["MAX_WIDTH", "extension", "native_available"]
+__all__ = ["MAX_WIDTH", "extension", "native_available", "native_function", "native_dopri5"]
 
 #: The widest layer the kernel takes: a training solve of the swiping 3 x 8 net is 2.2x faster in
 #: it, of 3 x 16 1.3x, of 3 x 32 1.14x, of 3 x 64 0.65x (``flows_bench --only 6``): from there the
@@ -161,3 +171,78 @@ class _NativeAugmentedDynamics(torch.autograd.Function):
         params = [None if not needs[6 + i] or p.numel() == 0 else g
                   for i, (p, g) in enumerate(zip(inputs, grads[1:], strict=True))]
         return (None, None, None, None, grad_l, None, *params)
+
+
+def native_dopri5(f, y0: Tensor, t0: float, t1: float, *, rtol: float, atol: float,
+                  max_num_steps: int) -> Tensor | None:
+    """``y(t1)`` of the flat augmented ODE ``dy/dt = f.flat(t, y)`` by the C++ dopri5, or
+    ``None`` where it does not apply (then :func:`~cgp_gpytorch.flows.solvers.dopri5` runs).
+
+    The whole solve is one call: the Python integrator's per-stage work (its stage combinations,
+    error norm and step control, and one autograd node per evaluation, on a 3 x 8 net some 60 %
+    of a training solve after the kernel) moves into C++. The method, tableau, initial step,
+    controller, error norm (:class:`~cgp_gpytorch.flows.regularization.CoreColumnsNorm`) and
+    error messages are :func:`~cgp_gpytorch.flows.solvers.dopri5`'s; the backward pass
+    differentiates the accepted steps (discretise-then-optimise, as autograd through the Python
+    integrator does), from their stage inputs, which the forward pass keeps only when a gradient
+    is needed (``A x 6 x N x S`` values for ``A`` accepted steps). The NFE counters of the flow
+    count as they do on the Python integrator: every evaluation forward, and ``6 A`` backward.
+
+    :param f: the solve's :class:`~cgp_gpytorch.flows.odefunc.BoundODEFunc`; applies when its
+        dynamics are a :class:`~cgp_gpytorch.flows.dynamics.BoundDynamics` (backprop through the
+        solver, fused evaluations) with its own ``augmented``, :func:`native_function` takes
+        them, and ``cg.settings.native_solver`` is on.
+    :param y0: ``[N, S]`` = ``[l, log-det, r]``.
+    """
+    from .dynamics import BoundDynamics  # (dynamics imports this module through fused)
+
+    bound = f.bound
+    if bound is None or not settings.native_solver.value() or y0.dim() != 2:
+        return None
+    # only the library's own evaluation: a replaced `augmented` (a wrapper that records or
+    # changes evaluations) is called by the Python integrator
+    augmented = getattr(bound, "augmented", None)
+    if getattr(augmented, "__func__", None) is not BoundDynamics.augmented:
+        return None
+    dim = y0.shape[-1] - 1 - f.func.num_reg_states
+    if dim < 1 or native_function(bound, y0[:, :dim]) is None:
+        return None
+    params: list[Tensor | None] = []
+    for w_t, bias, (gate_c, gate_t, shift_c, shift_t) in bound.layers:
+        params += [w_t, bias, gate_c, gate_t, shift_c, shift_t]
+    noise = f.noise if f.trace == "hutchinson" else None
+    options = (float(t0), float(t1), float(rtol), float(atol), int(max_num_steps))
+    return _NativeDopri5.apply(f.func, options, _activation_spec(bound.activation), y0, noise,
+                               *params)
+
+
+class _NativeDopri5(torch.autograd.Function):
+    """A whole dopri5 solve by the C++ kernel (see :func:`native_dopri5`)."""
+
+    @staticmethod
+    def forward(ctx, func, options, spec, y0, noise, *params):
+        t0, t1, rtol, atol, max_num_steps = options
+        empty = y0.new_empty(0)
+        inputs = [empty if p is None else p.contiguous() for p in params]
+        probe = empty if noise is None else noise.contiguous()
+        record = any(ctx.needs_input_grad)
+        y1, stages, steps, nfe = extension().solve(
+            t0, t1, y0.contiguous(), probe, func.kinetic, func.jacobian, *spec, inputs, rtol, atol,
+            max_num_steps, record)
+        func.nfe_forward += nfe
+        ctx.func, ctx.spec = func, spec
+        ctx.save_for_backward(stages, steps, probe, *inputs)
+        return y1
+
+    @staticmethod
+    @once_differentiable  # as the tensor path: first order only
+    def backward(ctx, grad_y1):
+        func = ctx.func
+        stages, steps, probe, *inputs = ctx.saved_tensors
+        grads = extension().solve_backward(stages, steps, probe, func.kinetic, func.jacobian,
+                                           *ctx.spec, inputs, grad_y1)
+        func.nfe_backward += 6 * steps.shape[0]
+        needs = ctx.needs_input_grad
+        params = [None if not needs[5 + i] or p.numel() == 0 else g
+                  for i, (p, g) in enumerate(zip(inputs, grads[1:], strict=True))]
+        return (None, None, None, grads[0] if needs[3] else None, None, *params)

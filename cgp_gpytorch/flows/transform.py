@@ -27,6 +27,7 @@ from torchdiffeq import odeint, odeint_adjoint
 from .. import settings
 from ..errors import SolverError
 from .dynamics import ConditionalDynamics, _check_int
+from .native import native_dopri5
 from .odefunc import NOISE_TYPES, TRACE_ESTIMATORS, CNFODEFunc, sample_noise
 from .regularization import RNODE, CoreColumnsNorm, CoreStateNorm
 from .solvers import BUILTIN_METHODS, dopri5, rk4
@@ -437,7 +438,13 @@ class ConditionalODEFlow(nn.Module):
             ) as f:
                 if self._uses_builtin():
                     y0 = torch.cat([x, x.new_zeros(n, 1 + num_reg)], dim=-1)
-                    y1 = self._integrate_flat(f.flat, y0, t0, t1, rtol, atol, CoreColumnsNorm(d))
+                    y1 = None
+                    if self.method == "dopri5":  # the whole solve in C++, where it applies
+                        y1 = native_dopri5(f, y0, t0, t1, rtol=rtol, atol=atol,
+                                           max_num_steps=self.max_num_steps)
+                    if y1 is None:
+                        y1 = self._integrate_flat(f.flat, y0, t0, t1, rtol, atol,
+                                                  CoreColumnsNorm(d))
                     z, s1, r1 = y1[:, :d], y1[:, d], (y1[:, d + 1:] if num_reg else None)
                 else:
                     z, s1, r1 = self._solve_torchdiffeq(f, x, t0, t1, rtol, atol, num_reg)

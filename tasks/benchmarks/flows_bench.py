@@ -21,11 +21,13 @@ Run from the repository root::
    tol 1e-4), the two alternating, medians.
 5. The exact trace against Hutchinson's estimator (one Rademacher probe per solve), both fused,
    at the two multi-dimensional shapes of section 4: a training solve + backward.
-6. The fused evaluations by the C++ kernel (``cgp_gpytorch.flows.native``, the default for nets
-   of at most ``MAX_WIDTH`` units) against the tensor-operation path
-   (``cg.settings.native_dynamics(False)``): a training solve + backward and a sampling solve at
-   the object-swiping shape, and the training solve at wider nets (where the crossover lies).
-7. The same two paths over a whole object-swiping CGP-Flow training (one EM round of
+6. The whole dopri5 solve in C++ (``native_dopri5``, the default for nets of at most
+   ``MAX_WIDTH`` units), the Python integrator around the C++ kernel of the fused evaluations
+   (``cg.settings.native_solver(False)``) and the tensor-operation path
+   (``cg.settings.native_dynamics(False)``): a training solve + backward and a density solve
+   without gradients at the object-swiping shape, and the training solve at wider nets (where
+   the kernel's crossover lies).
+7. The same three paths over a whole object-swiping CGP-Flow training (one EM round of
    ``--train-steps`` M-steps; CPU seconds).
 
 Section 2's library variant solves with fused evaluations, the other two per operation (their
@@ -35,6 +37,7 @@ replacement trace is only seen by that path).
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import sys
 import time
@@ -259,22 +262,24 @@ TASK_SHAPES = (("ball shooting", 100, 1, 1, (256, 256, 256), 1e-5),
 
 
 def _timed_solve(flow: ConditionalODEFlow, y: torch.Tensor, c: torch.Tensor, fused: bool,
-                 native: bool = True) -> float:
-    """Seconds of one training solve (y -> l with log-det) and its backward pass."""
+                 native: bool = True, solver: bool = True) -> float:
+    """Seconds of one training solve (y -> l with log-det) and its backward pass (``solver``:
+    the C++ dopri5 where it applies, else the Python integrator)."""
     flow.zero_grad()
     flow.reset_nfe()
     t0 = time.perf_counter()
-    with settings.fused_dynamics(fused), settings.native_dynamics(native):
+    with (settings.fused_dynamics(fused), settings.native_dynamics(native),
+          settings.native_solver(solver)):
         lat, logdet = flow.inverse(y, c)
         (lat.pow(2).sum() + logdet.sum()).backward()
     return time.perf_counter() - t0
 
 
 def _timed_sample(flow: ConditionalODEFlow, lat: torch.Tensor, c: torch.Tensor,
-                  native: bool) -> float:
-    """Seconds of one sampling solve (l -> y, no trace, no gradients)."""
+                  native: bool, solver: bool = True) -> float:
+    """Seconds of one density solve without gradients (l -> y with log-det)."""
     t0 = time.perf_counter()
-    with torch.no_grad(), settings.native_dynamics(native):
+    with torch.no_grad(), settings.native_dynamics(native), settings.native_solver(solver):
         flow(lat, c)
     return time.perf_counter() - t0
 
@@ -322,12 +327,18 @@ def bench_trace_estimators(repeats: int) -> None:
               f"(NFE {nfe['hutchinson']})  ({exact / hutch:4.2f}x)")
 
 
+#: section 6's and 7's variants: (name, native_dynamics, native_solver)
+_NATIVE_VARIANTS = (("C++ solve", True, True), ("kernel", True, False), ("tensor ops", False, False))
+
+
 def bench_native(repeats: int) -> None:
     from cgp_gpytorch.flows import native
 
-    print(f"== 6. C++ kernel vs tensor operations (fused both), {repeats} alternating repeats; "
-          f"the library uses the kernel for nets up to {native.MAX_WIDTH} units (it is forced "
-          "on here for the wider ones, to show where that limit comes from)")
+    print(f"== 6. the C++ solve (``native_dopri5``, the default) against the Python dopri5 around "
+          f"the C++ kernel (``cg.settings.native_solver(False)``) and the tensor-operation path "
+          f"(``native_dynamics(False)``), {repeats} alternating repeats; the library uses the "
+          f"kernel for nets up to {native.MAX_WIDTH} units (it is forced on here for the wider "
+          "ones, to show where that limit comes from)")
     if not native.native_available():
         print("  the kernel does not build here (see the warning); nothing to compare")
         return
@@ -338,6 +349,24 @@ def bench_native(repeats: int) -> None:
         native.MAX_WIDTH = limit
 
 
+def _medians(timed, repeats: int) -> list[float]:
+    """The median of ``timed(native, solver)`` (seconds) for each of _NATIVE_VARIANTS."""
+    times: list[list[float]] = [[] for _ in _NATIVE_VARIANTS]
+    for _, native, solver in _NATIVE_VARIANTS:
+        timed(native, solver)  # warm-up (and the kernel's build)
+    for _ in range(repeats):
+        for i, (_, native, solver) in enumerate(_NATIVE_VARIANTS):
+            times[i].append(timed(native, solver))
+    return [statistics.median(t) for t in times]
+
+
+def _line(medians: list[float]) -> str:
+    solve, kernel, plain = (1e3 * m for m in medians)
+    return (f"C++ solve {solve:7.2f} ms  kernel {kernel:7.2f} ms  tensor ops {plain:7.2f} ms "
+            f"(C++ solve {kernel / solve:4.2f}x the kernel's speed, {plain / solve:4.2f}x the "
+            f"tensor path's)")
+
+
 def _bench_native_shapes(repeats: int) -> None:
     shapes = [("object swiping", 250, 2, 5, (8, 8, 8), 1e-4)]
     shapes += [(f"width {w}", 250, 2, 5, (w, w, w), 1e-4) for w in (16, 32, 64)]
@@ -346,27 +375,16 @@ def _bench_native_shapes(repeats: int) -> None:
         flow = ConditionalODEFlow(dim, cdim, hidden, "silu", rtol=tol, atol=tol)
         flow.dynamics.layers[-1].linear.reset_parameters()  # non-trivial dynamics
         y, c = torch.randn(n, dim), torch.randn(n, cdim)
-        times = {True: [], False: []}
-        for native in (True, False):
-            _timed_solve(flow, y, c, True, native)  # warm-up (and the kernel's build)
-        for _ in range(repeats):
-            for native in (True, False):
-                times[native].append(_timed_solve(flow, y, c, True, native))
-        fast, plain = (1e3 * statistics.median(times[k]) for k in (True, False))
-        line = (f"  {name:15s} training solve: kernel {fast:7.1f} ms  tensor ops {plain:7.1f} ms "
-                f"({plain / fast:4.2f}x, NFE {flow.nfe_forward} + {flow.nfe_backward})")
+        medians = _medians(functools.partial(_timed_solve, flow, y, c, True), repeats)
+        print(f"  {name:15s} training solve (NFE {flow.nfe_forward} + {flow.nfe_backward}): "
+              f"{_line(medians)}")
         if name == "object swiping":
-            samples = {True: [], False: []}
-            for _ in range(repeats):
-                for native in (True, False):
-                    samples[native].append(_timed_sample(flow, y, c, native))
-            fast, plain = (1e3 * statistics.median(samples[k]) for k in (True, False))
-            line += f"; sampling solve: {fast:.1f} against {plain:.1f} ms ({plain / fast:4.2f}x)"
-        print(line)
+            medians = _medians(functools.partial(_timed_sample, flow, y, c), repeats)
+            print(f"  {name:15s} density solve, no grad:  {_line(medians)}")
 
 
 def bench_native_mstep(repeats: int, steps: int) -> None:
-    """CPU seconds of a whole object-swiping CGP-Flow training, the kernel on and off."""
+    """CPU seconds of a whole object-swiping CGP-Flow training by the three paths."""
     from dataclasses import replace
 
     from cgp_gpytorch.flows.native import native_available
@@ -376,7 +394,7 @@ def bench_native_mstep(repeats: int, steps: int) -> None:
     from tasks.object_swiping.study import PRESETS, _spec
 
     print(f"== 7. an object-swiping M-step (CGP-Flow M = 3, depth 3, tol 1e-2, one round of {steps} "
-          f"steps), the C++ kernel on and off, CPU seconds, {repeats} alternating repeats")
+          f"steps) by the three paths of section 6, CPU seconds, {repeats} alternating repeats")
     if not native_available():
         print("  the kernel does not build here (see the warning); nothing to compare")
         return
@@ -385,19 +403,19 @@ def bench_native_mstep(repeats: int, steps: int) -> None:
     spec = replace(spec, model_kwargs={**spec.model_kwargs,
                                        "condition": RemainingObjectsCondition("mask")},
                    fit_kwargs={**spec.fit_kwargs, "rounds": 1, "m_steps": steps})
-    warm_up = replace(spec, fit_kwargs={**spec.fit_kwargs, "m_steps": 2})
-    train_policy(warm_up, states, actions, seed=0, progress=False)
-    times, objectives = {True: [], False: []}, {}
-    for _ in range(repeats):
-        for native in (True, False):
-            with settings.native_dynamics(native):
-                start = time.process_time()
-                _, history, _ = train_policy(spec, states, actions, seed=0, progress=False)
-                times[native].append(time.process_time() - start)
-            objectives[native] = history.objective[-1]
-    fast, plain = (statistics.median(times[k]) for k in (True, False))
-    print(f"  kernel {fast:6.2f} s  tensor ops {plain:6.2f} s ({plain / fast:4.2f}x); final "
-          f"objective {objectives[True]:.4f} against {objectives[False]:.4f}")
+    objectives = {}
+
+    def timed(native: bool, solver: bool) -> float:
+        with settings.native_dynamics(native), settings.native_solver(solver):
+            start = time.process_time()
+            _, history, _ = train_policy(spec, states, actions, seed=0, progress=False)
+            objectives[native, solver] = history.objective[-1]
+            return time.process_time() - start
+
+    solve, kernel, plain = _medians(timed, repeats)
+    print(f"  C++ solve {solve:6.2f} s  kernel {kernel:6.2f} s  tensor ops {plain:6.2f} s (C++ "
+          f"solve {kernel / solve:4.2f}x the kernel's speed, {plain / solve:4.2f}x the tensor "
+          f"path's); final objectives " + ", ".join(f"{v:.4f}" for v in objectives.values()))
 
 
 def main() -> None:

@@ -106,3 +106,108 @@ def test_broadcast_condition_terms_take_the_tensor_path():
     with cg.settings.native_dynamics(False):
         plain = augmented_dynamics(one_row, 0.2, l, None, False, False)
     torch.testing.assert_close(out, plain)
+
+
+def _training_solve(flow, y, context, native_solver, reverse=True, seed=5):
+    """A solve with a loss on everything it returns: the loss, all gradients and the NFE."""
+    flow.zero_grad()
+    y = y.clone().requires_grad_(True)
+    torch.manual_seed(seed)  # the Hutchinson probe
+    flow.odefunc.reset_nfe()
+    with cg.settings.native_solver(native_solver):
+        out, log_det = (flow.inverse if reverse else flow.forward)(y, context)
+        weights = torch.linspace(-1.0, 2.0, out.numel(), dtype=out.dtype).reshape(out.shape)
+        loss = (out * weights).sum() + log_det.square().sum() + flow.regularization_loss()
+    loss.backward()
+    grads = [y.grad] + [p.grad for p in flow.parameters()]
+    return loss.detach(), grads, (flow.odefunc.nfe_forward, flow.odefunc.nfe_backward)
+
+
+@pytest.mark.parametrize("case", ["exact", "hutchinson", "regularised", "no-context", "one-dim",
+                                  "forward"])
+def test_native_solve_matches_the_python_integrator(case):
+    """The C++ dopri5 takes the Python integrator's steps (the same NFE each way) and gives its
+    end point and gradients to round-off (float64)."""
+    torch.manual_seed(0)
+    dim = 1 if case == "one-dim" else 2
+    cdim = 0 if case == "no-context" else 5
+    flow = cg.flows.ConditionalODEFlow(
+        dim, cdim, (8, 5, 8), "silu", rtol=1e-6, atol=1e-6,
+        trace="hutchinson" if case == "hutchinson" else "exact",
+        regularization=cg.flows.RNODE(0.1, 0.1) if case == "regularised" else None).double()
+    with torch.no_grad():  # strong dynamics: many steps, some of them rejected
+        for layer in flow.dynamics.layers:
+            layer.linear.weight.normal_(0.0, 1.5)
+    y = torch.randn(21, dim, dtype=torch.float64)
+    context = torch.randn(21, cdim, dtype=torch.float64) if cdim else None
+    reverse = case != "forward"
+    native = _training_solve(flow, y, context, True, reverse)
+    plain = _training_solve(flow, y, context, False, reverse)
+    nfe_forward, nfe_backward = native[2]
+    assert native[2] == plain[2]
+    assert nfe_backward >= 30  # 5+ accepted steps
+    if case == "exact":
+        assert nfe_forward - 2 > nfe_backward  # and rejected ones
+    torch.testing.assert_close(native[0], plain[0], rtol=1e-12, atol=1e-12)
+    for g_native, g_plain in zip(native[1], plain[1], strict=True):
+        torch.testing.assert_close(g_native, g_plain, rtol=1e-10, atol=1e-12)
+
+
+def test_native_solve_float32_and_without_grad():
+    """float32 within round-off of the Python integrator; under no_grad the same values (and
+    nothing recorded for a backward pass)."""
+    torch.manual_seed(1)
+    flow = cg.flows.ConditionalODEFlow(2, 5, (8, 8, 8), "silu", rtol=1e-4, atol=1e-4)
+    flow.dynamics.layers[-1].linear.reset_parameters()
+    y, c = torch.randn(250, 2), torch.randn(250, 5)
+    native, plain = (_training_solve(flow, y, c, flag) for flag in (True, False))
+    assert native[2] == plain[2]
+    torch.testing.assert_close(native[0], plain[0], rtol=1e-5, atol=1e-4)
+    for a, b in zip(native[1], plain[1], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    with torch.no_grad():
+        values = [flow.inverse(y, c) for _ in range(1)]
+        with cg.settings.native_solver(False):
+            values.append(flow.inverse(y, c))
+    for a, b in zip(values[0], values[1], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_native_solve_is_used_and_declines(monkeypatch):
+    """The solve goes to C++ for a small net with dopri5; rk4, a wide net or the setting off
+    keep the Python integrator."""
+    from cgp_gpytorch.flows import native
+    from cgp_gpytorch.flows.native import MAX_WIDTH
+
+    calls = []
+    apply = native._NativeDopri5.apply
+    monkeypatch.setattr(native._NativeDopri5, "apply", lambda *a: calls.append(1) or apply(*a))
+    y = torch.randn(9, 2)
+
+    def solves(**kwargs):
+        calls.clear()
+        flow = cg.flows.ConditionalODEFlow(2, 0, kwargs.pop("hidden", (8, 8)), **kwargs)
+        flow.inverse(y)[1].sum().backward()
+        return len(calls)
+
+    assert solves() == 1
+    assert solves(hidden=(8, MAX_WIDTH + 1)) == 0
+    assert solves(method="rk4", step_size=0.25, regularization=cg.flows.RNODE(0.1, 0.1)) == 0
+    with cg.settings.native_solver(False):
+        assert solves() == 0
+
+
+def test_native_solve_failures_are_solver_errors():
+    """Too many steps and non-finite dynamics raise the flow's SolverError, as on the Python
+    integrator."""
+    torch.manual_seed(2)
+    flow = cg.flows.ConditionalODEFlow(2, 0, (8, 8), rtol=1e-9, atol=1e-9, max_num_steps=3)
+    flow.dynamics.layers[-1].linear.reset_parameters()
+    y = torch.randn(9, 2)
+    with pytest.raises(cg.SolverError, match="max_num_steps exceeded"):
+        flow.inverse(y)
+    broken = cg.flows.ConditionalODEFlow(2, 0, (8, 8))
+    with torch.no_grad():
+        broken.dynamics.layers[-1].linear.bias.fill_(float("nan"))
+    with pytest.raises(cg.SolverError):
+        broken.inverse(y)

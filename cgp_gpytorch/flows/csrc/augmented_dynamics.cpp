@@ -18,6 +18,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <tuple>
 #include <vector>
 
 namespace {
@@ -322,9 +323,10 @@ struct Net {
   }
 
   // The forward pass of the points n0 .. n0 + count - 1 (count <= kBlock; the block's other
-  // lanes compute on zeros and are never read). Afterwards g is ws + layers.back().y and
-  // u [tangents][D][kBlock] ws + u_out.
-  void forward(int64_t n0, int64_t count, T t, const T* l, const T* noise, T* ws) const {
+  // lanes compute on zeros and are never read), point n's state at l + n * ls. Afterwards g is
+  // ws + layers.back().y and u [tangents][D][kBlock] ws + u_out.
+  void forward(int64_t n0, int64_t count, T t, const T* l, int64_t ls, const T* noise,
+               T* ws) const {
     constexpr int64_t B = kBlock;
     const size_t last = layers.size() - 1;
     // layer 0's input, and its tangents for Hutchinson (the probe)
@@ -332,7 +334,7 @@ struct Net {
     T* u0 = ws + layers[0].u;
     for (int64_t i = 0; i < dim; ++i) {
       for (int64_t p = 0; p < B; ++p) {
-        h0[i * B + p] = p < count ? l[(n0 + p) * dim + i] : T(0);
+        h0[i * B + p] = p < count ? l[(n0 + p) * ls + i] : T(0);
         if (!exact) u0[i * B + p] = p < count ? noise[(n0 + p) * dim + i] : T(0);
       }
     }
@@ -393,14 +395,254 @@ struct Net {
   }
 };
 
+// ---------------------------------------------------------------- one evaluation, each way
+
+// The augmented derivative of n_points states (point n's at l + n * ls) into out [N, columns]
+// (columns = D + 1 + kinetic + jacobian): [g, -tr, |g|^2, |u|_F^2].
+template <typename T>
+void evaluate(const Net<T>& net, T t, const T* l, int64_t ls, const T* noise, bool kinetic,
+              bool jacobian, int64_t n_points, T* out, T* ws) {
+  constexpr int64_t B = kBlock;
+  const int64_t dim = net.dim, columns = dim + 1 + int64_t(kinetic) + int64_t(jacobian);
+  const bool exact = net.exact;
+  for (int64_t blk = 0; blk * B < n_points; ++blk) {
+    const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
+    net.forward(n0, count, t, l, ls, noise, ws);
+    const T* g = ws + net.layers.back().y;  // [D][B]
+    const T* u = ws + net.u_out;            // [tangents][D][B]
+    for (int64_t p = 0; p < count; ++p) {
+      T* row = out + (n0 + p) * columns;
+      T tr = T(0);
+      for (int64_t i = 0; i < dim; ++i) {
+        row[i] = g[i * B + p];
+        tr += exact ? u[(i * dim + i) * B + p] : u[i * B + p] * noise[(n0 + p) * dim + i];
+      }
+      row[dim] = -tr;
+      int64_t col = dim + 1;
+      if (kinetic) {
+        T sq = T(0);
+        for (int64_t i = 0; i < dim; ++i) sq += g[i * B + p] * g[i * B + p];
+        row[col++] = sq;
+      }
+      if (jacobian) {
+        T sq = T(0);
+        for (int64_t j = 0; j < net.tangents * dim; ++j) sq += u[j * B + p] * u[j * B + p];
+        row[col] = sq;
+      }
+    }
+  }
+}
+
+// Where evaluate_backward adds the parameters' gradients: per layer W^T [in, out], bias, the
+// gate's condition term ([N, out], or [out] when shared), its time slope, the shift's condition
+// term ([N, out] or nullptr) and its time slope.
+template <typename T>
+struct LayerGrads {
+  T *w, *bias, *gate_c, *gate_t, *shift_c, *shift_t;
+};
+
+// The buffers of evaluate_backward, allocated once for many calls (a solve's backward pass).
+template <typename T>
+struct BackwardScratch {
+  std::vector<T> workspace, grad_u, grad_u_prev, grad_v, grad_h, grad_h_prev, grad_m, grad_a,
+      grad_p, grad_z;
+  // the parameters' gradients per lane, summed over the lanes after the last block of a call:
+  // per layer W [in][out][B], then bias, the gate's and the shift's time slopes [out][B] each
+  std::vector<std::vector<T>> lanes_w, lanes_b, lanes_p, lanes_z;
+
+  explicit BackwardScratch(const Net<T>& net) : workspace(net.workspace) {
+    const int64_t B = kBlock, tan = net.tangents, width = net.max_width;
+    for (auto* v : {&grad_u, &grad_u_prev, &grad_v}) v->resize(tan * width * B);
+    for (auto* v : {&grad_h, &grad_h_prev, &grad_m, &grad_a, &grad_p, &grad_z}) v->resize(width * B);
+    for (const auto& L : net.layers) {
+      lanes_w.emplace_back(L.in * L.out * B);
+      lanes_b.emplace_back(L.out * B);
+      lanes_p.emplace_back(L.out * B);
+      lanes_z.emplace_back(L.out * B);
+    }
+  }
+};
+
+// The gradients of sum(grad_out * evaluate(...)) (grad_out [N, columns]): the states' into
+// grad_l [N, D] (assigned), the parameters' added to grads. The backward pass of fused.py's
+// _AugmentedDynamics, one block of points at a time, each block's forward pass recomputed first.
+template <typename T>
+void evaluate_backward(const Net<T>& net, T t, const T* l, int64_t ls, const T* noise,
+                       bool kinetic, bool jacobian, int64_t n_points, const T* gop, T* glp,
+                       const std::vector<LayerGrads<T>>& grads, BackwardScratch<T>& sc) {
+  constexpr int64_t B = kBlock;
+  const int64_t dim = net.dim, columns = dim + 1 + int64_t(kinetic) + int64_t(jacobian);
+  const bool exact = net.exact;
+  const int64_t tan = net.tangents;
+  const int64_t last = int64_t(net.layers.size()) - 1;
+  for (int64_t k = 0; k <= last; ++k) {
+    std::fill(sc.lanes_w[k].begin(), sc.lanes_w[k].end(), T(0));
+    std::fill(sc.lanes_b[k].begin(), sc.lanes_b[k].end(), T(0));
+    std::fill(sc.lanes_p[k].begin(), sc.lanes_p[k].end(), T(0));
+    std::fill(sc.lanes_z[k].begin(), sc.lanes_z[k].end(), T(0));
+  }
+  T* ws = sc.workspace.data();
+  for (int64_t blk = 0; blk * B < n_points; ++blk) {
+    const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
+    net.forward(n0, count, t, l, ls, noise, ws);  // the block's intermediates, recomputed
+    const T* g = ws + net.layers.back().y;
+    const T* u = ws + net.u_out;
+    // the output's adjoint; the padding lanes get zero, so they add nothing below
+    auto gcol = [&](int64_t p, int64_t c) -> T {
+      return p < count ? gop[(n0 + p) * columns + c] : T(0);
+    };
+    T* grad_h = sc.grad_h.data();
+    T* grad_h_prev = sc.grad_h_prev.data();
+    T* grad_u = sc.grad_u.data();
+    T* grad_u_prev = sc.grad_u_prev.data();
+    for (int64_t i = 0; i < dim; ++i)
+      for (int64_t p = 0; p < B; ++p) grad_h[i * B + p] = gcol(p, i);
+    int64_t col = dim + 1;
+    if (kinetic) {
+      for (int64_t p = 0; p < B; ++p) {
+        const T c = T(2) * gcol(p, col);
+        for (int64_t i = 0; i < dim; ++i) grad_h[i * B + p] += c * g[i * B + p];
+      }
+      ++col;
+    }
+    std::fill(grad_u, grad_u + tan * dim * B, T(0));
+    for (int64_t p = 0; p < B; ++p) {
+      const T grad_tr = -gcol(p, dim);
+      for (int64_t i = 0; i < dim; ++i) {
+        if (exact) {
+          grad_u[(i * dim + i) * B + p] = grad_tr;
+        } else {
+          grad_u[i * B + p] = p < count ? grad_tr * noise[(n0 + p) * dim + i] : T(0);
+        }
+      }
+      if (jacobian) {
+        const T c = T(2) * gcol(p, col);
+        for (int64_t j = 0; j < tan * dim; ++j) grad_u[j * B + p] += c * u[j * B + p];
+      }
+    }
+    for (int64_t k = last; k >= 0; --k) {
+      const Layer<T>& L = net.layers[k];
+      const int64_t in = L.in, out = L.out, n_out = out * B;
+      const bool identity_tangents = k == 0 && exact;
+      const T *h = ws + L.h, *a = ws + L.a, *gate = ws + L.gate, *z = ws + L.z, *y = ws + L.y,
+              *d = ws + L.d, *sa = ws + L.s, *m = ws + L.m, *u_in = ws + L.u, *v = ws + L.v;
+      T* lw = sc.lanes_w[k].data();
+      T* grad_m = sc.grad_m.data();
+      T* grad_v = sc.grad_v.data();
+      T* grad_a = sc.grad_a.data();
+      T* grad_p = sc.grad_p.data();
+      T* grad_z = sc.grad_z.data();
+      // u_out = v * m
+      std::fill(grad_m, grad_m + n_out, T(0));
+      for (int64_t j = 0; j < tan; ++j) {
+        const T* gu = grad_u + j * n_out;
+        const T* vj = v + j * n_out;
+        T* gv = grad_v + j * n_out;
+        for (int64_t q = 0; q < n_out; ++q) {
+          gv[q] = gu[q] * m[q];
+          grad_m[q] += gu[q] * vj[q];
+        }
+      }
+      // v = u_in W^T (W^T itself for identity tangents)
+      if (identity_tangents) {
+        accumulate(grad_v, tan * n_out, lw);  // tan = in here: lanes [in][out][B]
+      } else {
+        for (int64_t j = 0; j < tan; ++j) {
+          outer_accumulate(u_in + j * in * B, grad_v + j * n_out, in, out, lw);
+          matvec_block(grad_v + j * n_out, L.w, int64_t(1), out, out, in,
+                       static_cast<const T*>(nullptr), grad_u_prev + j * in * B);
+        }
+      }
+      // m = gate sigma'(z) (hidden) or gate (last); y = sigma(z) or z; z = a gate + shift
+      if (k < last && net.activation.kind == kSilu) {
+        silu_adjoint_block(grad_h, grad_m, a, gate, z, y, d, sa, grad_a, grad_p, grad_z, n_out);
+      } else {
+        for (int64_t q = 0; q < n_out; ++q) {
+          T gs, gz;
+          if (k < last) {
+            gs = grad_m[q] * d[q];
+            gz = grad_h[q] * d[q] + grad_m[q] * gate[q] *
+                 second_derivative(net.activation, z[q], y[q], d[q]);
+          } else {
+            gs = grad_m[q];
+            gz = grad_h[q];
+          }
+          grad_a[q] = gz * gate[q];
+          gs += gz * a[q];
+          grad_p[q] = gs * (gate[q] - gate[q] * gate[q]);
+          grad_z[q] = gz;
+        }
+      }
+      accumulate(grad_a, n_out, sc.lanes_b[k].data());
+      accumulate(grad_p, n_out, sc.lanes_p[k].data());
+      accumulate(grad_z, n_out, sc.lanes_z[k].data());
+      const LayerGrads<T>& G = grads[k];
+      for (int64_t o = 0; o < out; ++o) {
+        if (!L.gate_c_shared) {
+          for (int64_t p = 0; p < count; ++p) G.gate_c[(n0 + p) * out + o] += grad_p[o * B + p];
+        }
+        if (G.shift_c) {
+          for (int64_t p = 0; p < count; ++p) G.shift_c[(n0 + p) * out + o] += grad_z[o * B + p];
+        }
+      }
+      outer_accumulate(h, grad_a, in, out, lw);
+      matvec_block(grad_a, L.w, int64_t(1), out, out, in, static_cast<const T*>(nullptr),
+                   grad_h_prev);
+      std::swap(grad_h, grad_h_prev);
+      if (!identity_tangents) std::swap(grad_u, grad_u_prev);
+    }
+    for (int64_t p = 0; p < count; ++p)
+      for (int64_t i = 0; i < dim; ++i) glp[(n0 + p) * dim + i] = grad_h[i * B + p];
+  }
+  auto lane_sum = [](const T* lanes) {
+    T sum = T(0);
+    for (int64_t p = 0; p < B; ++p) sum += lanes[p];
+    return sum;
+  };
+  for (int64_t k = 0; k <= last; ++k) {
+    const Layer<T>& L = net.layers[k];
+    const LayerGrads<T>& G = grads[k];
+    for (int64_t q = 0; q < L.in * L.out; ++q) G.w[q] += lane_sum(sc.lanes_w[k].data() + q * B);
+    for (int64_t o = 0; o < L.out; ++o) {
+      const T sp = lane_sum(sc.lanes_p[k].data() + o * B);
+      G.bias[o] += lane_sum(sc.lanes_b[k].data() + o * B);
+      G.gate_t[o] += sp * t;
+      G.shift_t[o] += lane_sum(sc.lanes_z[k].data() + o * B) * t;
+      if (L.gate_c_shared) G.gate_c[o] += sp;
+    }
+  }
+}
+
+// ---------------------------------------------------------------- the Python entry points
+
 void check_inputs(const std::vector<torch::Tensor>& params, const torch::Tensor& l) {
   TORCH_CHECK(l.dim() == 2 && l.device().is_cpu() && l.is_contiguous(),
-              "augmented_dynamics: l must be a contiguous [N, D] CPU tensor");
+              "augmented_dynamics: the state must be a contiguous [N, S] CPU tensor");
   for (const auto& p : params) {
     TORCH_CHECK(!p.numel() || (p.device().is_cpu() && p.is_contiguous() &&
                                p.scalar_type() == l.scalar_type()),
                 "augmented_dynamics: parameters must be contiguous CPU tensors of the state's dtype");
   }
+}
+
+// zero-filled gradients of params appended to grads (an undefined tensor for an empty one), and
+// pointers into them
+template <typename T>
+std::vector<LayerGrads<T>> zero_gradients(const std::vector<torch::Tensor>& params,
+                                          std::vector<torch::Tensor>& grads) {
+  std::vector<LayerGrads<T>> pointers;
+  const size_t base = grads.size();  // appended after what grads holds already
+  for (size_t k = 0; k < params.size(); ++k) {
+    grads.push_back(params[k].numel() ? torch::zeros_like(params[k]) : torch::Tensor());
+  }
+  auto ptr = [&](size_t i) -> T* {
+    const auto& g = grads[base + i];
+    return g.defined() ? g.data_ptr<T>() : nullptr;
+  };
+  for (size_t k = 0; k < params.size(); k += 6) {
+    pointers.push_back({ptr(k), ptr(k + 1), ptr(k + 2), ptr(k + 3), ptr(k + 4), ptr(k + 5)});
+  }
+  return pointers;
 }
 
 // out [N, D + 1 + R]
@@ -414,40 +656,10 @@ torch::Tensor forward(double t, torch::Tensor l, torch::Tensor noise, bool kinet
   auto out = torch::empty({n_points, columns}, l.options());
   AT_DISPATCH_FLOATING_TYPES(l.scalar_type(), "augmented_dynamics_forward", [&] {
     using T = scalar_t;
-    constexpr int64_t B = kBlock;
     const Net<T> net(params, n_points, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
     std::vector<T> workspace(net.workspace);
-    const T* lp = l.data_ptr<T>();
-    const T* np = exact ? nullptr : noise.data_ptr<T>();
-    T* op = out.data_ptr<T>();
-    const T tt = T(t);
-    for (int64_t blk = 0; blk * B < n_points; ++blk) {
-      const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
-      T* ws = workspace.data();
-      net.forward(n0, count, tt, lp, np, ws);
-      const T* g = ws + net.layers.back().y;  // [D][B]
-      const T* u = ws + net.u_out;            // [tangents][D][B]
-      for (int64_t p = 0; p < count; ++p) {
-        T* row = op + (n0 + p) * columns;
-        T tr = T(0);
-        for (int64_t i = 0; i < dim; ++i) {
-          row[i] = g[i * B + p];
-          tr += exact ? u[(i * dim + i) * B + p] : u[i * B + p] * np[(n0 + p) * dim + i];
-        }
-        row[dim] = -tr;
-        int64_t col = dim + 1;
-        if (kinetic) {
-          T sq = T(0);
-          for (int64_t i = 0; i < dim; ++i) sq += g[i * B + p] * g[i * B + p];
-          row[col++] = sq;
-        }
-        if (jacobian) {
-          T sq = T(0);
-          for (int64_t j = 0; j < net.tangents * dim; ++j) sq += u[j * B + p] * u[j * B + p];
-          row[col] = sq;
-        }
-      }
-    }
+    evaluate(net, T(t), l.data_ptr<T>(), dim, exact ? nullptr : noise.data_ptr<T>(), kinetic,
+             jacobian, n_points, out.data_ptr<T>(), workspace.data());
   });
   return out;
 }
@@ -464,162 +676,256 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
   const int64_t columns = dim + 1 + int64_t(kinetic) + int64_t(jacobian);
   TORCH_CHECK(grad_out.size(0) == n_points && grad_out.size(1) == columns,
               "augmented_dynamics: the output gradient has the wrong shape");
-  std::vector<torch::Tensor> grads;
-  // every entry is assigned below (the weights' after the last block)
-  grads.push_back(torch::empty_like(l));
-  for (size_t k = 0; k < params.size(); ++k) {
-    grads.push_back(params[k].numel() ? torch::empty_like(params[k]) : torch::Tensor());
-  }
+  std::vector<torch::Tensor> grads{torch::empty_like(l)};
   AT_DISPATCH_FLOATING_TYPES(l.scalar_type(), "augmented_dynamics_backward", [&] {
     using T = scalar_t;
-    constexpr int64_t B = kBlock;
     const Net<T> net(params, n_points, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
-    const int64_t tan = net.tangents, width = net.max_width;
-    std::vector<T> workspace(net.workspace);
-    // adjoints, [features][B] (grad_u [tangents][features][B])
-    std::vector<T> grad_u(tan * width * B), grad_u_prev(tan * width * B), grad_v(tan * width * B);
-    std::vector<T> grad_h(width * B), grad_h_prev(width * B), grad_m(width * B),
-        grad_a(width * B), grad_p(width * B), grad_z(width * B);
-    const T* lp = l.data_ptr<T>();
+    const auto pointers = zero_gradients<T>(params, grads);
+    BackwardScratch<T> scratch(net);
+    evaluate_backward(net, T(t), l.data_ptr<T>(), dim, exact ? nullptr : noise.data_ptr<T>(),
+                      kinetic, jacobian, n_points, grad_out.data_ptr<T>(),
+                      grads[0].data_ptr<T>(), pointers, scratch);
+  });
+  return grads;
+}
+
+// ---------------------------------------------------------------- a whole dopri5 solve
+
+// solvers.py's dopri5 (its docstring has the method; the same tableau, initial step, controller
+// and error norm, CoreColumnsNorm's) on the flat augmented state [N, S] = [l, log-det, r], with
+// each evaluation a call of evaluate() above: no tensor operations, no autograd nodes. When
+// asked to, it records each accepted step's time, step and six stage inputs, from which
+// solve_backward differentiates the discrete scheme (discretise-then-optimise, as autograd does
+// through solvers.py).
+
+constexpr double kNodes[7] = {0.0, 1.0 / 5, 3.0 / 10, 4.0 / 5, 8.0 / 9, 1.0, 1.0};
+constexpr double kTableau[7][6] = {
+    {},
+    {1.0 / 5},
+    {3.0 / 40, 9.0 / 40},
+    {44.0 / 45, -56.0 / 15, 32.0 / 9},
+    {19372.0 / 6561, -25360.0 / 2187, 64448.0 / 6561, -212.0 / 729},
+    {9017.0 / 3168, -355.0 / 33, 46732.0 / 5247, 49.0 / 176, -5103.0 / 18656},
+    {35.0 / 384, 0.0, 500.0 / 1113, 125.0 / 192, -2187.0 / 6784, 11.0 / 84}};
+constexpr double kError[7] = {35.0 / 384 - 1951.0 / 21600,   0.0,
+                              500.0 / 1113 - 22642.0 / 50085, 125.0 / 192 - 451.0 / 720,
+                              -2187.0 / 6784 + 12231.0 / 42400, 11.0 / 84 - 649.0 / 6300,
+                              -1.0 / 60};
+constexpr double kSafety = 0.9, kMaxGrowth = 10.0, kMaxShrink = 0.2, kOrder = 5.0;
+
+template <typename T>
+struct Dopri5 {
+  const Net<T>& net;
+  const T* noise;
+  bool kinetic, jacobian;
+  int64_t n, dim, width;  // points, the state's D, the flat state's S
+  std::vector<T> workspace;
+  int64_t nfe = 0;
+
+  Dopri5(const Net<T>& net_, const T* noise_, bool kinetic_, bool jacobian_, int64_t n_)
+      : net(net_), noise(noise_), kinetic(kinetic_), jacobian(jacobian_), n(n_), dim(net_.dim),
+        width(net_.dim + 1 + int64_t(kinetic_) + int64_t(jacobian_)), workspace(net_.workspace) {}
+
+  void f(double t, const T* y, T* out) {
+    evaluate(net, T(t), y, width, noise, kinetic, jacobian, n, out, workspace.data());
+    ++nfe;
+  }
+
+  // CoreColumnsNorm: max(rms(x[:, :D]), rms(x[:, D])) of x = num / den (den nullptr: 1)
+  double norm(const T* num, const T* den) const {
+    double core = 0.0, logdet = 0.0;
+    for (int64_t p = 0; p < n; ++p) {
+      for (int64_t i = 0; i <= dim; ++i) {
+        const int64_t q = p * width + i;
+        const double x = den ? double(num[q] / den[q]) : double(num[q]);
+        (i < dim ? core : logdet) += x * x;
+      }
+    }
+    return std::max(std::sqrt(core / double(n * dim)), std::sqrt(logdet / double(n)));
+  }
+
+  // out = y + dt * sum_j w_j k_j (zero weights skipped; y nullptr: 0)
+  void combine(const T* y, double dt, const double* w, int count, T* const* k, T* out) const {
+    const int64_t size = n * width;
+    if (y) {
+      std::copy(y, y + size, out);
+    } else {
+      std::fill(out, out + size, T(0));
+    }
+    for (int j = 0; j < count; ++j) {
+      if (w[j] == 0.0) continue;
+      const T alpha = T(dt * w[j]);
+      const T* kj = k[j];
+      for (int64_t q = 0; q < size; ++q) out[q] = out[q] + alpha * kj[q];
+    }
+  }
+
+  // Hairer, Norsett & Wanner, Solving ODEs I, II.4 (solvers.py's _initial_step)
+  double initial_step(double t0, const T* y0, const T* f0, double rtol, double atol,
+                      double direction) {
+    const int64_t size = n * width;
+    std::vector<T> scale(size), y1(size), f1(size), diff(size);
+    for (int64_t q = 0; q < size; ++q) scale[q] = T(atol) + std::abs(y0[q]) * T(rtol);
+    const double d0 = norm(y0, scale.data()), d1 = norm(f0, scale.data());
+    const double h0 = (d0 < 1e-5 || d1 < 1e-5) ? 1e-6 : 0.01 * d0 / d1;
+    const T step = T(direction * h0);
+    for (int64_t q = 0; q < size; ++q) y1[q] = y0[q] + step * f0[q];
+    f(t0 + direction * h0, y1.data(), f1.data());
+    for (int64_t q = 0; q < size; ++q) diff[q] = f1[q] - f0[q];
+    const double d2 = norm(diff.data(), scale.data()) / h0;
+    const double h1 = std::max(d1, d2) <= 1e-15 ? std::max(1e-6, h0 * 1e-3)
+                                                : std::pow(0.01 / std::max(d1, d2), 1.0 / kOrder);
+    return std::min(100.0 * h0, h1);
+  }
+};
+
+// (y1 [N, S], stage inputs [A, 6, N, S], steps [A, 2] (t, dt) as float64, evaluations); the
+// records are empty unless `record`.
+std::tuple<torch::Tensor, torch::Tensor, torch::Tensor, int64_t> solve(
+    double t0, double t1, torch::Tensor y0, torch::Tensor noise, bool kinetic, bool jacobian,
+    int64_t kind, double beta, double threshold, double alpha, std::vector<torch::Tensor> params,
+    double rtol, double atol, int64_t max_num_steps, bool record) {
+  check_inputs(params, y0);
+  const bool exact = noise.numel() == 0;
+  const int64_t n = y0.size(0), width = y0.size(1);
+  const int64_t dim = width - 1 - int64_t(kinetic) - int64_t(jacobian);
+  TORCH_CHECK(dim >= 1, "augmented_dynamics: the flat state is too narrow");
+  auto y_out = y0.clone();
+  torch::Tensor stages, steps;
+  int64_t nfe = 0;
+  AT_DISPATCH_FLOATING_TYPES(y0.scalar_type(), "augmented_dynamics_solve", [&] {
+    using T = scalar_t;
+    const Net<T> net(params, n, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
+    Dopri5<T> s(net, exact ? nullptr : noise.data_ptr<T>(), kinetic, jacobian, n);
+    const int64_t size = n * width;
+    std::vector<T> recorded;
+    std::vector<double> times;
+    if (t0 != t1) {
+      const double direction = t1 > t0 ? 1.0 : -1.0;
+      // y, seven stage slopes k, the stage inputs of the current attempt, y_new, error, tolerance
+      std::vector<T> y(y_out.data_ptr<T>(), y_out.data_ptr<T>() + size);
+      std::vector<std::vector<T>> k(7, std::vector<T>(size)), inputs(6, std::vector<T>(size));
+      std::vector<T> y_new(size), error(size), tolerance(size);
+      T* kp[7];
+      for (int j = 0; j < 7; ++j) kp[j] = k[j].data();
+      double t = t0;
+      s.f(t, y.data(), kp[0]);
+      double h = s.initial_step(t, y.data(), kp[0], rtol, atol, direction);
+      int64_t attempts = 0;
+      while ((t1 - t) * direction > 0.0) {
+        TORCH_CHECK(attempts < max_num_steps, "max_num_steps exceeded (", max_num_steps, ")");
+        ++attempts;
+        h = std::min(h, (t1 - t) * direction);  // land on t1
+        const double dt = direction * h;
+        TORCH_CHECK(t + dt != t, "underflow in dt ", dt);
+        std::copy(y.begin(), y.end(), inputs[0].begin());
+        for (int i = 1; i < 6; ++i) {
+          s.combine(y.data(), dt, kTableau[i], i, kp, inputs[i].data());
+          s.f(t + kNodes[i] * dt, inputs[i].data(), kp[i]);
+        }
+        s.combine(y.data(), dt, kTableau[6], 6, kp, y_new.data());  // 5th order; FSAL's input
+        s.f(t + dt, y_new.data(), kp[6]);
+        s.combine(nullptr, dt, kError, 7, kp, error.data());
+        for (int64_t q = 0; q < size; ++q)
+          tolerance[q] = T(atol) + T(rtol) * std::max(std::abs(y[q]), std::abs(y_new[q]));
+        double ratio = s.norm(error.data(), tolerance.data());
+        if (!std::isfinite(ratio)) {
+          for (int j = 0; j < 7; ++j)
+            for (int64_t q = 0; q < size; ++q)
+              TORCH_CHECK(std::isfinite(double(kp[j][q])), "non-finite values in the dynamics");
+          ratio = INFINITY;
+        }
+        double shrink;
+        if (ratio <= 1.0) {
+          if (record) {
+            for (int i = 0; i < 6; ++i) recorded.insert(recorded.end(), inputs[i].begin(), inputs[i].end());
+            times.push_back(t);
+            times.push_back(dt);
+          }
+          t = h == (t1 - t) * direction ? t1 : t + dt;
+          std::swap(y, y_new);
+          std::swap(k[0], k[6]);
+          kp[0] = k[0].data();
+          kp[6] = k[6].data();
+          shrink = 1.0;
+        } else {
+          shrink = kMaxShrink;
+        }
+        double factor;
+        if (ratio == 0.0) {
+          factor = kMaxGrowth;
+        } else if (std::isinf(ratio)) {
+          factor = kMaxShrink;
+        } else {
+          factor = std::min(kMaxGrowth, std::max(kSafety * std::pow(ratio, -1.0 / kOrder), shrink));
+        }
+        h *= factor;
+      }
+      std::copy(y.begin(), y.end(), y_out.data_ptr<T>());
+    }
+    const int64_t accepted = int64_t(times.size()) / 2;
+    stages = torch::empty({accepted, 6, n, width}, y0.options());
+    std::copy(recorded.begin(), recorded.end(), stages.data_ptr<T>());
+    steps = torch::empty({accepted, 2}, y0.options().dtype(torch::kFloat64));
+    std::copy(times.begin(), times.end(), steps.data_ptr<double>());
+    nfe = s.nfe;
+  });
+  return {y_out, stages, steps, nfe};
+}
+
+// The gradients of sum(grad_y1 * y1) of a recorded solve: [grad_y0, then solve's params' as
+// backward's]. Reverse over the accepted steps of y_{n+1} = y_n + dt sum_i b_i k_i,
+// k_i = f(t_n + c_i dt, Y_i), Y_i = y_n + dt sum_{j<i} a_ij k_j:
+// kbar_i = dt (b_i ybar_{n+1} + sum_{j>i} a_ji Ybar_j), Ybar_i = kbar_i^T df/dY (the kernel's
+// backward, which also adds the parameters' share), ybar_n = ybar_{n+1} + sum_i Ybar_i (f reads
+// only the first D columns, so only those get the Ybar).
+std::vector<torch::Tensor> solve_backward(torch::Tensor stages, torch::Tensor steps,
+                                          torch::Tensor noise, bool kinetic, bool jacobian,
+                                          int64_t kind, double beta, double threshold,
+                                          double alpha, std::vector<torch::Tensor> params,
+                                          torch::Tensor grad_y1) {
+  grad_y1 = grad_y1.contiguous();
+  check_inputs(params, grad_y1);
+  const bool exact = noise.numel() == 0;
+  const int64_t n = grad_y1.size(0), width = grad_y1.size(1);
+  const int64_t dim = width - 1 - int64_t(kinetic) - int64_t(jacobian);
+  const int64_t accepted = steps.size(0);
+  TORCH_CHECK(stages.is_contiguous() && stages.dim() == 4 && stages.size(0) == accepted &&
+                  stages.size(2) == n && stages.size(3) == width,
+              "augmented_dynamics: the solve's records do not match the gradient");
+  std::vector<torch::Tensor> grads{grad_y1.clone()};
+  AT_DISPATCH_FLOATING_TYPES(grad_y1.scalar_type(), "augmented_dynamics_solve_backward", [&] {
+    using T = scalar_t;
+    const Net<T> net(params, n, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
+    const auto pointers = zero_gradients<T>(params, grads);
+    BackwardScratch<T> scratch(net);
     const T* np = exact ? nullptr : noise.data_ptr<T>();
-    const T* gop = grad_out.data_ptr<T>();
-    T* glp = grads[0].data_ptr<T>();
-    const T tt = T(t);
-    const int64_t last = int64_t(net.layers.size()) - 1;
-    // the parameters' gradients per lane, summed over the lanes after the last block: per layer
-    // W [in][out][B], then bias, the gate's and the shift's time slopes [out][B] each
-    std::vector<std::vector<T>> lanes_w, lanes_b, lanes_p, lanes_z;
-    for (const auto& L : net.layers) {
-      lanes_w.emplace_back(L.in * L.out * B, T(0));
-      lanes_b.emplace_back(L.out * B, T(0));
-      lanes_p.emplace_back(L.out * B, T(0));
-      lanes_z.emplace_back(L.out * B, T(0));
-    }
-    for (int64_t blk = 0; blk * B < n_points; ++blk) {
-      const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
-      T* ws = workspace.data();
-      net.forward(n0, count, tt, lp, np, ws);  // the block's intermediates, recomputed
-      const T* g = ws + net.layers.back().y;
-      const T* u = ws + net.u_out;
-      // the output's adjoint; the padding lanes get zero, so they add nothing below
-      auto gcol = [&](int64_t p, int64_t c) -> T {
-        return p < count ? gop[(n0 + p) * columns + c] : T(0);
-      };
-      for (int64_t i = 0; i < dim; ++i)
-        for (int64_t p = 0; p < B; ++p) grad_h[i * B + p] = gcol(p, i);
-      int64_t col = dim + 1;
-      if (kinetic) {
-        for (int64_t p = 0; p < B; ++p) {
-          const T c = T(2) * gcol(p, col);
-          for (int64_t i = 0; i < dim; ++i) grad_h[i * B + p] += c * g[i * B + p];
+    const double* tp = steps.data_ptr<double>();
+    const int64_t size = n * width;
+    T* gy = grads[0].data_ptr<T>();
+    std::vector<std::vector<T>> stage_grad(6, std::vector<T>(n * dim));  // Ybar_i [N, D]
+    std::vector<T> kbar(size);
+    for (int64_t a = accepted - 1; a >= 0; --a) {
+      const double t = tp[2 * a], dt = tp[2 * a + 1];
+      const T* inputs = stages.data_ptr<T>() + a * 6 * size;
+      for (int i = 5; i >= 0; --i) {
+        const double b = kTableau[6][i];
+        const T wb = T(dt * b);
+        for (int64_t q = 0; q < size; ++q) kbar[q] = b != 0.0 ? wb * gy[q] : T(0);
+        for (int j = i + 1; j < 6; ++j) {
+          if (kTableau[j][i] == 0.0) continue;
+          const T w = T(dt * kTableau[j][i]);
+          const T* gj = stage_grad[j].data();
+          for (int64_t p = 0; p < n; ++p)
+            for (int64_t c = 0; c < dim; ++c) kbar[p * width + c] += w * gj[p * dim + c];
         }
-        ++col;
+        evaluate_backward(net, T(t + kNodes[i] * dt), inputs + i * size, width, np, kinetic,
+                          jacobian, n, kbar.data(), stage_grad[i].data(), pointers, scratch);
       }
-      std::fill(grad_u.begin(), grad_u.begin() + tan * dim * B, T(0));
-      for (int64_t p = 0; p < B; ++p) {
-        const T grad_tr = -gcol(p, dim);
-        for (int64_t i = 0; i < dim; ++i) {
-          if (exact) {
-            grad_u[(i * dim + i) * B + p] = grad_tr;
-          } else {
-            grad_u[i * B + p] = p < count ? grad_tr * np[(n0 + p) * dim + i] : T(0);
-          }
-        }
-        if (jacobian) {
-          const T c = T(2) * gcol(p, col);
-          for (int64_t j = 0; j < tan * dim; ++j) grad_u[j * B + p] += c * u[j * B + p];
-        }
-      }
-      for (int64_t k = last; k >= 0; --k) {
-        const Layer<T>& L = net.layers[k];
-        const int64_t in = L.in, out = L.out, n_out = out * B;
-        const bool identity_tangents = k == 0 && exact;
-        const T *h = ws + L.h, *a = ws + L.a, *gate = ws + L.gate, *z = ws + L.z, *y = ws + L.y,
-                *d = ws + L.d, *sa = ws + L.s, *m = ws + L.m, *u_in = ws + L.u, *v = ws + L.v;
-        T* lw = lanes_w[k].data();
-        T* ggc = grads[3 + 6 * k].data_ptr<T>();
-        T* gsc = L.shift_c ? grads[5 + 6 * k].data_ptr<T>() : nullptr;
-        // u_out = v * m
-        std::fill(grad_m.begin(), grad_m.begin() + n_out, T(0));
-        for (int64_t j = 0; j < tan; ++j) {
-          const T* gu = grad_u.data() + j * n_out;
-          const T* vj = v + j * n_out;
-          T* gv = grad_v.data() + j * n_out;
-          for (int64_t q = 0; q < n_out; ++q) {
-            gv[q] = gu[q] * m[q];
-            grad_m[q] += gu[q] * vj[q];
-          }
-        }
-        // v = u_in W^T (W^T itself for identity tangents)
-        if (identity_tangents) {
-          accumulate(grad_v.data(), tan * n_out, lw);  // tan = in here: lanes [in][out][B]
-        } else {
-          for (int64_t j = 0; j < tan; ++j) {
-            outer_accumulate(u_in + j * in * B, grad_v.data() + j * n_out, in, out, lw);
-            matvec_block(grad_v.data() + j * n_out, L.w, int64_t(1), out, out, in,
-                         static_cast<const T*>(nullptr), grad_u_prev.data() + j * in * B);
-          }
-        }
-        // m = gate sigma'(z) (hidden) or gate (last); y = sigma(z) or z; z = a gate + shift
-        if (k < last && net.activation.kind == kSilu) {
-          silu_adjoint_block(grad_h.data(), grad_m.data(), a, gate, z, y, d, sa, grad_a.data(),
-                             grad_p.data(), grad_z.data(), n_out);
-        } else {
-          for (int64_t q = 0; q < n_out; ++q) {
-            T gs, gz;
-            if (k < last) {
-              gs = grad_m[q] * d[q];
-              gz = grad_h[q] * d[q] + grad_m[q] * gate[q] *
-                   second_derivative(net.activation, z[q], y[q], d[q]);
-            } else {
-              gs = grad_m[q];
-              gz = grad_h[q];
-            }
-            grad_a[q] = gz * gate[q];
-            gs += gz * a[q];
-            grad_p[q] = gs * (gate[q] - gate[q] * gate[q]);
-            grad_z[q] = gz;
-          }
-        }
-        accumulate(grad_a.data(), n_out, lanes_b[k].data());
-        accumulate(grad_p.data(), n_out, lanes_p[k].data());
-        accumulate(grad_z.data(), n_out, lanes_z[k].data());
-        for (int64_t o = 0; o < out; ++o) {
-          if (!L.gate_c_shared) {
-            for (int64_t p = 0; p < count; ++p) ggc[(n0 + p) * out + o] = grad_p[o * B + p];
-          }
-          if (gsc) {
-            for (int64_t p = 0; p < count; ++p) gsc[(n0 + p) * out + o] = grad_z[o * B + p];
-          }
-        }
-        outer_accumulate(h, grad_a.data(), in, out, lw);
-        matvec_block(grad_a.data(), L.w, int64_t(1), out, out, in, static_cast<const T*>(nullptr),
-                     grad_h_prev.data());
-        std::swap(grad_h, grad_h_prev);
-        if (!identity_tangents) std::swap(grad_u, grad_u_prev);
-      }
-      for (int64_t p = 0; p < count; ++p)
-        for (int64_t i = 0; i < dim; ++i) glp[(n0 + p) * dim + i] = grad_h[i * B + p];
-    }
-    auto lane_sum = [](const T* lanes) {
-      T sum = T(0);
-      for (int64_t p = 0; p < B; ++p) sum += lanes[p];
-      return sum;
-    };
-    for (int64_t k = 0; k <= last; ++k) {
-      const Layer<T>& L = net.layers[k];
-      T* gw = grads[1 + 6 * k].data_ptr<T>();
-      T* gb = grads[2 + 6 * k].data_ptr<T>();
-      T* ggc = grads[3 + 6 * k].data_ptr<T>();
-      T* ggt = grads[4 + 6 * k].data_ptr<T>();
-      T* gst = grads[6 + 6 * k].data_ptr<T>();
-      for (int64_t q = 0; q < L.in * L.out; ++q) gw[q] = lane_sum(lanes_w[k].data() + q * B);
-      for (int64_t o = 0; o < L.out; ++o) {
-        const T sp = lane_sum(lanes_p[k].data() + o * B);
-        gb[o] = lane_sum(lanes_b[k].data() + o * B);
-        ggt[o] = sp * tt;
-        gst[o] = lane_sum(lanes_z[k].data() + o * B) * tt;
-        if (L.gate_c_shared) ggc[o] = sp;
+      for (int i = 0; i < 6; ++i) {
+        const T* gi = stage_grad[i].data();
+        for (int64_t p = 0; p < n; ++p)
+          for (int64_t c = 0; c < dim; ++c) gy[p * width + c] += gi[p * dim + c];
       }
     }
   });
@@ -631,4 +937,6 @@ std::vector<torch::Tensor> backward(double t, torch::Tensor l, torch::Tensor noi
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "the augmented CNF dynamics [N, D + 1 + R]");
   m.def("backward", &backward, "their gradients: [l, then 6 per layer]");
+  m.def("solve", &solve, "a dopri5 solve of the flat augmented state: (y1, stages, steps, nfe)");
+  m.def("solve_backward", &solve_backward, "its gradients: [y0, then 6 per layer]");
 }
