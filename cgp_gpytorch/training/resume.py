@@ -12,6 +12,7 @@ repeats the uninterrupted run's arithmetic step for step, so a resumed run ends 
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import fields
 
@@ -20,8 +21,8 @@ import torch
 from ..errors import CheckpointError
 from .history import History
 
-__all__ = ["SCHEDULE_KEYS", "training_state", "resumable_state", "history_from", "jitter_modules",
-           "jitters", "set_jitters", "counters", "set_counters"]
+__all__ = ["SCHEDULE_KEYS", "training_state", "resumable_state", "is_finished", "history_from",
+           "jitter_modules", "jitters", "set_jitters", "counters", "set_counters"]
 
 #: The ``fit`` options a resumed run must share with the run that wrote the checkpoint.
 SCHEDULE_KEYS = ("rounds", "m_steps", "steps", "lr", "lr_decay", "decay_every", "e_step_max_iters",
@@ -95,6 +96,17 @@ def resumable_state(path, model, opts: dict) -> dict | None:
         raise CheckpointError(f"{where} does not fit this model: {err}") from None
     model._after_state_change()
     return state
+
+
+def is_finished(state: dict, training_procedure: str) -> bool:
+    """Whether a checkpoint's ``"training"`` entry is of a run with no steps left (resuming it
+    trains nothing). :param training_procedure: the model class's, ``"em"`` or ``"mle"``."""
+    schedule = state["schedule"]
+    if training_procedure == "em":
+        periods = schedule["rounds"]
+    else:
+        periods = math.ceil(schedule["steps"] / schedule["decay_every"])
+    return state["period"] >= periods
 
 
 def _same(a, b) -> bool:

@@ -79,6 +79,7 @@ from ..evaluation import (
     chi2_test,
     mean_and_spread,
     provenance,
+    training_provenance,
     wilson_interval,
     with_model_options,
 )
@@ -350,6 +351,7 @@ def _job(job: dict) -> dict:
     torch.set_num_threads(job.get("threads", 1))
     spec, seed = job["spec"], job["seed"]
     data = make_dataset(job["demonstrations"], seed=seed)
+    parts = training_provenance(job.get("checkpoint"), job.get("resume", False))
     with cg.settings.minibatch_bound(job["minibatch_bound"]):
         model, history, seconds = train_grasp_policy(spec, data["states"], data["actions"],
                                                      seed=seed, scaling=job["scaling"],
@@ -364,6 +366,7 @@ def _job(job: dict) -> dict:
     run = {"model": spec.name, "seed": seed, "train_seconds": seconds, "steps": steps,
            "seconds_per_step": seconds / max(1, steps), "action_ms": 1e3 * latency,
            "batch_size": spec.fit_kwargs.get("batch_size"), "scaling": job["scaling"],
+           "provenance_parts": parts,
            **{k: v for k, v in evaluation.items()
               if k not in ("states", "actions", "success", "reason", "num_modes", "nearest")}}
     if "nfe_forward" in history.extras:

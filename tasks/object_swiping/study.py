@@ -76,7 +76,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
-from ..evaluation import ModelSpec, mean_and_spread, provenance, train_policy
+from ..evaluation import ModelSpec, mean_and_spread, provenance, train_policy, training_provenance
 from ..evaluation.parallel import CONTEXTS, ray_handle, run_jobs
 from .condition import ENCODINGS, RemainingObjectsCondition
 from .dataset import dataset_settings, make_dataset, save_dataset
@@ -272,6 +272,8 @@ def run_cell(cell: Cell) -> dict:
         os.makedirs(os.path.dirname(cell.checkpoint) or ".", exist_ok=True)
     if cell.resume and cell.checkpoint and os.path.exists(cell.checkpoint):
         cpu_before = read(cell.checkpoint)["training"].get("total_cpu_seconds", nan)
+    # the commits every part of a resumed training ran under (`provenance`: the last one's)
+    row["provenance_parts"] = training_provenance(cell.checkpoint, cell.resume)
     cpu_start = time.process_time()
     try:
         model, history, seconds = train_policy(

@@ -264,14 +264,17 @@ def test_a_killed_study_resumes_to_the_uninterrupted_result(tmp_path, monkeypatc
     stored = cg.serialization.read(tmp_path / "killed" / "checkpoints" / "CGP-Flow_M_2_seed0.pt")
     assert (stored["training"]["period"], stored["training"]["step"]) == (0, 1)
     calls[0] = -100  # count the resumed run's objective calls; no more kills
-    assert sorted(os.listdir(tmp_path / "killed" / "checkpoints")) == [
-        "CGP-Flow_M_2_seed0.pt", "OMGP_M_3_seed0.pt"]
+    assert sorted(f for f in os.listdir(tmp_path / "killed" / "checkpoints")
+                  if f.endswith(".pt")) == ["CGP-Flow_M_2_seed0.pt", "OMGP_M_3_seed0.pt"]
     resumed = reproduce("tiny", out=str(tmp_path / "killed"), resume=True, **kwargs)
     assert calls[0] == -100 + 3  # steps 2 and 3 and the round's state value: not a fresh run
     for name in kwargs["models"]:
         for key in ("successes", "successes_40"):
             assert resumed["summary"][name][key] == expected["summary"][name][key], (name, key)
     assert [r["steps"] for r in resumed["runs"]] == [r["steps"] for r in expected["runs"]]
+    # the flow trained in two parts, the OMGP (finished before the kill, re-read) in one
+    parts = {r["model"]: r["provenance_parts"] for r in resumed["runs"]}
+    assert len(parts["CGP-Flow (M=2)"]) == 2 and len(parts["OMGP (M=3)"]) == 1
 
 
 def test_cli_carries_resume_and_no_figures(tmp_path, monkeypatch):

@@ -261,6 +261,9 @@ def test_resume_continues_a_training_killed_mid_round(tiny_run, tmp_path, monkey
     assert resumed_calls == calls[0] - 1  # the resumed flow ran only its remaining step
     assert _numbers(resumed["cells"]) == _numbers(report["cells"])
     assert all(r["train_cpu_seconds"] > 0 for r in resumed["cells"])
+    # the killed training ran in two parts, the others in one
+    parts = sorted(len(r["provenance_parts"]) for r in resumed["cells"])
+    assert parts[-1] == 2 and parts[:-1] == [1] * (len(parts) - 1)
 
 
 def test_report_summarises_the_finished_trainings_without_training(tiny_run, tmp_path, monkeypatch):
