@@ -391,7 +391,7 @@ def bench_native_mstep(repeats: int, steps: int) -> None:
     from tasks.evaluation import train_policy
     from tasks.object_swiping.condition import RemainingObjectsCondition
     from tasks.object_swiping.dataset import make_dataset
-    from tasks.object_swiping.study import PRESETS, _spec
+    from tasks.object_swiping.study import PRESETS, cell_spec
 
     print(f"== 7. an object-swiping M-step (CGP-Flow M = 3, depth 3, tol 1e-2, one round of {steps} "
           f"steps) by the three paths of section 6, CPU seconds, {repeats} alternating repeats")
@@ -399,7 +399,7 @@ def bench_native_mstep(repeats: int, steps: int) -> None:
         print("  the kernel does not build here (see the warning); nothing to compare")
         return
     states, actions = make_dataset(50, seed=0)[:2]
-    spec = _spec("CGP-Flow", 3, 1e-2, 3, PRESETS["paper"])
+    spec = cell_spec("CGP-Flow", 3, 1e-2, 3, PRESETS["paper"])
     spec = replace(spec, model_kwargs={**spec.model_kwargs,
                                        "condition": RemainingObjectsCondition("mask")},
                    fit_kwargs={**spec.fit_kwargs, "rounds": 1, "m_steps": steps})

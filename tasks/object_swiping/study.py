@@ -90,6 +90,7 @@ __all__ = [
     "PRESETS",
     "Cell",
     "reproduce",
+    "cell_spec",
     "build_cells",
     "run_cell",
     "evaluate_policy",
@@ -196,7 +197,12 @@ class Cell:
         return f"{m}, depth {self.depth}, tol {self.tol:g}, training {self.training}"
 
 
-def _spec(model: str, num_modes: int | None, tol: float, depth: int, preset: StudyPreset) -> ModelSpec:
+def cell_spec(model: str, num_modes: int | None, tol: float, depth: int,
+              preset: StudyPreset) -> ModelSpec:
+    """The :class:`~tasks.evaluation.ModelSpec` of one configuration of the grid: ``model``
+    ``"CGP-Flow"`` (with ``num_modes``) or ``"NGGP"``, the flow's ``depth`` layers of
+    ``preset.width`` units, dopri5 at ``rtol = atol = tol``, ``preset``'s schedule (the
+    condition extractor is added per training, see :func:`run_cell`)."""
     flow = {"hidden_dims": (preset.width,) * depth, "activation": preset.activation,
             "rtol": tol, "atol": tol, "lengthscale": preset.lengthscale}
     if model == "NGGP":
@@ -220,7 +226,7 @@ def build_cells(preset: StudyPreset, states, actions, *, encoding: str = "mask",
     for tol in sorted(preset.tolerances):
         for depth in sorted(preset.depths, reverse=True):
             for model, m in configs:
-                spec = _spec(model, m, tol, depth, preset)
+                spec = cell_spec(model, m, tol, depth, preset)
                 for r in range(preset.trainings):
                     cells.append(Cell(model, m, float(tol), int(depth), r, seed + r, spec, encoding,
                                       states, actions, preset.episodes, fig_state, preset.fig_samples))
