@@ -19,8 +19,9 @@ error norms and step control, and one autograd node per evaluation) became most 
 solve, so :func:`native_dopri5` runs the whole dopri5 solve of the augmented ODE as one C++ call,
 and its backward pass through the accepted steps as another (the same steps, NFE and results as
 :func:`~cgp_gpytorch.flows.solvers.dopri5` around the kernel, to round-off): a training solve of
-the object-swiping net another ~2.3x faster. ``cg.settings.native_solver(False)`` keeps the
-Python integrator (with the kernel's evaluations).
+the object-swiping net another ~2.3x faster. :func:`native_state_dopri5` does the same for a
+sampling solve of the state alone (no trace, no gradient; ~2.8x). ``cg.settings.native_solver
+(False)`` keeps the Python integrator (with the kernel's evaluations).
 
 The kernel is used by :func:`~cgp_gpytorch.flows.fused.augmented_dynamics` (and the C++ solve by
 ``ConditionalODEFlow`` for ``method="dopri5"``) when all of these hold, else the tensor-operation
@@ -58,7 +59,8 @@ from torch.autograd.function import once_differentiable
 
 from .. import settings
 
-__all__ = ["MAX_WIDTH", "extension", "native_available", "native_function", "native_dopri5"]
+__all__ = ["MAX_WIDTH", "extension", "native_available", "native_function", "native_dopri5",
+           "native_state_dopri5"]
 
 #: The widest layer the kernel takes: a training solve of the swiping 3 x 8 net is 2.2x faster in
 #: it, of 3 x 16 1.3x, of 3 x 32 1.14x, of 3 x 64 0.65x (``flows_bench --only 6``): from there the
@@ -246,3 +248,34 @@ class _NativeDopri5(torch.autograd.Function):
         params = [None if not needs[5 + i] or p.numel() == 0 else g
                   for i, (p, g) in enumerate(zip(inputs, grads[1:], strict=True))]
         return (None, None, None, grads[0] if needs[3] else None, None, *params)
+
+
+def native_state_dopri5(bound, x: Tensor, t0: float, t1: float, *, rtol: float, atol: float,
+                        max_num_steps: int) -> tuple[Tensor, int] | None:
+    """``(l(t1), NFE)`` of ``dl/dt = g(t, l)`` alone (no trace: sampling) by the C++ dopri5, or
+    ``None`` where it does not apply (then the Python integrator runs): as
+    :func:`native_dopri5`, but without gradients (it applies only where none is needed) and with
+    :func:`~cgp_gpytorch.flows.solvers.dopri5`'s default error norm, the RMS over the state.
+
+    :param bound: the dynamics bound to the solve's context (a
+        :class:`~cgp_gpytorch.flows.dynamics.BoundDynamics`). :param x: ``[N, D]``.
+    """
+    from .dynamics import BoundDynamics
+
+    # only the library's own dynamics (not a subclass with another evaluation)
+    if not isinstance(bound, BoundDynamics) or type(bound).__call__ is not BoundDynamics.__call__:
+        return None
+    if not settings.native_solver.value() or native_function(bound, x) is None:
+        return None
+    if torch.is_grad_enabled() and (x.requires_grad or any(
+            p is not None and p.requires_grad for layer in bound.layers
+            for p in (layer[0], layer[1], *layer[2]))):
+        return None
+    params: list[Tensor] = []
+    empty = x.new_empty(0)
+    for w_t, bias, (gate_c, gate_t, shift_c, shift_t) in bound.layers:
+        params += [w_t, bias, gate_c, gate_t, shift_c, shift_t]
+    inputs = [empty if p is None else p.detach().contiguous() for p in params]
+    return extension().solve_state(float(t0), float(t1), x.detach().contiguous(),
+                                   *_activation_spec(bound.activation), inputs, float(rtol),
+                                   float(atol), int(max_num_steps))

@@ -27,7 +27,7 @@ from torchdiffeq import odeint, odeint_adjoint
 from .. import settings
 from ..errors import SolverError
 from .dynamics import ConditionalDynamics, _check_int
-from .native import native_dopri5
+from .native import native_dopri5, native_state_dopri5
 from .odefunc import NOISE_TYPES, TRACE_ESTIMATORS, CNFODEFunc, sample_noise
 from .regularization import RNODE, CoreColumnsNorm, CoreStateNorm
 from .solvers import BUILTIN_METHODS, dopri5, rk4
@@ -507,7 +507,15 @@ class ConditionalODEFlow(nn.Module):
             return dynamics(t, state, context)
 
         try:
-            if self._uses_builtin():
+            native = None
+            if bound is not None and self.method == "dopri5" and self._uses_builtin():
+                # the whole solve in C++, where it applies (small nets, no gradient)
+                native = native_state_dopri5(bound, x, 0.0, self.t1, rtol=rtol, atol=atol,
+                                             max_num_steps=self.max_num_steps)
+            if native is not None:
+                z, nfe = native
+                self.odefunc.nfe_forward += nfe
+            elif self._uses_builtin():
                 z = self._integrate_flat(func, x, 0.0, self.t1, rtol, atol)
             else:
                 t = torch.tensor([0.0, self.t1], dtype=x.dtype, device=x.device)

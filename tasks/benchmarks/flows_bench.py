@@ -24,9 +24,9 @@ Run from the repository root::
 6. The whole dopri5 solve in C++ (``native_dopri5``, the default for nets of at most
    ``MAX_WIDTH`` units), the Python integrator around the C++ kernel of the fused evaluations
    (``cg.settings.native_solver(False)``) and the tensor-operation path
-   (``cg.settings.native_dynamics(False)``): a training solve + backward and a density solve
-   without gradients at the object-swiping shape, and the training solve at wider nets (where
-   the kernel's crossover lies).
+   (``cg.settings.native_dynamics(False)``): a training solve + backward, a density solve
+   without gradients and a sampling solve (the state alone) at the object-swiping shape, and the
+   training solve at wider nets (where the kernel's crossover lies).
 7. The same three paths over a whole object-swiping CGP-Flow training (one EM round of
    ``--train-steps`` M-steps; CPU seconds).
 
@@ -284,6 +284,15 @@ def _timed_sample(flow: ConditionalODEFlow, lat: torch.Tensor, c: torch.Tensor,
     return time.perf_counter() - t0
 
 
+def _timed_state_solve(flow: ConditionalODEFlow, lat: torch.Tensor, c: torch.Tensor,
+                       native: bool, solver: bool = True) -> float:
+    """Seconds of one sampling solve (l -> y alone: no trace, no gradients)."""
+    t0 = time.perf_counter()
+    with torch.no_grad(), settings.native_dynamics(native), settings.native_solver(solver):
+        flow(lat, c, logdet=False)
+    return time.perf_counter() - t0
+
+
 def bench_fused(repeats: int) -> None:
     print(f"== 4. fused evaluations vs per-operation autograd, training solve + backward, "
           f"{repeats} alternating repeats")
@@ -381,6 +390,11 @@ def _bench_native_shapes(repeats: int) -> None:
         if name == "object swiping":
             medians = _medians(functools.partial(_timed_sample, flow, y, c), repeats)
             print(f"  {name:15s} density solve, no grad:  {_line(medians)}")
+            # the state alone has no kernel path: the Python integrator runs tensor operations
+            solve, python = (1e3 * m for m in _medians(
+                functools.partial(_timed_state_solve, flow, y, c), repeats)[:2])
+            print(f"  {name:15s} sampling solve (the state alone): C++ solve {solve:7.2f} ms  "
+                  f"Python dopri5 {python:7.2f} ms ({python / solve:4.2f}x)")
 
 
 def bench_native_mstep(repeats: int, steps: int) -> None:

@@ -211,3 +211,32 @@ def test_native_solve_failures_are_solver_errors():
         broken.dynamics.layers[-1].linear.bias.fill_(float("nan"))
     with pytest.raises(cg.SolverError):
         broken.inverse(y)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_native_state_solve_matches_the_python_integrator(dtype):
+    """Sampling's solve of the state alone (no trace): the C++ dopri5 takes the Python
+    integrator's steps and lands on its end point; with a gradient needed it declines."""
+    from cgp_gpytorch.flows import native
+
+    torch.manual_seed(4)
+    flow = cg.flows.ConditionalODEFlow(2, 5, (8, 5, 8), "silu", rtol=1e-6, atol=1e-6).to(dtype)
+    with torch.no_grad():
+        for layer in flow.dynamics.layers:
+            layer.linear.weight.normal_(0.0, 1.5)
+    latent, context = torch.randn(21, 2, dtype=dtype), torch.randn(21, 5, dtype=dtype)
+    results = []
+    for flag in (True, False):
+        flow.odefunc.reset_nfe()
+        with torch.no_grad(), cg.settings.native_solver(flag):
+            results.append((flow(latent, context, logdet=False)[0], flow.odefunc.nfe_forward))
+    (native_y, native_nfe), (plain_y, plain_nfe) = results
+    assert native_nfe == plain_nfe > 20
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(native_y, plain_y, rtol=tol, atol=tol)
+    bound = flow.dynamics.bind(context)
+    with torch.no_grad():
+        assert native.native_state_dopri5(bound, latent, 0.0, 1.0, rtol=1e-3, atol=1e-3,
+                                          max_num_steps=100) is not None
+    assert native.native_state_dopri5(bound, latent, 0.0, 1.0, rtol=1e-3, atol=1e-3,
+                                      max_num_steps=100) is None  # parameters need a gradient

@@ -267,9 +267,11 @@ struct Net {
   bool exact;
   ActivationSpec activation;
 
+  // with_tangents false: the dynamics g alone (no Jacobian-vector products), for state solves
   Net(const std::vector<torch::Tensor>& params, int64_t n_points, int64_t dim_, bool exact_,
-      ActivationSpec act)
-      : dim(dim_), tangents(exact_ ? dim_ : 1), exact(exact_), activation(act) {
+      ActivationSpec act, bool with_tangents = true)
+      : dim(dim_), tangents(with_tangents ? (exact_ ? dim_ : 1) : 0), exact(exact_),
+        activation(act) {
     TORCH_CHECK(params.size() % 6 == 0, "augmented_dynamics: 6 tensors per layer expected");
     int64_t offset = 0, in = dim;
     max_width = dim;
@@ -430,6 +432,22 @@ void evaluate(const Net<T>& net, T t, const T* l, int64_t ls, const T* noise, bo
         row[col] = sq;
       }
     }
+  }
+}
+
+// The dynamics g alone of n_points states (row stride ls) into out [N, D], for a Net built
+// without tangents.
+template <typename T>
+void evaluate_state(const Net<T>& net, T t, const T* l, int64_t ls, int64_t n_points, T* out,
+                    T* ws) {
+  constexpr int64_t B = kBlock;
+  const int64_t dim = net.dim;
+  for (int64_t blk = 0; blk * B < n_points; ++blk) {
+    const int64_t n0 = blk * B, count = std::min(B, n_points - n0);
+    net.forward(n0, count, t, l, ls, nullptr, ws);
+    const T* g = ws + net.layers.back().y;  // [D][B]
+    for (int64_t p = 0; p < count; ++p)
+      for (int64_t i = 0; i < dim; ++i) out[(n0 + p) * dim + i] = g[i * B + p];
   }
 }
 
@@ -713,26 +731,44 @@ constexpr double kError[7] = {35.0 / 384 - 1951.0 / 21600,   0.0,
                               -1.0 / 60};
 constexpr double kSafety = 0.9, kMaxGrowth = 10.0, kMaxShrink = 0.2, kOrder = 5.0;
 
+// The integrator on one of two states: the flat augmented state [N, S] = [l, log-det, r] (a
+// Net with tangents; the error norm CoreColumnsNorm's), or, for a Net without tangents, the state
+// l [N, D] alone (dl/dt = g; the error norm the RMS over all of it, solvers.py's default).
 template <typename T>
 struct Dopri5 {
   const Net<T>& net;
   const T* noise;
-  bool kinetic, jacobian;
-  int64_t n, dim, width;  // points, the state's D, the flat state's S
+  bool kinetic, jacobian, state_only;
+  int64_t n, dim, width;  // points, the state's D, the integrated state's width (S or D)
   std::vector<T> workspace;
   int64_t nfe = 0;
 
   Dopri5(const Net<T>& net_, const T* noise_, bool kinetic_, bool jacobian_, int64_t n_)
-      : net(net_), noise(noise_), kinetic(kinetic_), jacobian(jacobian_), n(n_), dim(net_.dim),
-        width(net_.dim + 1 + int64_t(kinetic_) + int64_t(jacobian_)), workspace(net_.workspace) {}
+      : net(net_), noise(noise_), kinetic(kinetic_), jacobian(jacobian_),
+        state_only(net_.tangents == 0), n(n_), dim(net_.dim),
+        width(state_only ? net_.dim : net_.dim + 1 + int64_t(kinetic_) + int64_t(jacobian_)),
+        workspace(net_.workspace) {}
 
   void f(double t, const T* y, T* out) {
-    evaluate(net, T(t), y, width, noise, kinetic, jacobian, n, out, workspace.data());
+    if (state_only) {
+      evaluate_state(net, T(t), y, width, n, out, workspace.data());
+    } else {
+      evaluate(net, T(t), y, width, noise, kinetic, jacobian, n, out, workspace.data());
+    }
     ++nfe;
   }
 
-  // CoreColumnsNorm: max(rms(x[:, :D]), rms(x[:, D])) of x = num / den (den nullptr: 1)
+  // CoreColumnsNorm: max(rms(x[:, :D]), rms(x[:, D])) of x = num / den (den nullptr: 1); for the
+  // state alone, rms(x)
   double norm(const T* num, const T* den) const {
+    if (state_only) {
+      double sum = 0.0;
+      for (int64_t q = 0; q < n * width; ++q) {
+        const double x = den ? double(num[q] / den[q]) : double(num[q]);
+        sum += x * x;
+      }
+      return std::sqrt(sum / double(n * width));
+    }
     double core = 0.0, logdet = 0.0;
     for (int64_t p = 0; p < n; ++p) {
       for (int64_t i = 0; i <= dim; ++i) {
@@ -779,6 +815,77 @@ struct Dopri5 {
   }
 };
 
+// Integrate s's state y (in place) from t0 to t1; with `record`, append each accepted step's six
+// stage inputs to `recorded` and its (t, dt) to `times`.
+template <typename T>
+void integrate(Dopri5<T>& s, double t0, double t1, T* y_io, double rtol, double atol,
+               int64_t max_num_steps, bool record, std::vector<T>& recorded,
+               std::vector<double>& times) {
+  if (t0 == t1) return;
+  const int64_t size = s.n * s.width;
+  const double direction = t1 > t0 ? 1.0 : -1.0;
+  // y, seven stage slopes k, the stage inputs of the current attempt, y_new, error, tolerance
+  std::vector<T> y(y_io, y_io + size);
+  std::vector<std::vector<T>> k(7, std::vector<T>(size)), inputs(6, std::vector<T>(size));
+  std::vector<T> y_new(size), error(size), tolerance(size);
+  T* kp[7];
+  for (int j = 0; j < 7; ++j) kp[j] = k[j].data();
+  double t = t0;
+  s.f(t, y.data(), kp[0]);
+  double h = s.initial_step(t, y.data(), kp[0], rtol, atol, direction);
+  int64_t attempts = 0;
+  while ((t1 - t) * direction > 0.0) {
+    TORCH_CHECK(attempts < max_num_steps, "max_num_steps exceeded (", max_num_steps, ")");
+    ++attempts;
+    h = std::min(h, (t1 - t) * direction);  // land on t1
+    const double dt = direction * h;
+    TORCH_CHECK(t + dt != t, "underflow in dt ", dt);
+    std::copy(y.begin(), y.end(), inputs[0].begin());
+    for (int i = 1; i < 6; ++i) {
+      s.combine(y.data(), dt, kTableau[i], i, kp, inputs[i].data());
+      s.f(t + kNodes[i] * dt, inputs[i].data(), kp[i]);
+    }
+    s.combine(y.data(), dt, kTableau[6], 6, kp, y_new.data());  // 5th order; FSAL's input
+    s.f(t + dt, y_new.data(), kp[6]);
+    s.combine(nullptr, dt, kError, 7, kp, error.data());
+    for (int64_t q = 0; q < size; ++q)
+      tolerance[q] = T(atol) + T(rtol) * std::max(std::abs(y[q]), std::abs(y_new[q]));
+    double ratio = s.norm(error.data(), tolerance.data());
+    if (!std::isfinite(ratio)) {
+      for (int j = 0; j < 7; ++j)
+        for (int64_t q = 0; q < size; ++q)
+          TORCH_CHECK(std::isfinite(double(kp[j][q])), "non-finite values in the dynamics");
+      ratio = INFINITY;
+    }
+    double shrink;
+    if (ratio <= 1.0) {
+      if (record) {
+        for (int i = 0; i < 6; ++i) recorded.insert(recorded.end(), inputs[i].begin(), inputs[i].end());
+        times.push_back(t);
+        times.push_back(dt);
+      }
+      t = h == (t1 - t) * direction ? t1 : t + dt;
+      std::swap(y, y_new);
+      std::swap(k[0], k[6]);
+      kp[0] = k[0].data();
+      kp[6] = k[6].data();
+      shrink = 1.0;
+    } else {
+      shrink = kMaxShrink;
+    }
+    double factor;
+    if (ratio == 0.0) {
+      factor = kMaxGrowth;
+    } else if (std::isinf(ratio)) {
+      factor = kMaxShrink;
+    } else {
+      factor = std::min(kMaxGrowth, std::max(kSafety * std::pow(ratio, -1.0 / kOrder), shrink));
+    }
+    h *= factor;
+  }
+  std::copy(y.begin(), y.end(), y_io);
+}
+
 // (y1 [N, S], stage inputs [A, 6, N, S], steps [A, 2] (t, dt) as float64, evaluations); the
 // records are empty unless `record`.
 std::tuple<torch::Tensor, torch::Tensor, torch::Tensor, int64_t> solve(
@@ -797,72 +904,9 @@ std::tuple<torch::Tensor, torch::Tensor, torch::Tensor, int64_t> solve(
     using T = scalar_t;
     const Net<T> net(params, n, dim, exact, ActivationSpec{kind, beta, threshold, alpha});
     Dopri5<T> s(net, exact ? nullptr : noise.data_ptr<T>(), kinetic, jacobian, n);
-    const int64_t size = n * width;
     std::vector<T> recorded;
     std::vector<double> times;
-    if (t0 != t1) {
-      const double direction = t1 > t0 ? 1.0 : -1.0;
-      // y, seven stage slopes k, the stage inputs of the current attempt, y_new, error, tolerance
-      std::vector<T> y(y_out.data_ptr<T>(), y_out.data_ptr<T>() + size);
-      std::vector<std::vector<T>> k(7, std::vector<T>(size)), inputs(6, std::vector<T>(size));
-      std::vector<T> y_new(size), error(size), tolerance(size);
-      T* kp[7];
-      for (int j = 0; j < 7; ++j) kp[j] = k[j].data();
-      double t = t0;
-      s.f(t, y.data(), kp[0]);
-      double h = s.initial_step(t, y.data(), kp[0], rtol, atol, direction);
-      int64_t attempts = 0;
-      while ((t1 - t) * direction > 0.0) {
-        TORCH_CHECK(attempts < max_num_steps, "max_num_steps exceeded (", max_num_steps, ")");
-        ++attempts;
-        h = std::min(h, (t1 - t) * direction);  // land on t1
-        const double dt = direction * h;
-        TORCH_CHECK(t + dt != t, "underflow in dt ", dt);
-        std::copy(y.begin(), y.end(), inputs[0].begin());
-        for (int i = 1; i < 6; ++i) {
-          s.combine(y.data(), dt, kTableau[i], i, kp, inputs[i].data());
-          s.f(t + kNodes[i] * dt, inputs[i].data(), kp[i]);
-        }
-        s.combine(y.data(), dt, kTableau[6], 6, kp, y_new.data());  // 5th order; FSAL's input
-        s.f(t + dt, y_new.data(), kp[6]);
-        s.combine(nullptr, dt, kError, 7, kp, error.data());
-        for (int64_t q = 0; q < size; ++q)
-          tolerance[q] = T(atol) + T(rtol) * std::max(std::abs(y[q]), std::abs(y_new[q]));
-        double ratio = s.norm(error.data(), tolerance.data());
-        if (!std::isfinite(ratio)) {
-          for (int j = 0; j < 7; ++j)
-            for (int64_t q = 0; q < size; ++q)
-              TORCH_CHECK(std::isfinite(double(kp[j][q])), "non-finite values in the dynamics");
-          ratio = INFINITY;
-        }
-        double shrink;
-        if (ratio <= 1.0) {
-          if (record) {
-            for (int i = 0; i < 6; ++i) recorded.insert(recorded.end(), inputs[i].begin(), inputs[i].end());
-            times.push_back(t);
-            times.push_back(dt);
-          }
-          t = h == (t1 - t) * direction ? t1 : t + dt;
-          std::swap(y, y_new);
-          std::swap(k[0], k[6]);
-          kp[0] = k[0].data();
-          kp[6] = k[6].data();
-          shrink = 1.0;
-        } else {
-          shrink = kMaxShrink;
-        }
-        double factor;
-        if (ratio == 0.0) {
-          factor = kMaxGrowth;
-        } else if (std::isinf(ratio)) {
-          factor = kMaxShrink;
-        } else {
-          factor = std::min(kMaxGrowth, std::max(kSafety * std::pow(ratio, -1.0 / kOrder), shrink));
-        }
-        h *= factor;
-      }
-      std::copy(y.begin(), y.end(), y_out.data_ptr<T>());
-    }
+    integrate(s, t0, t1, y_out.data_ptr<T>(), rtol, atol, max_num_steps, record, recorded, times);
     const int64_t accepted = int64_t(times.size()) / 2;
     stages = torch::empty({accepted, 6, n, width}, y0.options());
     std::copy(recorded.begin(), recorded.end(), stages.data_ptr<T>());
@@ -871,6 +915,29 @@ std::tuple<torch::Tensor, torch::Tensor, torch::Tensor, int64_t> solve(
     nfe = s.nfe;
   });
   return {y_out, stages, steps, nfe};
+}
+
+// (l1 [N, D], evaluations): a dopri5 solve of dl/dt = g from l0 [N, D] (no trace, no gradient),
+// as solvers.py's dopri5 with its default norm does it.
+std::tuple<torch::Tensor, int64_t> solve_state(double t0, double t1, torch::Tensor l0,
+                                               int64_t kind, double beta, double threshold,
+                                               double alpha, std::vector<torch::Tensor> params,
+                                               double rtol, double atol, int64_t max_num_steps) {
+  check_inputs(params, l0);
+  const int64_t n = l0.size(0), dim = l0.size(1);
+  auto l_out = l0.clone();
+  int64_t nfe = 0;
+  AT_DISPATCH_FLOATING_TYPES(l0.scalar_type(), "augmented_dynamics_solve_state", [&] {
+    using T = scalar_t;
+    const Net<T> net(params, n, dim, true, ActivationSpec{kind, beta, threshold, alpha},
+                     /*with_tangents=*/false);
+    Dopri5<T> s(net, nullptr, false, false, n);
+    std::vector<T> unused;
+    std::vector<double> no_times;
+    integrate(s, t0, t1, l_out.data_ptr<T>(), rtol, atol, max_num_steps, false, unused, no_times);
+    nfe = s.nfe;
+  });
+  return {l_out, nfe};
 }
 
 // The gradients of sum(grad_y1 * y1) of a recorded solve: [grad_y0, then solve's params' as
@@ -939,4 +1006,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward, "their gradients: [l, then 6 per layer]");
   m.def("solve", &solve, "a dopri5 solve of the flat augmented state: (y1, stages, steps, nfe)");
   m.def("solve_backward", &solve_backward, "its gradients: [y0, then 6 per layer]");
+  m.def("solve_state", &solve_state, "a dopri5 solve of the state alone: (l1, nfe)");
 }
