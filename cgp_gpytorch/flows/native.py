@@ -5,8 +5,8 @@ node, but inside it a 3 x 8 net on a few hundred points still runs some sixty fo
 backward tensor operations of a few hundred flops each, and on CPU each costs its few
 microseconds of dispatch and allocation: the object-swiping M-step spent three quarters of its
 time there. ``csrc/augmented_dynamics.cpp`` computes the same values and the same hand-written
-backward in one call each way, over blocks of 8 points whose intermediates are laid out
-[features][8] so that the compiler vectorises the loops over a block's points (the exponentials
+backward in one call each way, over blocks of 16 points whose intermediates are laid out
+[features][16] so that the compiler vectorises the loops over a block's points (the exponentials
 included, by a polynomial ``fast_exp``: relative error ~1e-7 in float32, 1e-15 in float64). The
 backward recomputes a block's forward pass before its adjoints: that is faster than keeping the
 intermediates of all blocks (0.66-0.82x, measured), which leave the caches before they are read

@@ -30,7 +30,7 @@ def test_kernel_matches_tensor_path(activation, case):
     torch.manual_seed(0)
     dim = 1 if case == "one-dim" else 3
     cdim = 0 if case == "no-context" else 4
-    n = 21  # not a multiple of the kernel's block of 8 points
+    n = 21  # not a multiple of the kernel's block of 16 points
     dyn = ConditionalDynamics(dim, cdim, (8, 5, 16), activation, init_scale=1.0).double()
     l = torch.randn(n, dim, dtype=torch.float64)  # noqa: E741
     context = torch.randn(n, cdim, dtype=torch.float64) if cdim else None

@@ -131,7 +131,10 @@ inline T second_derivative(const ActivationSpec& a, T x, T y, T d) {
 }
 
 
-constexpr int64_t kBlock = 8;  // points per block (one AVX register of floats)
+// points per block: one AVX-512 register of floats (two AVX2 ones). 16 rather than 8 made a
+// training solve 1.18-1.6x faster here (more independent work per loop; 32: 3-8 % more, but
+// the matrix-vector accumulators of doubles would no longer fit AVX2's 16 registers)
+constexpr int64_t kBlock = 16;
 
 // The elementwise steps of a layer's forward pass as functions of restrict pointers, the form in
 // which the compiler vectorises their loops (with fast_exp inlined).
