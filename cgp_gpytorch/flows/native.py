@@ -62,10 +62,12 @@ from .. import settings
 __all__ = ["MAX_WIDTH", "extension", "native_available", "native_function", "native_dopri5",
            "native_state_dopri5"]
 
-#: The widest layer the kernel takes: a training solve of the swiping 3 x 8 net is 2.2x faster in
-#: it, of 3 x 16 1.3x, of 3 x 32 1.14x, of 3 x 64 0.65x (``flows_bench --only 6``): from there the
-#: tensor path's BLAS products beat its loops.
-MAX_WIDTH = 32
+#: The widest layer the kernel takes. A training solve by the C++ solve against the tensor path
+#: (``flows_bench --only 6``): the swiping 3 x 8 net ~5x faster, 3 x 64 1.7x, 2 x 64 at D = 4
+#: 2.2x, 2 x 96 1.55x, 3 x 128 0.58x, 2 x 128 at D = 4 0.71x, the grasping 2 x 180 0.70x: from
+#: about 100 units the tensor path's BLAS products beat the kernel's loops. (With the kernel
+#: alone, before the C++ solve and its blocks of 16 points, the limit was 32.)
+MAX_WIDTH = 64
 
 #: The kernel's activation ids (``enum Activation`` in the C++ source).
 _ACTIVATION_IDS = {"silu": 0, "tanh": 1, "softplus": 2, "relu": 3, "elu": 4}

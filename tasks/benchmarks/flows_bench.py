@@ -351,7 +351,7 @@ def bench_native(repeats: int) -> None:
     if not native.native_available():
         print("  the kernel does not build here (see the warning); nothing to compare")
         return
-    limit, native.MAX_WIDTH = native.MAX_WIDTH, 64
+    limit, native.MAX_WIDTH = native.MAX_WIDTH, 128
     try:
         _bench_native_shapes(repeats)
     finally:
@@ -378,7 +378,7 @@ def _line(medians: list[float]) -> str:
 
 def _bench_native_shapes(repeats: int) -> None:
     shapes = [("object swiping", 250, 2, 5, (8, 8, 8), 1e-4)]
-    shapes += [(f"width {w}", 250, 2, 5, (w, w, w), 1e-4) for w in (16, 32, 64)]
+    shapes += [(f"width {w}", 250, 2, 5, (w, w, w), 1e-4) for w in (16, 32, 64, 128)]
     for name, n, dim, cdim, hidden, tol in shapes:
         torch.manual_seed(0)
         flow = ConditionalODEFlow(dim, cdim, hidden, "silu", rtol=tol, atol=tol)
