@@ -31,6 +31,12 @@ def _git_state() -> tuple[str | None, bool | None]:
     return commit, dirty
 
 
+# read once, when the process imports this module: the commit of the code the process runs, not
+# that of a later checkout (a long run outlives commits made beside it; read lazily, a swiping
+# grid restarted at one commit named the next one, made while it ran)
+_git_state()
+
+
 def provenance() -> dict:
     """``{"cgp_gpytorch", "git_commit", "git_dirty", "torch", "python", "machine", "torch_threads"}``:
     the library version, the commit of the checkout (``None`` for an installed copy; ``git_dirty``
