@@ -275,7 +275,7 @@ class _Trainer:
                         "Lower the learning rate (lr=...), use dtype=torch.float64, or raise the initial noise."
                     )
                 (-objective / model.num_data).backward()
-                if not _gradients_finite(model):
+                if not _gradients_finite(optimizer):
                     raise NumericalError(
                         f"a gradient became NaN/Inf at round {index}, step {step}. "
                         "Lower the learning rate (lr=...) or use dtype=torch.float64."
@@ -334,10 +334,13 @@ class _Trainer:
         model.eval()
 
 
-def _gradients_finite(model) -> bool:
-    """Whether every gradient is finite: one fused norm over all of them (a NaN or Inf anywhere
-    makes it non-finite) instead of a check and a host sync per parameter tensor."""
-    grads = [p.grad for p in model.parameters() if p.grad is not None]
+def _gradients_finite(optimizer) -> bool:
+    """Whether every gradient the step would apply is finite: one fused norm over all of them (a
+    NaN or Inf anywhere makes it non-finite) instead of a check and a host sync per parameter
+    tensor. The optimiser's parameter list, not ``model.parameters()``: walking the modules for
+    it was 3 % of a small model's M-step."""
+    grads = [p.grad for group in optimizer.param_groups for p in group["params"]
+             if p.grad is not None]
     return not grads or bool(torch.isfinite(torch.nn.utils.get_total_norm(grads)))
 
 
