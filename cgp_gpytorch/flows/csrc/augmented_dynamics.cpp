@@ -10,8 +10,13 @@
 // otherwise). A block's intermediates live in a small workspace that stays in the L1 cache; the
 // backward pass recomputes them block by block (faster than keeping every block's from the
 // forward pass, measured) and accumulates the parameters' gradients per lane, summed once after
-// the last block. Loaded on demand by
-// cgp_gpytorch/flows/native.py.
+// the last block.
+//
+// Sections: the per-block kernels and the Net; one evaluation each way (evaluate,
+// evaluate_backward); the Python entry points of one evaluation (forward, backward); a whole
+// dopri5 solve on top of them (solve, solve_backward, and solve_state for the state alone),
+// which replaces solvers.py's Python loop and the autograd node per evaluation. Loaded on demand
+// by cgp_gpytorch/flows/native.py.
 #include <torch/extension.h>
 
 #include <algorithm>
