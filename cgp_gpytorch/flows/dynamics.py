@@ -269,6 +269,15 @@ class BoundDynamics:
         # without a condition the gates carry no batch dims; give u those of g
         return h, u.expand(*h.shape[:-1], *u.shape[-2:])
 
+    def flat_parameters(self) -> list[Tensor | None]:
+        """The layers' tensors in one list, six per layer: ``w_t`` ``[in, out]``, ``bias``,
+        ``gate_c`` (``[N, out]`` or ``[out]``), ``gate_t``, ``shift_c`` (``[N, out]`` or
+        ``None``), ``shift_t`` — the inputs of the fused and native evaluations and solves."""
+        params: list[Tensor | None] = []
+        for w_t, bias, (gate_c, gate_t, shift_c, shift_t) in self.layers:
+            params += [w_t, bias, gate_c, gate_t, shift_c, shift_t]
+        return params
+
     def augmented(self, t: Tensor | float, l: Tensor, noise: Tensor | None,  # noqa: E741
                   kinetic: bool, jacobian: bool) -> Tensor:
         """The flat augmented derivative ``[N, D + 1 + R]`` :math:`= [g,\\ -\\operatorname{tr},

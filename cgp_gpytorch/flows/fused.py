@@ -58,9 +58,7 @@ def augmented_dynamics(bound, t: float, l: Tensor, noise: Tensor | None,  # noqa
     :param kinetic: append :math:`\\lVert g\\rVert^2`. :param jacobian: append
         :math:`\\lVert u\\rVert_F^2`.
     """
-    params: list[Tensor | None] = []
-    for w_t, bias, (gate_c, gate_t, shift_c, shift_t) in bound.layers:
-        params += [w_t, bias, gate_c, gate_t, shift_c, shift_t]
+    params = bound.flat_parameters()
     # a small net on CPU: the same function by the C++ kernel of flows/native.py
     function = native_function(bound, l) or _AugmentedDynamics
     return function.apply(bound, float(t), bool(kinetic), bool(jacobian), l, noise, *params)

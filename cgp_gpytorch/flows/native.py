@@ -211,13 +211,10 @@ def native_dopri5(f, y0: Tensor, t0: float, t1: float, *, rtol: float, atol: flo
     dim = y0.shape[-1] - 1 - f.func.num_reg_states
     if dim < 1 or native_function(bound, y0[:, :dim]) is None:
         return None
-    params: list[Tensor | None] = []
-    for w_t, bias, (gate_c, gate_t, shift_c, shift_t) in bound.layers:
-        params += [w_t, bias, gate_c, gate_t, shift_c, shift_t]
     noise = f.noise if f.trace == "hutchinson" else None
     options = (float(t0), float(t1), float(rtol), float(atol), int(max_num_steps))
     return _NativeDopri5.apply(f.func, options, _activation_spec(bound.activation), y0, noise,
-                               *params)
+                               *bound.flat_parameters())
 
 
 class _NativeDopri5(torch.autograd.Function):
@@ -269,14 +266,11 @@ def native_state_dopri5(bound, x: Tensor, t0: float, t1: float, *, rtol: float, 
         return None
     if not settings.native_solver.value() or native_function(bound, x) is None:
         return None
+    params = bound.flat_parameters()
     if torch.is_grad_enabled() and (x.requires_grad or any(
-            p is not None and p.requires_grad for layer in bound.layers
-            for p in (layer[0], layer[1], *layer[2]))):
+            p is not None and p.requires_grad for p in params)):
         return None
-    params: list[Tensor] = []
     empty = x.new_empty(0)
-    for w_t, bias, (gate_c, gate_t, shift_c, shift_t) in bound.layers:
-        params += [w_t, bias, gate_c, gate_t, shift_c, shift_t]
     inputs = [empty if p is None else p.detach().contiguous() for p in params]
     return extension().solve_state(float(t0), float(t1), x.detach().contiguous(),
                                    *_activation_spec(bound.activation), inputs, float(rtol),

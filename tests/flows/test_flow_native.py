@@ -154,8 +154,7 @@ def test_native_solve_matches_the_python_integrator(case):
 
 
 def test_native_solve_float32_and_without_grad():
-    """float32 within round-off of the Python integrator; under no_grad the same values (and
-    nothing recorded for a backward pass)."""
+    """float32 within round-off of the Python integrator, with a gradient and under no_grad."""
     torch.manual_seed(1)
     flow = cg.flows.ConditionalODEFlow(2, 5, (8, 8, 8), "silu", rtol=1e-4, atol=1e-4)
     flow.dynamics.layers[-1].linear.reset_parameters()
@@ -166,10 +165,10 @@ def test_native_solve_float32_and_without_grad():
     for a, b in zip(native[1], plain[1], strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
     with torch.no_grad():
-        values = [flow.inverse(y, c) for _ in range(1)]
+        native_values = flow.inverse(y, c)
         with cg.settings.native_solver(False):
-            values.append(flow.inverse(y, c))
-    for a, b in zip(values[0], values[1], strict=True):
+            plain_values = flow.inverse(y, c)
+    for a, b in zip(native_values, plain_values, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 
 
