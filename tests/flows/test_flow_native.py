@@ -24,6 +24,13 @@ def _evaluate(dyn, context, t, l, noise, kinetic, jacobian, native):  # noqa: E7
     return out.detach(), grads
 
 
+def _assert_equal_to_round_off(native, plain):
+    """Values and gradients of two float64 paths: ``(value, [gradients])`` each."""
+    torch.testing.assert_close(native[0], plain[0], rtol=1e-12, atol=1e-12)
+    for g_native, g_plain in zip(native[1], plain[1], strict=True):
+        torch.testing.assert_close(g_native, g_plain, rtol=1e-10, atol=1e-12)
+
+
 @pytest.mark.parametrize("activation", ["silu", "tanh", "softplus", "relu", "elu"])
 @pytest.mark.parametrize("case", ["exact", "hutchinson", "no-context", "regularised", "one-dim"])
 def test_kernel_matches_tensor_path(activation, case):
@@ -38,17 +45,21 @@ def test_kernel_matches_tensor_path(activation, case):
     regularised = case == "regularised"
     native = _evaluate(dyn, context, 0.37, l, noise, regularised, regularised, True)
     plain = _evaluate(dyn, context, 0.37, l, noise, regularised, regularised, False)
-    torch.testing.assert_close(native[0], plain[0], rtol=1e-12, atol=1e-12)
-    for g_native, g_plain in zip(native[1], plain[1], strict=True):
-        torch.testing.assert_close(g_native, g_plain, rtol=1e-10, atol=1e-12)
+    _assert_equal_to_round_off(native, plain)
+
+
+def _swiping_flow(tol: float, n: int):
+    """A float32 flow of the object-swiping shape (3 x 8, D = 2, a 5-D condition) with
+    non-trivial dynamics, and ``n`` random targets and conditions."""
+    torch.manual_seed(1)
+    flow = cg.flows.ConditionalODEFlow(2, 5, (8, 8, 8), "silu", rtol=tol, atol=tol)
+    flow.dynamics.layers[-1].linear.reset_parameters()
+    return flow, torch.randn(n, 2), torch.randn(n, 5)
 
 
 def test_kernel_float32_and_a_solve():
     """float32 (the fast exp at its float precision) and a whole training solve."""
-    torch.manual_seed(1)
-    flow = cg.flows.ConditionalODEFlow(2, 5, (8, 8, 8), "silu", rtol=1e-5, atol=1e-5)
-    flow.dynamics.layers[-1].linear.reset_parameters()
-    y, c = torch.randn(37, 2), torch.randn(37, 5)
+    flow, y, c = _swiping_flow(1e-5, 37)
     results = []
     for native in (True, False):
         flow.zero_grad()
@@ -148,17 +159,12 @@ def test_native_solve_matches_the_python_integrator(case):
     assert nfe_backward >= 30  # 5+ accepted steps
     if case == "exact":
         assert nfe_forward - 2 > nfe_backward  # and rejected ones
-    torch.testing.assert_close(native[0], plain[0], rtol=1e-12, atol=1e-12)
-    for g_native, g_plain in zip(native[1], plain[1], strict=True):
-        torch.testing.assert_close(g_native, g_plain, rtol=1e-10, atol=1e-12)
+    _assert_equal_to_round_off(native, plain)
 
 
 def test_native_solve_float32_and_without_grad():
     """float32 within round-off of the Python integrator, with a gradient and under no_grad."""
-    torch.manual_seed(1)
-    flow = cg.flows.ConditionalODEFlow(2, 5, (8, 8, 8), "silu", rtol=1e-4, atol=1e-4)
-    flow.dynamics.layers[-1].linear.reset_parameters()
-    y, c = torch.randn(250, 2), torch.randn(250, 5)
+    flow, y, c = _swiping_flow(1e-4, 250)
     native, plain = (_training_solve(flow, y, c, flag) for flag in (True, False))
     assert native[2] == plain[2]
     torch.testing.assert_close(native[0], plain[0], rtol=1e-5, atol=1e-4)
