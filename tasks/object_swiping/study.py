@@ -26,7 +26,9 @@ a paired design — configurations are compared on common random numbers.
 **Score.**  Each trained policy is executed for ``episodes`` episodes of the Gymnasium
 environment (five steps from the fixed initial layout), actions *sampled* from the policy (clipped
 to the action box by the environment); a training's score is the mean number of objects swiped
-(0-5).  A cell reports the mean and spread (std, sem) of the scores over its trainings, the
+(0-5).  An action the policy fails to sample (a flow's sampling solve that meets non-finite
+dynamics at the drawn latent: a trajectory that blows up) is a step that swipes nothing, counted
+in ``failed_actions``.  A cell reports the mean and spread (std, sem) of the scores over its trainings, the
 training NFE (forward and backward, totals over the training and per optimiser step) and the
 training time of model construction + ``cg.fit`` in its worker process, both as wall time
 (``train_seconds``) and as the process's CPU time (``train_cpu_seconds``: the wall time it would
@@ -79,8 +81,11 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
+import cgp_gpytorch as cg
+
 from ..evaluation import ModelSpec, mean_and_spread, provenance, train_policy, training_provenance
 from ..evaluation.parallel import CONTEXTS, ray_handle, run_jobs
+from ..evaluation.sampling import sample_actions_or_nan
 from .condition import ENCODINGS, RemainingObjectsCondition
 from .dataset import dataset_settings, make_dataset, save_dataset
 from .env import STEPS_PER_EPISODE, ObjectSwipingEnv
@@ -234,27 +239,47 @@ def build_cells(preset: StudyPreset, states, actions, *, encoding: str = "mask",
     return cells
 
 
-def evaluate_policy(model, episodes: int, seed: int) -> np.ndarray:
+def evaluate_policy(model, episodes: int, seed: int, *, return_failed: bool = False):
     """Scores ``[episodes]`` (objects swiped, 0-5) of ``episodes`` episodes of the environment
     with actions sampled from ``model``.
 
     The episodes run in lock-step, so each step samples the actions of all episodes in one
     ``model.predict(states).sample()``; the samples come from ``torch.manual_seed(seed)`` (the
-    caller's global RNG state is restored afterwards).
+    caller's global RNG state is restored afterwards).  An action the policy fails to produce
+    (its sampling solve fails at the drawn latent, or the sample is not finite: see
+    :func:`~tasks.evaluation.sampling.sample_actions_or_nan`) is a step that swipes nothing: that
+    episode's table stays as it was, the others go on.
+
+    :param return_failed: also return the number of failed actions of each episode ``[episodes]``.
     """
     envs = [ObjectSwipingEnv() for _ in range(episodes)]
     obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
-    info = [None] * episodes
+    scores = np.zeros(episodes)
+    failed = np.zeros(episodes, dtype=np.int64)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         for _ in range(STEPS_PER_EPISODE):
-            with torch.no_grad():
-                x = torch.as_tensor(obs, dtype=model.dtype, device=model.device)
-                act = model.predict(x).sample().double().cpu().numpy()
-            act = np.nan_to_num(act, nan=0.0, posinf=10.0, neginf=-10.0)
+            x = torch.as_tensor(obs, dtype=model.dtype, device=model.device)
+            act, no_action = sample_actions_or_nan(model, x)
+            failed += no_action
             for i, env in enumerate(envs):
-                obs[i], _, _, _, info[i] = env.step(act[i])
-    return np.array([float(i["score"]) for i in info])
+                if not no_action[i]:
+                    obs[i], _, _, _, info = env.step(act[i])
+                    scores[i] = info["score"]
+    return (scores, failed) if return_failed else scores
+
+
+def _figure_actions(model, state: np.ndarray, samples: int, seed: int) -> list[list[float]]:
+    """``samples`` actions sampled at ``state`` (Fig. 10); the draws a failing sample solve
+    could not turn into actions are left out."""
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(seed)
+        x = torch.as_tensor(state, dtype=model.dtype).reshape(1, -1)
+        try:
+            actions = model.predict(x).sample(torch.Size([samples]))[:, 0].double().cpu().numpy()
+        except cg.CGPError:
+            actions, _ = sample_actions_or_nan(model, x.expand(samples, -1))
+    return actions[np.isfinite(actions).all(axis=1)].tolist()
 
 
 def run_cell(cell: Cell) -> dict:
@@ -262,10 +287,11 @@ def run_cell(cell: Cell) -> dict:
 
     :returns: a JSON-ready dict: the configuration, ``score`` (mean over episodes),
         ``episode_scores``, ``nfe_forward``/``nfe_backward`` (training totals), per-step means,
-        ``train_seconds``, ``steps``, ``error`` (None, or why training failed: then the score and
-        NFE are NaN) and ``fig_actions`` (sampled actions at the Fig. 10 state).
+        ``train_seconds``, ``steps``, ``failed_actions`` (actions of the evaluation the policy
+        failed to sample: steps that swiped nothing), ``error`` (None, or why training failed:
+        then the score and NFE are NaN) and ``fig_actions`` (sampled actions at the Fig. 10
+        state).
     """
-    import cgp_gpytorch as cg
     from cgp_gpytorch.serialization import read
 
     spec = replace(cell.spec, model_kwargs={**cell.spec.model_kwargs,
@@ -308,21 +334,20 @@ def run_cell(cell: Cell) -> dict:
                stopped_early=history.stopped_early)
     start = time.perf_counter()
     try:
-        scores = evaluate_policy(model, cell.episodes, EVAL_SEED_OFFSET + cell.seed)
+        scores, failed = evaluate_policy(model, cell.episodes, EVAL_SEED_OFFSET + cell.seed,
+                                         return_failed=True)
         fig_actions = None
         if cell.fig_samples and cell.fig_state is not None:
-            with torch.random.fork_rng(devices=[]), torch.no_grad():
-                torch.manual_seed(2 * EVAL_SEED_OFFSET + cell.seed)
-                x = torch.as_tensor(cell.fig_state, dtype=model.dtype).reshape(1, -1)
-                fig_actions = model.predict(x).sample(torch.Size([cell.fig_samples]))[:, 0]
-                fig_actions = fig_actions.double().cpu().numpy().tolist()
-    except cg.CGPError as err:  # e.g. the solver exceeding its step budget while sampling
+            fig_actions = _figure_actions(model, cell.fig_state, cell.fig_samples,
+                                          2 * EVAL_SEED_OFFSET + cell.seed)
+    except cg.CGPError as err:  # not a sampling failure (those are failed actions): e.g. a bad model
         row.update(score=nan, score_std=nan, episode_scores=[], eval_seconds=nan,
                    error=f"evaluation: {type(err).__name__}: {err}", fig_actions=None)
         return row
     eval_seconds = time.perf_counter() - start
     row.update(score=float(scores.mean()), score_std=float(scores.std()),
-               episode_scores=scores.tolist(), eval_seconds=eval_seconds, fig_actions=fig_actions)
+               episode_scores=scores.tolist(), failed_actions=int(failed.sum()),
+               eval_seconds=eval_seconds, fig_actions=fig_actions)
     return row
 
 
@@ -335,7 +360,8 @@ def _config_sort_key(key: tuple) -> tuple:
 def summarise(rows: list[dict]) -> list[dict]:
     """One entry per configuration ``(model, M, depth, tol)``: score mean/std/sem/min/max over the
     successful trainings, mean training NFE (forward, backward, per step) and training seconds
-    (mean and median), and the number of trainings that failed."""
+    (mean and median), the number of trainings that failed and the number of actions the
+    successful ones failed to produce in their evaluations (``failed_actions``)."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["model"], r["num_modes"], r["depth"], r["tol"]), []).append(r)
@@ -344,7 +370,9 @@ def summarise(rows: list[dict]) -> list[dict]:
         rs = groups[key]
         ok = [r for r in rs if r["error"] is None]
         entry = {"model": key[0], "num_modes": key[1], "depth": key[2], "tol": key[3],
-                 "trainings": len(rs), "failed": len(rs) - len(ok)}
+                 "trainings": len(rs), "failed": len(rs) - len(ok),
+                 # rows of older runs have no count: their evaluation stopped at a failed action
+                 "failed_actions": int(sum(r.get("failed_actions", 0) for r in ok))}
         if ok:
             sp = mean_and_spread([r["score"] for r in ok])
             entry.update(score_mean=sp.mean, score_std=sp.std, score_sem=sp.sem,
@@ -662,6 +690,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         finishes), continue the unfinished ones from their checkpoints
         (``out/checkpoints/``: every training writes one after each EM round or MLE decay
         period and every :data:`CHECKPOINT_EVERY` seconds within one) and start the others.
+        A training whose evaluation failed as a whole (its row's ``error`` starts with
+        ``"evaluation:"``) is evaluated again from its finished checkpoint.
         The grid may grow between calls (more ``modes``, ``tolerances``, ``depths``,
         ``trainings``, or NGGP added: :data:`GRID_SETTINGS`); a ``cells.jsonl`` written with
         other training settings (schedule, episodes, encoding, seeds, ...) is refused.
@@ -723,6 +753,9 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     header = _jsonable({"preset": preset, "settings": training_settings, "encoding": encoding,
                         "data_seed": int(data_seed), "seed": int(seed)})
     finished = _finished_rows(log, header) if resume or not train else {}
+    if train:  # an evaluation that failed as a whole runs again (the training is re-read)
+        finished = {k: r for k, r in finished.items()
+                    if not str(r.get("error") or "").startswith("evaluation:")}
     if not train:
         cells = [c for c in cells if _cell_id(c) in finished]
         if not cells:
@@ -751,7 +784,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     cell_fields = ["model", "num_modes", "depth", "tol", "training", "seed", "encoding", "score",
                    "score_std", "nfe_forward", "nfe_backward", "nfe_forward_per_step",
                    "nfe_backward_per_step", "steps", "train_seconds", "train_cpu_seconds", "fit_seconds",
-                   "eval_seconds", "final_objective", "error"]
+                   "eval_seconds", "failed_actions", "final_objective", "error"]
     _write_csv(os.path.join(out, "cells.csv"), rows, cell_fields)
     if summary:
         _write_csv(os.path.join(out, "summary.csv"), summary, list(summary[0]))

@@ -7,6 +7,7 @@ import os
 
 import numpy as np
 import pytest
+import torch
 
 import cgp_gpytorch as cg
 from tasks.evaluation.parallel import run_jobs
@@ -77,7 +78,7 @@ def test_tiny_study_writes_csv_json_and_figures(tiny_run):
         assert r["error"] is None
         assert 0.0 <= r["score"] <= 5.0 and len(r["episode_scores"]) == cfg.episodes
         assert r["nfe_forward"] > 0 and r["nfe_backward"] > 0 and r["train_seconds"] > 0
-        assert 0 < r["train_cpu_seconds"]
+        assert 0 < r["train_cpu_seconds"] and r["failed_actions"] == 0
         assert np.asarray(r["fig_actions"]).shape == (cfg.fig_samples, 2)
     saved = json.loads((out / "results.json").read_text())
     assert saved["preset"] == "tiny" and len(saved["cells"]) == n_cells
@@ -154,6 +155,42 @@ def test_evaluate_policy_scores_a_perfect_policy():
     assert a.shape == (3,) and np.array_equal(a, b) and a.mean() >= 4.0
 
 
+class _FailingExpert:
+    """The expert's action, except that a draw below ``rate`` fails its "solve" (as a flow's
+    sampling solve that meets non-finite dynamics): the whole batch's sample raises."""
+
+    dtype, device, num_outputs = torch.float64, torch.device("cpu"), 2
+
+    def __init__(self, rate):
+        self.rate = rate
+
+    def predict(self, x):
+        from tasks.object_swiping import Expert
+
+        rate = self.rate
+
+        class Dist:
+            def sample(self):
+                if bool((torch.rand(len(x)) < rate).any()):
+                    raise cg.SolverError("non-finite values in the dynamics")
+                return torch.as_tensor(Expert(seed=int(torch.randint(0, 2**31 - 1, ()))).sample(x.numpy()))
+
+        return Dist()
+
+
+def test_evaluate_policy_counts_failed_actions_as_steps_that_swipe_nothing():
+    """Every draw failing: nothing is swiped and every step counts; a third failing: the episodes
+    go on around the failed steps, deterministically, and an episode's score never exceeds what
+    its successful steps could swipe with the table's five objects."""
+    scores, failed = evaluate_policy(_FailingExpert(1.0), 3, seed=1, return_failed=True)
+    assert scores.tolist() == [0.0] * 3 and failed.tolist() == [5] * 3
+    scores, failed = evaluate_policy(_FailingExpert(0.3), 8, seed=2, return_failed=True)
+    again = evaluate_policy(_FailingExpert(0.3), 8, seed=2, return_failed=True)
+    assert np.array_equal(scores, again[0]) and np.array_equal(failed, again[1])
+    assert 0 < failed.sum() < 5 * 8 and (scores[failed == 5] == 0).all()
+    assert scores[failed == 0].mean() >= 4.0  # the expert where it did not fail
+
+
 @pytest.mark.parametrize("kwargs, name", [
     ({"preset": "huge"}, "preset"),
     ({"trainings": 0}, "trainings"),
@@ -206,6 +243,29 @@ def test_resume_runs_only_the_unfinished_trainings(tiny_run, tmp_path, monkeypat
     with pytest.raises(ValueError, match=r"resume.*other settings \(settings\)"):
         reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False, resume=True,
                   episodes=3)
+
+
+def test_resume_evaluates_again_a_training_whose_evaluation_failed(tiny_run, tmp_path, monkeypatch):
+    """A row whose evaluation failed as a whole is not finished: ``resume=True`` evaluates that
+    training again from its finished checkpoint (no optimiser step) and keeps the other rows."""
+    import shutil
+
+    import tasks.object_swiping.study as study
+
+    full_out, report = tiny_run
+    shutil.copytree(full_out / "checkpoints", tmp_path / "checkpoints")
+    lines = (full_out / "cells.jsonl").read_text().splitlines()
+    broken = dict(json.loads(lines[1]), score=float("nan"), error="evaluation: SolverError: boom")
+    (tmp_path / "cells.jsonl").write_text("\n".join([lines[0], json.dumps(broken)] + lines[2:]) + "\n")
+    ran, steps = [], []
+    real_cell = study.run_cell
+    monkeypatch.setattr(study, "run_cell", lambda cell: ran.append(study._cell_id(cell)) or real_cell(cell))
+    for cls in (cg.CGPFlow, cg.NGGP):
+        monkeypatch.setattr(cls, "objective", lambda *a, _real=cls.objective, **k:
+                            steps.append(1) or _real(*a, **k))
+    resumed = reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False, resume=True)
+    assert ran == [study._cell_id(broken)] and steps == []
+    assert _numbers(resumed["cells"]) == _numbers(report["cells"])
 
 
 def test_resume_grows_the_grid(tiny_run, tmp_path, monkeypatch):

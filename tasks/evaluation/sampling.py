@@ -1,0 +1,48 @@
+"""Sampling a trained policy's actions for execution, where one bad draw must not cost the rest.
+
+A flow's sample is an ODE solve of all the batch's points together (one adaptive step size for
+the batch): one drawn latent where the learnt dynamics turn non-finite, or where the solver runs
+out of steps, fails the whole batch's solve. The policy has failed *that* action, not the others.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+import cgp_gpytorch as cg
+
+__all__ = ["sample_actions_or_nan"]
+
+
+def sample_actions_or_nan(model, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """One action per row of ``x [B, Dx]``: ``model.predict(x).sample()`` as float64 ``[B, D]``.
+
+    If the batch's sample raises a :class:`cg.CGPError` (e.g. a :class:`cg.SolverError`), each row
+    is sampled alone, continuing from the random state the failed batch left; a row that fails
+    again, or any non-finite sample, becomes a row of NaN. The rows' fresh draws are independent
+    of the discarded batch, so the failed fraction estimates the policy's rate of failing a
+    draw. Deterministic given the caller's torch seed.
+
+    :returns: ``(actions [B, D], failed [B] bool)``.
+    """
+    if x.ndim != 2 or len(x) == 0:
+        raise ValueError(f"`x` must be a non-empty [B, Dx] batch of states, got shape {tuple(x.shape)}.")
+    with torch.no_grad():
+        try:
+            actions = [model.predict(x).sample()]
+        except cg.CGPError:
+            actions = []
+            for row in x:
+                try:
+                    actions.append(model.predict(row[None]).sample())
+                except cg.CGPError:
+                    actions.append(None)
+            width = next((a.shape[-1] for a in actions if a is not None),
+                         getattr(model, "num_outputs", 1))  # every row failed
+            actions = [torch.full((1, width), float("nan"), dtype=torch.float64) if a is None else a
+                       for a in actions]
+    out = torch.cat([a.double().cpu().reshape(len(a), -1) for a in actions]).numpy()
+    failed = ~np.isfinite(out).all(axis=1)
+    out[failed] = np.nan
+    return out, failed
