@@ -446,9 +446,11 @@ def _fmt(v, spec: str) -> str:
 
 
 def format_summary(summary: list[dict]) -> str:
-    """A plain-text table of :func:`summarise`."""
+    """A plain-text table of :func:`summarise` (``failed``: trainings that failed; ``no act``:
+    actions the others failed to sample in their evaluations)."""
     head = (f"{'model':10s} {'M':>2s} {'depth':>5s} {'tol':>6s} {'n':>3s} {'score':>6s} {'± std':>6s}"
-            f" {'NFE fwd':>9s} {'NFE bwd':>9s} {'fwd/step':>8s} {'train s':>8s} {'CPU s':>8s} {'failed':>6s}")
+            f" {'NFE fwd':>9s} {'NFE bwd':>9s} {'fwd/step':>8s} {'train s':>8s} {'CPU s':>8s} {'failed':>6s}"
+            f" {'no act':>6s}")
     lines = [head]
     for s in summary:
         lines.append(
@@ -458,7 +460,7 @@ def format_summary(summary: list[dict]) -> str:
             f"{_fmt(s['nfe_forward'], '9.0f')} {_fmt(s['nfe_backward'], '9.0f')} "
             f"{_fmt(s['nfe_forward_per_step'], '8.1f')} {_fmt(s['train_seconds'], '8.1f')} "
             f"{_fmt(s.get('train_cpu_seconds'), '8.1f')} "
-            f"{s['failed']:6d}")
+            f"{s['failed']:6d} {s.get('failed_actions', 0):6d}")
     return "\n".join(lines)
 
 
