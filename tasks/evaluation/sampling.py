@@ -12,7 +12,7 @@ import torch
 
 import cgp_gpytorch as cg
 
-__all__ = ["sample_actions_or_nan"]
+__all__ = ["sample_actions_or_nan", "samples_at_state"]
 
 
 def sample_actions_or_nan(model, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -46,3 +46,17 @@ def sample_actions_or_nan(model, x: torch.Tensor) -> tuple[np.ndarray, np.ndarra
     failed = ~np.isfinite(out).all(axis=1)
     out[failed] = np.nan
     return out, failed
+
+
+def samples_at_state(model, state, samples: int) -> np.ndarray:
+    """``model.predict(state).sample([samples])`` at one ``state [Dx]`` as float64
+    ``[samples', D]``: the draws it could not turn into actions (as above, sampled again one at
+    a time after a failed batch) are left out, so ``samples' <= samples``."""
+    x = torch.as_tensor(state, dtype=model.dtype, device=model.device).reshape(1, -1)
+    with torch.no_grad():
+        try:
+            actions = model.predict(x).sample(torch.Size([samples]))
+            actions = actions.double().cpu().reshape(samples, -1).numpy()
+        except cg.CGPError:
+            actions, _ = sample_actions_or_nan(model, x.expand(samples, -1))
+    return actions[np.isfinite(actions).all(axis=1)]

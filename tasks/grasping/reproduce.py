@@ -79,6 +79,8 @@ from ..evaluation import (
     chi2_test,
     mean_and_spread,
     provenance,
+    sample_actions_or_nan,
+    samples_at_state,
     training_provenance,
     wilson_interval,
     with_model_options,
@@ -279,13 +281,37 @@ def draw_test_states(executions: int, seed: int) -> np.ndarray:
     return sample_states(_check_count("executions", executions), np.random.default_rng(10_000 + seed))
 
 
-def sample_actions(model, states, seed: int) -> np.ndarray:
-    """One action per state sampled from the policy, clipped into the environment's action box."""
+#: How a failed execution failed, by the leg nearest the grasp (LEG_KINDS), or ``"no_action"``:
+#: the policy failed to sample an action there (its sampling solve met non-finite dynamics).
+FAILURE_KINDS = (*LEG_KINDS, "no_action")
+
+
+def sample_actions(model, states, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """One action per state sampled from the policy, clipped into the environment's action box.
+
+    :returns: ``(actions [n, 4], no_action [n] bool)``: a state where the policy failed to sample
+        (:func:`~tasks.evaluation.sampling.sample_actions_or_nan`) has a row of NaN.
+    """
     torch.manual_seed(20_000 + seed)
-    with torch.no_grad():
-        a = model.predict(torch.as_tensor(states, dtype=model.dtype)).sample()
-    a = a.double().numpy().reshape(len(states), 4)
-    return np.clip(a, ACTION_LOW.astype(np.float64), ACTION_HIGH.astype(np.float64))
+    a, no_action = sample_actions_or_nan(model, torch.as_tensor(states, dtype=model.dtype))
+    a = a.reshape(len(states), 4)
+    return np.clip(a, ACTION_LOW.astype(np.float64), ACTION_HIGH.astype(np.float64)), no_action
+
+
+def _executed(states, actions, no_action):
+    """Simulate the grasps that have an action; ``success``, ``reason`` and
+    :func:`nearest_candidates` of all ``n`` states (``"no_action"``, leg -1 and NaN misses where
+    the policy gave none)."""
+    n, ok = len(states), ~no_action
+    success, reason = np.zeros(n, dtype=bool), np.full(n, "no_action", dtype="<U18")
+    nearest = {"leg": np.full(n, -1, np.int64), "kind": np.full(n, "no_action", dtype=object),
+               **{k: np.full(n, np.nan) for k in ("miss_xy_cm", "miss_z_cm", "miss_yaw_deg")}}
+    if ok.any():
+        result = evaluate_grasps(states[ok], actions[ok])
+        success[ok], reason[ok] = result.success, result.reason
+        for key, values in nearest_candidates(states[ok], actions[ok]).items():
+            nearest[key][ok] = values
+    return success, reason, nearest
 
 
 def evaluate_policy(model, executions: int, seed: int, paper_executions: int = 40) -> dict:
@@ -294,22 +320,21 @@ def evaluate_policy(model, executions: int, seed: int, paper_executions: int = 4
     :returns: counts, rates and Wilson intervals over all executions and over the first
         ``paper_executions``; success by the expert's number of modes; failure reasons; failures
         by the kind of leg the grasp was nearest (:func:`~tasks.grasping.expert.nearest_candidates`:
-        ``"obstacle"``/``"yaw"`` are mode errors, ``"expert"`` precision errors) and the median
+        ``"obstacle"``/``"yaw"`` are mode errors, ``"expert"`` precision errors; ``"no_action"``
+        where the policy failed to sample, a failed execution too) and the median
         x-y miss of successes and of precision errors; the states, actions and outcomes.
     """
     executions = _check_count("executions", executions)
     paper_executions = min(_check_count("paper_executions", paper_executions), executions)
     states = draw_test_states(executions, seed)
-    actions = sample_actions(model, states, seed)
-    result = evaluate_grasps(states, actions)
-    success = np.asarray(result.success, dtype=bool)
+    actions, no_action = sample_actions(model, states, seed)
+    success, reason, nearest = _executed(states, actions, no_action)
     modes = num_modes(states)
     k, k40 = int(success.sum()), int(success[:paper_executions].sum())
     low, high = wilson_interval(k, executions)
     low40, high40 = wilson_interval(k40, paper_executions)
-    nearest = nearest_candidates(states, actions)
     failed = ~success
-    failures_by_kind = {kind: int((failed & (nearest["kind"] == kind)).sum()) for kind in LEG_KINDS}
+    failures_by_kind = {kind: int((failed & (nearest["kind"] == kind)).sum()) for kind in FAILURE_KINDS}
     imprecise = failed & (nearest["kind"] == "expert")
     miss = {"success": _median_or_nan(nearest["miss_xy_cm"][success]),
             "failure_at_expert_leg": _median_or_nan(nearest["miss_xy_cm"][imprecise])}
@@ -324,9 +349,9 @@ def evaluate_policy(model, executions: int, seed: int, paper_executions: int = 4
         "wilson_low": low, "wilson_high": high,
         "successes_40": k40, "executions_40": paper_executions, "rate_40": k40 / paper_executions,
         "wilson_low_40": low40, "wilson_high_40": high40,
-        "by_num_modes": by_modes, "reasons": result.reason_counts(),
+        "by_num_modes": by_modes, "reasons": {r: int((reason == r).sum()) for r in np.unique(reason)},
         "failures_by_leg_kind": failures_by_kind, "median_miss_xy_cm": miss,
-        "states": states, "actions": actions, "success": success, "reason": np.asarray(result.reason),
+        "states": states, "actions": actions, "success": success, "reason": reason,
         "num_modes": modes, "nearest": nearest,
     }
 
@@ -336,12 +361,13 @@ def _median_or_nan(values: np.ndarray) -> float:
 
 
 def figure_grasps(model, seed: int, state=FIGURE_STATE, k: int = FIGURE_SAMPLES):
-    """``k`` sampled grasps ``[k, 4]`` at ``state`` and their simulated success ``[k]``."""
+    """``k`` sampled grasps ``[k, 4]`` at ``state`` and their simulated success ``[k]`` (fewer
+    where the policy failed to sample some: :func:`~tasks.evaluation.sampling.samples_at_state`)."""
     torch.manual_seed(30_000 + seed)
-    with torch.no_grad():
-        a = model.predict(torch.as_tensor([state], dtype=model.dtype)).sample(torch.Size([k]))
-    a = np.clip(a.double().numpy().reshape(k, 4), ACTION_LOW.astype(np.float64),
+    a = np.clip(samples_at_state(model, state, k).reshape(-1, 4), ACTION_LOW.astype(np.float64),
                 ACTION_HIGH.astype(np.float64))
+    if not len(a):
+        return a, np.zeros(0, dtype=bool)
     return a, np.asarray(evaluate_grasps(np.asarray(state, dtype=np.float64), a).success)
 
 
@@ -571,7 +597,7 @@ def _summarise(specs, rows) -> dict:
             "action_ms": float(statistics.median(x["action_ms"] for x in r)),
             "rate_by_num_modes": by_modes,
             "failures_by_leg_kind": {kind: sum(x["failures_by_leg_kind"][kind] for x in r)
-                                     for kind in LEG_KINDS},
+                                     for kind in FAILURE_KINDS},
             "paper_rate": PAPER_TABLE.get(spec.name, {}).get("rate"),
         }
     ref = REFERENCE_MODEL if REFERENCE_MODEL in summary else next(

@@ -85,7 +85,7 @@ import cgp_gpytorch as cg
 
 from ..evaluation import ModelSpec, mean_and_spread, provenance, train_policy, training_provenance
 from ..evaluation.parallel import CONTEXTS, ray_handle, run_jobs
-from ..evaluation.sampling import sample_actions_or_nan
+from ..evaluation.sampling import sample_actions_or_nan, samples_at_state
 from .condition import ENCODINGS, RemainingObjectsCondition
 from .dataset import dataset_settings, make_dataset, save_dataset
 from .env import STEPS_PER_EPISODE, ObjectSwipingEnv
@@ -270,16 +270,10 @@ def evaluate_policy(model, episodes: int, seed: int, *, return_failed: bool = Fa
 
 
 def _figure_actions(model, state: np.ndarray, samples: int, seed: int) -> list[list[float]]:
-    """``samples`` actions sampled at ``state`` (Fig. 10); the draws a failing sample solve
-    could not turn into actions are left out."""
-    with torch.random.fork_rng(devices=[]), torch.no_grad():
+    """``samples`` actions sampled at ``state`` (Fig. 10), less any the policy failed to sample."""
+    with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        x = torch.as_tensor(state, dtype=model.dtype).reshape(1, -1)
-        try:
-            actions = model.predict(x).sample(torch.Size([samples]))[:, 0].double().cpu().numpy()
-        except cg.CGPError:
-            actions, _ = sample_actions_or_nan(model, x.expand(samples, -1))
-    return actions[np.isfinite(actions).all(axis=1)].tolist()
+        return samples_at_state(model, state, samples).tolist()
 
 
 def run_cell(cell: Cell) -> dict:

@@ -64,6 +64,40 @@ def test_tiny_pipeline_writes_json_csv_and_figure(tmp_path):
     assert "no other model to compare" in one
 
 
+class _ExpertFailingAtWideObstacles:
+    """The expert's grasp, except that its "sampling solve" fails (as a flow's that meets
+    non-finite dynamics) for every state with the obstacle rotated past 20 degrees."""
+
+    dtype, device, num_outputs = torch.float64, torch.device("cpu"), 4
+
+    def predict(self, x):
+        from tasks.grasping import Expert
+
+        class Dist:
+            def sample(self, shape=torch.Size()):
+                if bool((x[:, 1] > 20.0).any()):
+                    raise cg.SolverError("non-finite values in the dynamics")
+                a = Expert(seed=int(torch.randint(0, 2**31 - 1, ()))).sample(x.numpy())
+                return torch.as_tensor(a).expand(*shape, *a.shape)
+
+        return Dist()
+
+
+def test_evaluation_counts_an_action_the_policy_failed_to_sample_as_a_failure():
+    from tasks.grasping.reproduce import evaluate_policy, figure_grasps
+
+    ev = evaluate_policy(_ExpertFailingAtWideObstacles(), 60, seed=3)
+    wide = ev["states"][:, 1] > 20.0
+    assert 0 < wide.sum() < 60
+    assert (ev["reason"][wide] == "no_action").all() and not ev["success"][wide].any()
+    assert ev["failures_by_leg_kind"]["no_action"] == wide.sum() == ev["reasons"]["no_action"]
+    assert sum(ev["failures_by_leg_kind"].values()) == ev["executions"] - ev["successes"]
+    assert np.isnan(ev["actions"][wide]).all() and (ev["nearest"]["leg"][wide] == -1).all()
+    assert ev["success"][~wide].mean() > 0.9  # the expert, where it sampled
+    grasps, ok = figure_grasps(_ExpertFailingAtWideObstacles(), 0, state=(10.0, 40.0), k=5)
+    assert grasps.shape == (0, 4) and ok.shape == (0,)
+
+
 def test_batch_size_override_and_subset(tmp_path):
     report = reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=3)", "NGGP"],
                        batch_size=0, executions=4, progress=False, figures=False)
