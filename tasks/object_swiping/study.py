@@ -239,7 +239,7 @@ def build_cells(preset: StudyPreset, states, actions, *, encoding: str = "mask",
     return cells
 
 
-def evaluate_policy(model, episodes: int, seed: int, *, return_failed: bool = False):
+def evaluate_policy(model, episodes: int, seed: int, *, details: bool = False):
     """Scores ``[episodes]`` (objects swiped, 0-5) of ``episodes`` episodes of the environment
     with actions sampled from ``model``.
 
@@ -250,23 +250,25 @@ def evaluate_policy(model, episodes: int, seed: int, *, return_failed: bool = Fa
     :func:`~tasks.evaluation.sampling.sample_actions_or_nan`) is a step that swipes nothing: that
     episode's table stays as it was, the others go on.
 
-    :param return_failed: also return the number of failed actions of each episode ``[episodes]``.
+    :param details: return a dict instead: ``scores [episodes]``, ``step_rewards
+        [episodes, STEPS_PER_EPISODE]`` (objects swiped at each step) and ``failed [episodes]``
+        (the number of actions of each episode the policy failed to sample).
     """
     envs = [ObjectSwipingEnv() for _ in range(episodes)]
     obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
-    scores = np.zeros(episodes)
+    rewards = np.zeros((episodes, STEPS_PER_EPISODE))
     failed = np.zeros(episodes, dtype=np.int64)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        for _ in range(STEPS_PER_EPISODE):
+        for step in range(STEPS_PER_EPISODE):
             x = torch.as_tensor(obs, dtype=model.dtype, device=model.device)
             act, no_action = sample_actions_or_nan(model, x)
             failed += no_action
             for i, env in enumerate(envs):
                 if not no_action[i]:
-                    obs[i], _, _, _, info = env.step(act[i])
-                    scores[i] = info["score"]
-    return (scores, failed) if return_failed else scores
+                    obs[i], rewards[i, step], _, _, _ = env.step(act[i])
+    scores = rewards.sum(axis=1)
+    return {"scores": scores, "step_rewards": rewards, "failed": failed} if details else scores
 
 
 def _figure_actions(model, state: np.ndarray, samples: int, seed: int) -> list[list[float]]:
@@ -281,7 +283,8 @@ def run_cell(cell: Cell) -> dict:
 
     :returns: a JSON-ready dict: the configuration, ``score`` (mean over episodes),
         ``episode_scores``, ``nfe_forward``/``nfe_backward`` (training totals), per-step means,
-        ``train_seconds``, ``steps``, ``failed_actions`` (actions of the evaluation the policy
+        ``train_seconds``, ``steps``, ``step_rewards`` (objects swiped at each of the five
+        steps, mean over episodes), ``failed_actions`` (actions of the evaluation the policy
         failed to sample: steps that swiped nothing), ``error`` (None, or why training failed:
         then the score and NFE are NaN) and ``fig_actions`` (sampled actions at the Fig. 10
         state).
@@ -328,8 +331,9 @@ def run_cell(cell: Cell) -> dict:
                stopped_early=history.stopped_early)
     start = time.perf_counter()
     try:
-        scores, failed = evaluate_policy(model, cell.episodes, EVAL_SEED_OFFSET + cell.seed,
-                                         return_failed=True)
+        evaluation = evaluate_policy(model, cell.episodes, EVAL_SEED_OFFSET + cell.seed,
+                                     details=True)
+        scores = evaluation["scores"]
         fig_actions = None
         if cell.fig_samples and cell.fig_state is not None:
             fig_actions = _figure_actions(model, cell.fig_state, cell.fig_samples,
@@ -340,7 +344,9 @@ def run_cell(cell: Cell) -> dict:
         return row
     eval_seconds = time.perf_counter() - start
     row.update(score=float(scores.mean()), score_std=float(scores.std()),
-               episode_scores=scores.tolist(), failed_actions=int(failed.sum()),
+               episode_scores=scores.tolist(),
+               step_rewards=evaluation["step_rewards"].mean(axis=0).tolist(),
+               failed_actions=int(evaluation["failed"].sum()),
                eval_seconds=eval_seconds, fig_actions=fig_actions)
     return row
 

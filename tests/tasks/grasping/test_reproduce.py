@@ -74,7 +74,7 @@ class _ExpertFailingAtWideObstacles:
         from tasks.grasping import Expert
 
         class Dist:
-            def sample(self, shape=torch.Size()):
+            def sample(self, shape=()):
                 if bool((x[:, 1] > 20.0).any()):
                     raise cg.SolverError("non-finite values in the dynamics")
                 a = Expert(seed=int(torch.randint(0, 2**31 - 1, ()))).sample(x.numpy())

@@ -79,6 +79,7 @@ def test_tiny_study_writes_csv_json_and_figures(tiny_run):
         assert 0.0 <= r["score"] <= 5.0 and len(r["episode_scores"]) == cfg.episodes
         assert r["nfe_forward"] > 0 and r["nfe_backward"] > 0 and r["train_seconds"] > 0
         assert 0 < r["train_cpu_seconds"] and r["failed_actions"] == 0
+        assert len(r["step_rewards"]) == 5 and math.isclose(sum(r["step_rewards"]), r["score"])
         assert np.asarray(r["fig_actions"]).shape == (cfg.fig_samples, 2)
     saved = json.loads((out / "results.json").read_text())
     assert saved["preset"] == "tiny" and len(saved["cells"]) == n_cells
@@ -182,11 +183,13 @@ def test_evaluate_policy_counts_failed_actions_as_steps_that_swipe_nothing():
     """Every draw failing: nothing is swiped and every step counts; a third failing: the episodes
     go on around the failed steps, deterministically, and an episode's score never exceeds what
     its successful steps could swipe with the table's five objects."""
-    scores, failed = evaluate_policy(_FailingExpert(1.0), 3, seed=1, return_failed=True)
-    assert scores.tolist() == [0.0] * 3 and failed.tolist() == [5] * 3
-    scores, failed = evaluate_policy(_FailingExpert(0.3), 8, seed=2, return_failed=True)
-    again = evaluate_policy(_FailingExpert(0.3), 8, seed=2, return_failed=True)
-    assert np.array_equal(scores, again[0]) and np.array_equal(failed, again[1])
+    ev = evaluate_policy(_FailingExpert(1.0), 3, seed=1, details=True)
+    assert ev["scores"].tolist() == [0.0] * 3 and ev["failed"].tolist() == [5] * 3
+    ev = evaluate_policy(_FailingExpert(0.3), 8, seed=2, details=True)
+    again = evaluate_policy(_FailingExpert(0.3), 8, seed=2, details=True)
+    scores, failed = ev["scores"], ev["failed"]
+    assert all(np.array_equal(ev[k], again[k]) for k in ev)
+    assert ev["step_rewards"].shape == (8, 5) and np.array_equal(ev["step_rewards"].sum(1), scores)
     assert 0 < failed.sum() < 5 * 8 and (scores[failed == 5] == 0).all()
     assert scores[failed == 0].mean() >= 4.0  # the expert where it did not fail
 
