@@ -113,7 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--models", nargs="+", default=None, help="subset, e.g. --models OMGP CGP-Flow")
     shared.add_argument("--rnode", type=float, default=None, help="RNODE weight for the flow models")
     shared.add_argument("--mixing", default=None, choices=["constant", "state"],
-                        help="mixing weights of the OMGP-based models (default: the preset's, constant)")
+                        help="mixing weights of the OMGP-based models (default: the preset's, "
+                             "constant); object-swiping too")
     shared.add_argument("--batch-size", type=int, default=None,
                         help="grasping: M-step mini-batch size (0 = full batch)")
     shared.add_argument("--executions", type=int, default=None, help="grasping: test executions per model")

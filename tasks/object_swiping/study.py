@@ -117,6 +117,10 @@ CHECKPOINT_EVERY = 600.0
 #: grow along them (``resume=True`` with more modes, tolerances, depths or trainings).
 GRID_SETTINGS = ("modes", "tolerances", "depths", "trainings", "include_nggp")
 
+#: Training settings added after grids had started, with the value those grids ran with: a
+#: ``cells.jsonl`` header leaves them out at that value, so the earlier grids still resume.
+SETTINGS_ADDED = {"mixing": "constant"}
+
 
 @dataclass(frozen=True)
 class StudyPreset:
@@ -137,6 +141,7 @@ class StudyPreset:
     num_inducing: int | None = None
     include_nggp: bool = True
     fig_samples: int = 100
+    mixing: str = "constant"  # the CGP-Flows' mixing weights Π: the paper's "constant", or "state"
     note: str = ""
 
 
@@ -214,6 +219,8 @@ def cell_spec(model: str, num_modes: int | None, tol: float, depth: int,
     if model == "NGGP":
         return ModelSpec("NGGP", "NGGP", flow, dict(preset.nggp_fit))
     kwargs = {**flow, "num_modes": num_modes, "noise_std": preset.noise_std}
+    if preset.mixing != "constant":
+        kwargs["mixing"] = preset.mixing
     if preset.num_inducing is not None:
         kwargs["num_inducing"] = preset.num_inducing
     return ModelSpec(f"CGP-Flow (M={num_modes})", "CGP-Flow", kwargs, dict(preset.cgp_fit))
@@ -665,7 +672,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
               trainings: int | None = None, workers: int | None = None, ray=None,
               context: str = "spawn", encoding: str = "mask", modes=None, tolerances=None,
               depths=None, episodes: int | None = None, nggp: bool | None = None,
-              data_seed: int = 0, seed: int = 0, progress: bool = True,
+              mixing: str | None = None, data_seed: int = 0, seed: int = 0, progress: bool = True,
               figures: bool = True, resume: bool = False, train: bool = True) -> dict:
     """Run the object-swiping study and write its results under ``out``.
 
@@ -683,6 +690,10 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     :param modes, tolerances, depths, episodes, nggp: override the preset's grid (M values,
         dopri5 rtol = atol values, flow depths, evaluation episodes per training, whether to
         train NGGP).
+    :param mixing: the CGP-Flows' mixing weights Π (default: the preset's, the paper's
+        ``"constant"``); ``"state"`` makes them a function of the state (``cg.CGPFlow(mixing=)``):
+        with a constant Π every base mode keeps its weight at states where fewer objects remain
+        than modes, and a mode without data there samples from its GP prior.
     :param data_seed: seed of the expert demonstrations.
     :param seed: seed of training 0 (training r uses ``seed + r``).
     :param progress: progress bar and printed tables.
@@ -732,6 +743,10 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         overrides["tolerances"] = _check_tolerances(tolerances)
     if depths is not None:
         overrides["depths"] = _check_int_tuple("depths", depths, 1)
+    if mixing is not None:
+        if mixing not in ("constant", "state"):
+            raise ValueError(f"`mixing` must be None, 'constant' or 'state', got {mixing!r}.")
+        overrides["mixing"] = mixing
     if nggp is not None:
         if not isinstance(nggp, bool):
             raise ValueError(f"`nggp` must be a bool, got {nggp!r}.")
@@ -751,7 +766,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
              for c in build_cells(cfg, states, actions, encoding=encoding, seed=int(seed))]
     log = os.path.join(out, "cells.jsonl")
     # what every training shares; the grid itself may grow between resumed calls
-    training_settings = {k: v for k, v in asdict(cfg).items() if k not in GRID_SETTINGS}
+    training_settings = {k: v for k, v in asdict(cfg).items() if k not in GRID_SETTINGS
+                         and not (k in SETTINGS_ADDED and v == SETTINGS_ADDED[k])}
     header = _jsonable({"preset": preset, "settings": training_settings, "encoding": encoding,
                         "data_seed": int(data_seed), "seed": int(seed)})
     finished = _finished_rows(log, header) if resume or not train else {}
@@ -820,8 +836,8 @@ def run_from_args(args) -> int:
     """Entry point for ``cgp-flows reproduce object-swiping``: calls :func:`reproduce` with the
     attributes of an ``argparse.Namespace`` (any of ``preset``, ``out``, ``trainings``,
     ``workers``, ``ray``, ``context``, ``encoding``, ``modes``, ``tolerances``, ``depths``,
-    ``episodes``, ``no_nggp``, ``data_seed``, ``seed``, ``quiet``, ``no_figures``, ``resume``,
-    ``report``; missing ones
+    ``episodes``, ``no_nggp``, ``mixing``, ``data_seed``, ``seed``, ``quiet``, ``no_figures``,
+    ``resume``, ``report``; missing ones
     take the defaults)."""
     get = lambda name, default=None: getattr(args, name, default)  # noqa: E731
     reproduce(get("preset", "quick"), out=get("out") or "results/object_swiping",
@@ -829,7 +845,7 @@ def run_from_args(args) -> int:
               context=get("context") or "spawn", encoding=get("encoding") or "mask",
               modes=get("modes"), tolerances=get("tolerances"), depths=get("depths"),
               episodes=get("episodes"), nggp=False if get("no_nggp", False) else None,
-              data_seed=get("data_seed") or 0, seed=get("seed") or 0,
+              mixing=get("mixing"), data_seed=get("data_seed") or 0, seed=get("seed") or 0,
               progress=not get("quiet", False), figures=not get("no_figures", False),
               resume=get("resume", False), train=not get("report", False))
     return 0

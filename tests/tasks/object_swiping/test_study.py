@@ -205,6 +205,7 @@ def test_evaluate_policy_counts_failed_actions_as_steps_that_swipe_nothing():
     ({"episodes": 1.5}, "episodes"),
     ({"context": "fork"}, "context"),
     ({"nggp": "yes"}, "nggp"),
+    ({"mixing": "gated"}, "mixing"),
     ({"seed": -1}, "seed"),
     ({"out": ""}, "out"),
     ({"ray": object()}, "ray"),
@@ -269,6 +270,30 @@ def test_resume_evaluates_again_a_training_whose_evaluation_failed(tiny_run, tmp
     resumed = reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False, resume=True)
     assert ran == [study._cell_id(broken)] and steps == []
     assert _numbers(resumed["cells"]) == _numbers(report["cells"])
+
+
+def test_state_mixing_reaches_the_cgp_flows_only_and_is_a_training_setting(tiny_run, tmp_path):
+    """``mixing="state"``: the CGP-Flows get a gate (NGGP has no mixing weights); the setting is
+    in the header, so a folder of constant-Π trainings does not resume under it, while the
+    header of the constant (default) grid is the one written before the option existed."""
+    from dataclasses import replace
+
+    from tasks.object_swiping.study import cell_spec
+
+    full_out, _ = tiny_run
+    cfg = replace(PRESETS["tiny"], mixing="state")
+    assert cell_spec("CGP-Flow", 2, 1e-2, 3, cfg).model_kwargs["mixing"] == "state"
+    assert "mixing" not in cell_spec("NGGP", None, 1e-2, 3, cfg).model_kwargs
+    assert "mixing" not in cell_spec("CGP-Flow", 2, 1e-2, 3, PRESETS["tiny"]).model_kwargs
+    header = json.loads((full_out / "cells.jsonl").read_text().splitlines()[0])["header"]
+    assert "mixing" not in header["settings"]
+    (tmp_path / "cells.jsonl").write_text((full_out / "cells.jsonl").read_text())
+    with pytest.raises(ValueError, match=r"other settings \(settings\)"):
+        reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False,
+                  resume=True, mixing="state")
+    report = reproduce("tiny", out=str(tmp_path / "state"), workers=0, progress=False,
+                       figures=False, mixing="state", nggp=False)
+    assert report["settings"]["mixing"] == "state" and all(r["error"] is None for r in report["cells"])
 
 
 def test_resume_grows_the_grid(tiny_run, tmp_path, monkeypatch):
