@@ -115,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--mixing", default=None, choices=["constant", "state"],
                         help="mixing weights of the OMGP-based models (default: the preset's, "
                              "constant); object-swiping too")
+    shared.add_argument("--gate-lr-ratio", type=float, default=None,
+                        help="object-swiping, with --mixing state: the gate's learning rate "
+                             "relative to the OMGP base's (default 0.1)")
     shared.add_argument("--batch-size", type=int, default=None,
                         help="grasping: M-step mini-batch size (0 = full batch)")
     shared.add_argument("--executions", type=int, default=None, help="grasping: test executions per model")

@@ -38,8 +38,10 @@ class OMGPComponents(ApproximateGP):
     def __init__(self, inducing_points: torch.Tensor, num_modes: int, num_outputs: int,
                  num_data: int, *, lengthscale: float, outputscale: float,
                  learn_inducing_locations: bool, learn_mixing_weights: bool,
-                 mixing_concentration: float, mixing: str, jitter: float | None):
-        gating = make_gating(mixing, inducing_points.shape[-1], num_modes, inducing_points.dtype)
+                 mixing_concentration: float, mixing: str, jitter: float | None,
+                 gate_lr_ratio: float = 0.1):
+        gating = make_gating(mixing, inducing_points.shape[-1], num_modes, inducing_points.dtype,
+                             gate_lr_ratio)
         strategy = OMGPVariationalStrategy(
             self, inducing_points, num_modes, num_outputs, num_data,
             learn_inducing_locations=learn_inducing_locations,
@@ -66,7 +68,7 @@ class OMGPBase(Module):
                  lengthscale: float, outputscale: float, noise_std: float,
                  learn_inducing_locations: bool, learn_mixing_weights: bool,
                  mixing_concentration: float = 1.0, mixing: str = "constant",
-                 jitter: float | None = None):
+                 jitter: float | None = None, gate_lr_ratio: float = 0.1):
         super().__init__()
         if inducing_points is None:
             inducing_points = initial_inducing_points(train_inputs, num_inducing)
@@ -75,7 +77,7 @@ class OMGPBase(Module):
             lengthscale=lengthscale, outputscale=outputscale,
             learn_inducing_locations=learn_inducing_locations,
             learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
-            mixing=mixing, jitter=jitter,
+            mixing=mixing, jitter=jitter, gate_lr_ratio=gate_lr_ratio,
         )
         self.likelihood = ComponentGaussianLikelihood(output_transform, noise_std=noise_std)
         self.mll = SparseOMGPBound(self.likelihood, self.gp)

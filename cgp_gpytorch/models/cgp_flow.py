@@ -53,7 +53,7 @@ class CGPFlow(OMGPAssignments, PolicyModel):
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
                  noise_std: float = 0.1, learn_inducing_locations: bool = True,
                  learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
-                 mixing: str = "constant", init: str = "sequential",
+                 mixing: str = "constant", gate_lr_ratio: float = 0.1, init: str = "sequential",
                  jitter: float | None = None, base_lr_ratio: float = 0.1, condition=None,
                  hidden_dims: Sequence[int] = (256, 256, 256), activation="silu",
                  method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-5,
@@ -65,7 +65,7 @@ class CGPFlow(OMGPAssignments, PolicyModel):
             self, num_modes, num_inducing, inducing_points, lengthscale, outputscale, noise_std, init,
             learn_inducing_locations=learn_inducing_locations,
             learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
-            mixing=mixing, jitter=jitter)
+            mixing=mixing, gate_lr_ratio=gate_lr_ratio, jitter=jitter)
         self.base_lr_ratio = check_positive_float("base_lr_ratio", base_lr_ratio)
         flow_kwargs = flow_arguments(hidden_dims, activation, method, rtol, atol, trace, adjoint,
                                      rnode, max_num_steps, step_size)
@@ -73,7 +73,8 @@ class CGPFlow(OMGPAssignments, PolicyModel):
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
                        learn_mixing_weights=learn_mixing_weights,
-                       mixing_concentration=mixing_concentration, mixing=mixing, init=init,
+                       mixing_concentration=mixing_concentration, mixing=mixing,
+                       gate_lr_ratio=gate_lr_ratio, init=init,
                        jitter=jitter,
                        base_lr_ratio=base_lr_ratio, condition=condition, flow_dtype=flow_dtype,
                        hidden_dims=hidden_dims, activation=activation, method=method, rtol=rtol,

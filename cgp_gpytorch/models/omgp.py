@@ -39,8 +39,12 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
         :class:`~cgp_gpytorch.variational.OMGPVariationalStrategy`).
     :param mixing: ``"constant"`` (Π the same at every state, the paper's setting) or ``"state"``:
         Π(x) = softmax of a small MLP of the state (:class:`~cgp_gpytorch.variational.gating.StateGating`;
-        its bias fitted in the E-step like the constant Π, the rest in the M-step at 10 % of the
-        learning rate), for policies whose number of modes changes with the state.
+        its bias fitted in the E-step like the constant Π, the rest in the M-step at
+        ``gate_lr_ratio`` of the learning rate), for policies whose number of modes changes with
+        the state.
+    :param gate_lr_ratio: with ``mixing="state"``, the gate's M-step learning rate relative to the
+        base's (default 0.1, see :class:`~cgp_gpytorch.variational.gating.StateGating`; in a
+        CGP-Flow the base's rate is itself ``base_lr_ratio`` of the flow's).
     :param init: q(Z) initialisation: ``"sequential"`` (deterministic, default), ``"uniform"``,
         ``"random"`` (seeded by ``seed``).
     :param jitter: Cholesky jitter for K_uu (default by dtype).
@@ -55,19 +59,20 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
                  noise_std: float = 0.05, learn_inducing_locations: bool = True,
                  learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
-                 mixing: str = "constant", init: str = "sequential",
+                 mixing: str = "constant", gate_lr_ratio: float = 0.1, init: str = "sequential",
                  jitter: float | None = None, **kwargs):
         super().__init__(train_x, train_y, **kwargs)
         base_kwargs = omgp_base_arguments(
             self, num_modes, num_inducing, inducing_points, lengthscale, outputscale, noise_std, init,
             learn_inducing_locations=learn_inducing_locations,
             learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
-            mixing=mixing, jitter=jitter)
+            mixing=mixing, gate_lr_ratio=gate_lr_ratio, jitter=jitter)
         self._remember(num_modes=base_kwargs["num_modes"], num_inducing=base_kwargs["num_inducing"],
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
                        learn_mixing_weights=learn_mixing_weights,
-                       mixing_concentration=mixing_concentration, mixing=mixing, init=init,
+                       mixing_concentration=mixing_concentration, mixing=mixing,
+                       gate_lr_ratio=gate_lr_ratio, init=init,
                        jitter=jitter)
         with self._seeded():  # the state gate's hidden layers draw their initial weights
             self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform, **base_kwargs)
@@ -126,6 +131,9 @@ def omgp_base_arguments(model: PolicyModel, num_modes, num_inducing, inducing_po
         raise ValueError(f"`num_modes` ({num_modes}) cannot exceed the number of data points ({model.num_data}).")
     if init not in INITIALISATIONS:
         raise ValueError(f"`init` must be one of {INITIALISATIONS}, got {init!r}.")
+    if "gate_lr_ratio" in options:
+        options["gate_lr_ratio"] = check_positive_float("gate_lr_ratio", options["gate_lr_ratio"],
+                                                        allow_zero=True)
     if inducing_points is not None:
         z = model._check_x(inducing_points, name="inducing_points")
         inducing = model.x_transform(z)

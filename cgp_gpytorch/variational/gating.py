@@ -61,10 +61,12 @@ class StateGating(nn.Module):
         return self.net[-1].bias
 
 
-def make_gating(mixing: str, num_inputs: int, num_modes: int, dtype: torch.dtype) -> nn.Module | None:
-    """The gate for a model's ``mixing`` option: ``"constant"`` → None, ``"state"`` → :class:`StateGating`."""
+def make_gating(mixing: str, num_inputs: int, num_modes: int, dtype: torch.dtype,
+                lr_ratio: float = 0.1) -> nn.Module | None:
+    """The gate for a model's ``mixing`` option: ``"constant"`` → None, ``"state"`` →
+    :class:`StateGating` (with ``lr_ratio``)."""
     if mixing == "constant":
         return None
     if mixing == "state":
-        return StateGating(num_inputs, num_modes).to(dtype)
+        return StateGating(num_inputs, num_modes, lr_ratio=lr_ratio).to(dtype)
     raise ValueError(f"`mixing` must be 'constant' or 'state', got {mixing!r}.")

@@ -119,7 +119,7 @@ GRID_SETTINGS = ("modes", "tolerances", "depths", "trainings", "include_nggp")
 
 #: Training settings added after grids had started, with the value those grids ran with: a
 #: ``cells.jsonl`` header leaves them out at that value, so the earlier grids still resume.
-SETTINGS_ADDED = {"mixing": "constant"}
+SETTINGS_ADDED = {"mixing": "constant", "gate_lr_ratio": 0.1}
 
 
 @dataclass(frozen=True)
@@ -142,6 +142,7 @@ class StudyPreset:
     include_nggp: bool = True
     fig_samples: int = 100
     mixing: str = "constant"  # the CGP-Flows' mixing weights Π: the paper's "constant", or "state"
+    gate_lr_ratio: float = 0.1  # with mixing "state": the gate's learning rate / the base's
     note: str = ""
 
 
@@ -220,7 +221,7 @@ def cell_spec(model: str, num_modes: int | None, tol: float, depth: int,
         return ModelSpec("NGGP", "NGGP", flow, dict(preset.nggp_fit))
     kwargs = {**flow, "num_modes": num_modes, "noise_std": preset.noise_std}
     if preset.mixing != "constant":
-        kwargs["mixing"] = preset.mixing
+        kwargs.update(mixing=preset.mixing, gate_lr_ratio=preset.gate_lr_ratio)
     if preset.num_inducing is not None:
         kwargs["num_inducing"] = preset.num_inducing
     return ModelSpec(f"CGP-Flow (M={num_modes})", "CGP-Flow", kwargs, dict(preset.cgp_fit))
@@ -672,7 +673,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
               trainings: int | None = None, workers: int | None = None, ray=None,
               context: str = "spawn", encoding: str = "mask", modes=None, tolerances=None,
               depths=None, episodes: int | None = None, nggp: bool | None = None,
-              mixing: str | None = None, data_seed: int = 0, seed: int = 0, progress: bool = True,
+              mixing: str | None = None, gate_lr_ratio: float | None = None,
+              data_seed: int = 0, seed: int = 0, progress: bool = True,
               figures: bool = True, resume: bool = False, train: bool = True) -> dict:
     """Run the object-swiping study and write its results under ``out``.
 
@@ -694,6 +696,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         ``"constant"``); ``"state"`` makes them a function of the state (``cg.CGPFlow(mixing=)``):
         with a constant Π every base mode keeps its weight at states where fewer objects remain
         than modes, and a mode without data there samples from its GP prior.
+    :param gate_lr_ratio: with ``mixing="state"``, the gate's learning rate relative to the
+        OMGP base's (default: the preset's, the library's 0.1; ``cg.CGPFlow(gate_lr_ratio=)``).
     :param data_seed: seed of the expert demonstrations.
     :param seed: seed of training 0 (training r uses ``seed + r``).
     :param progress: progress bar and printed tables.
@@ -747,6 +751,11 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         if mixing not in ("constant", "state"):
             raise ValueError(f"`mixing` must be None, 'constant' or 'state', got {mixing!r}.")
         overrides["mixing"] = mixing
+    if gate_lr_ratio is not None:
+        if (isinstance(gate_lr_ratio, bool) or not isinstance(gate_lr_ratio, (int, float))
+                or not 0 <= gate_lr_ratio < math.inf):
+            raise ValueError(f"`gate_lr_ratio` must be None or a finite float >= 0, got {gate_lr_ratio!r}.")
+        overrides["gate_lr_ratio"] = float(gate_lr_ratio)
     if nggp is not None:
         if not isinstance(nggp, bool):
             raise ValueError(f"`nggp` must be a bool, got {nggp!r}.")
@@ -836,7 +845,7 @@ def run_from_args(args) -> int:
     """Entry point for ``cgp-flows reproduce object-swiping``: calls :func:`reproduce` with the
     attributes of an ``argparse.Namespace`` (any of ``preset``, ``out``, ``trainings``,
     ``workers``, ``ray``, ``context``, ``encoding``, ``modes``, ``tolerances``, ``depths``,
-    ``episodes``, ``no_nggp``, ``mixing``, ``data_seed``, ``seed``, ``quiet``, ``no_figures``,
+    ``episodes``, ``no_nggp``, ``mixing``, ``gate_lr_ratio``, ``data_seed``, ``seed``, ``quiet``, ``no_figures``,
     ``resume``, ``report``; missing ones
     take the defaults)."""
     get = lambda name, default=None: getattr(args, name, default)  # noqa: E731
@@ -845,7 +854,7 @@ def run_from_args(args) -> int:
               context=get("context") or "spawn", encoding=get("encoding") or "mask",
               modes=get("modes"), tolerances=get("tolerances"), depths=get("depths"),
               episodes=get("episodes"), nggp=False if get("no_nggp", False) else None,
-              mixing=get("mixing"), data_seed=get("data_seed") or 0, seed=get("seed") or 0,
+              mixing=get("mixing"), gate_lr_ratio=get("gate_lr_ratio"), data_seed=get("data_seed") or 0, seed=get("seed") or 0,
               progress=not get("quiet", False), figures=not get("no_figures", False),
               resume=get("resume", False), train=not get("report", False))
     return 0

@@ -106,8 +106,7 @@ def test_the_e_step_fits_a_fresh_gates_bias_as_it_fits_the_constant_weights():
 def test_a_gate_at_learning_rate_ratio_zero_is_the_paper_model():
     x, y = _ending_branch(n=80)
     constant = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10)
-    gated = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10, mixing="state")
-    gated.base.strategy.gating.lr_ratio = 0.0
+    gated = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10, mixing="state", gate_lr_ratio=0.0)
     for model in (constant, gated):
         cg.fit(model, rounds=2, m_steps=20, lr=0.02, progress=False)
     with torch.no_grad():
@@ -119,6 +118,24 @@ def test_a_gate_at_learning_rate_ratio_zero_is_the_paper_model():
     assert float((pi[0] - pi[1]).abs().max()) > 0.05
     with pytest.raises(ValueError, match="lr_ratio"):
         StateGating(1, 2, lr_ratio=-1.0)
+
+
+@pytest.mark.parametrize("cls", [cg.SparseOMGP, cg.CGPFlow])
+def test_the_gate_learning_rate_ratio_sets_the_gate_group_and_survives_saving(cls, tmp_path):
+    """``gate_lr_ratio``: the gate's parameter group runs at that fraction of the base's rate
+    (in a CGP-Flow the base's is ``base_lr_ratio`` of the flow's); a saved model keeps it."""
+    x, y = _ending_branch(n=40)
+    extra = {"hidden_dims": (8,)} if cls is cg.CGPFlow else {}
+    model = cls(x, y, num_modes=2, num_inducing=8, mixing="state", gate_lr_ratio=2.5, **extra)
+    gate = {id(p) for p in model.base.strategy.gating.parameters()}
+    groups = model.parameter_groups(0.01)
+    gate_lr = [g["lr"] for g in groups if {id(p) for p in g["params"]} == gate]
+    base = 0.01 * (model.base_lr_ratio if cls is cg.CGPFlow else 1.0)
+    assert gate_lr == [pytest.approx(2.5 * base)]
+    model.save(tmp_path / "gated.pt")
+    assert cg.load(tmp_path / "gated.pt").base.strategy.gating.lr_ratio == 2.5
+    with pytest.raises(ValueError, match="gate_lr_ratio"):
+        cls(x, y, num_modes=2, num_inducing=8, mixing="state", gate_lr_ratio=-1.0, **extra)
 
 
 def test_models_with_a_gate_built_alike_are_alike():

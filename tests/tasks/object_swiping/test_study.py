@@ -206,6 +206,7 @@ def test_evaluate_policy_counts_failed_actions_as_steps_that_swipe_nothing():
     ({"context": "fork"}, "context"),
     ({"nggp": "yes"}, "nggp"),
     ({"mixing": "gated"}, "mixing"),
+    ({"gate_lr_ratio": -1.0}, "gate_lr_ratio"),
     ({"seed": -1}, "seed"),
     ({"out": ""}, "out"),
     ({"ray": object()}, "ray"),
@@ -281,8 +282,9 @@ def test_state_mixing_reaches_the_cgp_flows_only_and_is_a_training_setting(tiny_
     from tasks.object_swiping.study import cell_spec
 
     full_out, _ = tiny_run
-    cfg = replace(PRESETS["tiny"], mixing="state")
-    assert cell_spec("CGP-Flow", 2, 1e-2, 3, cfg).model_kwargs["mixing"] == "state"
+    cfg = replace(PRESETS["tiny"], mixing="state", gate_lr_ratio=1.0)
+    kwargs = cell_spec("CGP-Flow", 2, 1e-2, 3, cfg).model_kwargs
+    assert kwargs["mixing"] == "state" and kwargs["gate_lr_ratio"] == 1.0
     assert "mixing" not in cell_spec("NGGP", None, 1e-2, 3, cfg).model_kwargs
     assert "mixing" not in cell_spec("CGP-Flow", 2, 1e-2, 3, PRESETS["tiny"]).model_kwargs
     header = json.loads((full_out / "cells.jsonl").read_text().splitlines()[0])["header"]
@@ -292,8 +294,9 @@ def test_state_mixing_reaches_the_cgp_flows_only_and_is_a_training_setting(tiny_
         reproduce("tiny", out=str(tmp_path), workers=0, progress=False, figures=False,
                   resume=True, mixing="state")
     report = reproduce("tiny", out=str(tmp_path / "state"), workers=0, progress=False,
-                       figures=False, mixing="state", nggp=False)
-    assert report["settings"]["mixing"] == "state" and all(r["error"] is None for r in report["cells"])
+                       figures=False, mixing="state", gate_lr_ratio=1.0, nggp=False)
+    assert report["settings"]["mixing"] == "state" and report["settings"]["gate_lr_ratio"] == 1.0
+    assert all(r["error"] is None for r in report["cells"])
 
 
 def test_resume_grows_the_grid(tiny_run, tmp_path, monkeypatch):
