@@ -12,6 +12,7 @@ repeats the uninterrupted run's arithmetic step for step, so a resumed run ends 
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 from dataclasses import fields
@@ -81,7 +82,7 @@ def resumable_state(path, model, opts: dict) -> dict | None:
             or not torch.equal(payload["train_x"].to(model.train_x), model.train_x)
             or not torch.equal(payload["train_y"].to(model.train_y), model.train_y)):
         raise CheckpointError(f"{where} was written for other training data.")
-    kwargs = _differing(payload["kwargs"], model._constructor_kwargs())
+    kwargs = _differing(payload["kwargs"], model._constructor_kwargs(), _defaults(type(model)))
     if kwargs:
         raise CheckpointError(f"{where} was written for a {payload['class']} built with other "
                               f"arguments ({', '.join(kwargs)}).")
@@ -124,10 +125,20 @@ def _same(a, b) -> bool:
     return repr(a) == repr(b)
 
 
-def _differing(stored: dict, current: dict) -> list[str]:
-    """The names of the constructor arguments that differ between ``stored`` and ``current``."""
+def _defaults(cls) -> dict:
+    """The default values of ``cls``'s keyword constructor arguments."""
+    return {name: p.default for name, p in inspect.signature(cls.__init__).parameters.items()
+            if p.default is not inspect.Parameter.empty}
+
+
+def _differing(stored: dict, current: dict, defaults: dict) -> list[str]:
+    """The names of the constructor arguments that differ between ``stored`` and ``current``.
+
+    An argument ``stored`` lacks counts as its default (``defaults``): a checkpoint written before
+    the argument existed was built with the behaviour its default gives."""
+    missing = object()
     return sorted(k for k in stored.keys() | current.keys()
-                  if k not in stored or k not in current or not _same(stored[k], current[k]))
+                  if k not in current or not _same(stored.get(k, defaults.get(k, missing)), current[k]))
 
 
 def history_from(record: dict) -> History:

@@ -120,6 +120,25 @@ def test_resume_refuses_another_run(tmp_path):
         cg.fit(model, rounds=1, m_steps=2, progress=False, checkpoint=path, checkpoint_every=-1)
 
 
+def test_a_checkpoint_from_before_an_argument_existed_resumes_at_its_default(tmp_path):
+    """A checkpoint whose constructor arguments lack one added since (here ``gate_lr_ratio``)
+    was built with that argument's default: it resumes under the default and loads, and is
+    refused under another value."""
+    x, y = _data()
+    path = tmp_path / "run.pt"
+    cg.fit(cg.SparseOMGP(x, y, num_modes=2, num_inducing=8), rounds=2, m_steps=2,
+           progress=False, checkpoint=path)
+    payload = read(path)
+    del payload["kwargs"]["gate_lr_ratio"]
+    torch.save(payload, path)
+    again = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    cg.fit(again, rounds=2, m_steps=2, progress=False, checkpoint=path, resume=True)
+    assert cg.load(path).base.strategy.gating is None
+    with pytest.raises(CheckpointError, match=r"other arguments \(gate_lr_ratio\)"):
+        cg.fit(cg.SparseOMGP(x, y, num_modes=2, num_inducing=8, gate_lr_ratio=0.5), rounds=2,
+               m_steps=2, progress=False, checkpoint=path, resume=True)
+
+
 def test_resume_restores_a_raised_jitter(tmp_path, monkeypatch):
     """A run that raised its Cholesky jitter (after a failure) continues with that jitter."""
     from cgp_gpytorch.training import resume
