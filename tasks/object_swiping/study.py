@@ -28,12 +28,12 @@ environment (five steps from the fixed initial layout), actions *sampled* from t
 to the action box by the environment); a training's score is the mean number of objects swiped
 (0-5).  An action the policy fails to sample (a flow's sampling solve that meets non-finite
 dynamics at the drawn latent: a trajectory that blows up) is a step that swipes nothing, counted
-in ``failed_actions``.  A cell reports the mean and spread (std, sem) of the scores over its trainings, the
-training NFE (forward and backward, totals over the training and per optimiser step) and the
-training time of model construction + ``cg.fit`` in its worker process, both as wall time
-(``train_seconds``) and as the process's CPU time (``train_cpu_seconds``: the wall time it would
-take on an idle core, since each training uses one thread; it does not count the waiting when
-workers share cores, so Table 2 reports it).
+in ``failed_actions``.  A cell reports the mean and spread (std, sem) of the scores over its
+trainings, the training NFE (forward and backward, totals over the training and per optimiser
+step) and the training time of model construction + ``cg.fit`` in its worker process, both as
+wall time (``train_seconds``) and as the process's CPU time (``train_cpu_seconds``: the wall time
+it would take on an idle core, since each training uses one thread; it does not count the waiting
+when workers share cores, so Table 2 reports it).
 
 **Schedules.**  Section 5.2 does not state the object-swiping training schedule, so the paper
 preset uses the one of section 5.1.3 (ball-shooting): CGP-Flow 10 EM rounds x 500 Adam M-steps at
@@ -346,7 +346,7 @@ def run_cell(cell: Cell) -> dict:
         if cell.fig_samples and cell.fig_state is not None:
             fig_actions = _figure_actions(model, cell.fig_state, cell.fig_samples,
                                           2 * EVAL_SEED_OFFSET + cell.seed)
-    except cg.CGPError as err:  # not a sampling failure (those are failed actions): e.g. a bad model
+    except cg.CGPError as err:  # an error outside the sampling solves (those are failed actions)
         row.update(score=nan, score_std=nan, episode_scores=[], eval_seconds=nan,
                    error=f"evaluation: {type(err).__name__}: {err}", fig_actions=None)
         return row
@@ -379,7 +379,7 @@ def summarise(rows: list[dict]) -> list[dict]:
         ok = [r for r in rs if r["error"] is None]
         entry = {"model": key[0], "num_modes": key[1], "depth": key[2], "tol": key[3],
                  "trainings": len(rs), "failed": len(rs) - len(ok),
-                 # rows of older runs have no count: their evaluation stopped at a failed action
+                 # rows written before the count existed had none (a failure ended their evaluation)
                  "failed_actions": int(sum(r.get("failed_actions", 0) for r in ok))}
         if ok:
             sp = mean_and_spread([r["score"] for r in ok])
@@ -457,8 +457,8 @@ def format_summary(summary: list[dict]) -> str:
     """A plain-text table of :func:`summarise` (``failed``: trainings that failed; ``no act``:
     actions the others failed to sample in their evaluations)."""
     head = (f"{'model':10s} {'M':>2s} {'depth':>5s} {'tol':>6s} {'n':>3s} {'score':>6s} {'± std':>6s}"
-            f" {'NFE fwd':>9s} {'NFE bwd':>9s} {'fwd/step':>8s} {'train s':>8s} {'CPU s':>8s} {'failed':>6s}"
-            f" {'no act':>6s}")
+            f" {'NFE fwd':>9s} {'NFE bwd':>9s} {'fwd/step':>8s} {'train s':>8s} {'CPU s':>8s}"
+            f" {'failed':>6s} {'no act':>6s}")
     lines = [head]
     for s in summary:
         lines.append(
@@ -754,7 +754,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     if gate_lr_ratio is not None:
         if (isinstance(gate_lr_ratio, bool) or not isinstance(gate_lr_ratio, (int, float))
                 or not 0 <= gate_lr_ratio < math.inf):
-            raise ValueError(f"`gate_lr_ratio` must be None or a finite float >= 0, got {gate_lr_ratio!r}.")
+            raise ValueError("`gate_lr_ratio` must be None or a finite float >= 0, "
+                             f"got {gate_lr_ratio!r}.")
         overrides["gate_lr_ratio"] = float(gate_lr_ratio)
     if nggp is not None:
         if not isinstance(nggp, bool):
@@ -845,8 +846,8 @@ def run_from_args(args) -> int:
     """Entry point for ``cgp-flows reproduce object-swiping``: calls :func:`reproduce` with the
     attributes of an ``argparse.Namespace`` (any of ``preset``, ``out``, ``trainings``,
     ``workers``, ``ray``, ``context``, ``encoding``, ``modes``, ``tolerances``, ``depths``,
-    ``episodes``, ``no_nggp``, ``mixing``, ``gate_lr_ratio``, ``data_seed``, ``seed``, ``quiet``, ``no_figures``,
-    ``resume``, ``report``; missing ones
+    ``episodes``, ``no_nggp``, ``mixing``, ``gate_lr_ratio``, ``data_seed``, ``seed``,
+    ``quiet``, ``no_figures``, ``resume``, ``report``; missing ones
     take the defaults)."""
     get = lambda name, default=None: getattr(args, name, default)  # noqa: E731
     reproduce(get("preset", "quick"), out=get("out") or "results/object_swiping",
@@ -854,7 +855,8 @@ def run_from_args(args) -> int:
               context=get("context") or "spawn", encoding=get("encoding") or "mask",
               modes=get("modes"), tolerances=get("tolerances"), depths=get("depths"),
               episodes=get("episodes"), nggp=False if get("no_nggp", False) else None,
-              mixing=get("mixing"), gate_lr_ratio=get("gate_lr_ratio"), data_seed=get("data_seed") or 0, seed=get("seed") or 0,
+              mixing=get("mixing"), gate_lr_ratio=get("gate_lr_ratio"),
+              data_seed=get("data_seed") or 0, seed=get("seed") or 0,
               progress=not get("quiet", False), figures=not get("no_figures", False),
               resume=get("resume", False), train=not get("report", False))
     return 0
