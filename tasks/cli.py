@@ -57,6 +57,9 @@ def _reproduce(args) -> int:
         from tasks.object_swiping.study import run_from_args
 
         return run_from_args(args)
+    if getattr(args, "gate_lr_ratio", None) is not None:
+        raise SystemExit(f"--gate-lr-ratio is an object-swiping option; cgp-flows reproduce "
+                         f"{args.task} has none.")
     if args.task == "grasping":
         from tasks.grasping.reproduce import estimate_training_time
         from tasks.grasping.reproduce import reproduce as reproduce_grasping
@@ -115,9 +118,6 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--mixing", default=None, choices=["constant", "state"],
                         help="mixing weights of the OMGP-based models (default: the preset's, "
                              "constant); object-swiping too")
-    shared.add_argument("--gate-lr-ratio", type=float, default=None,
-                        help="object-swiping, with --mixing state: the gate's learning rate "
-                             "relative to the OMGP base's (default 0.1)")
     shared.add_argument("--batch-size", type=int, default=None,
                         help="grasping: M-step mini-batch size (0 = full batch)")
     shared.add_argument("--executions", type=int, default=None, help="grasping: test executions per model")
@@ -158,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     swipe.add_argument("--depths", type=int, nargs="+", default=None)
     swipe.add_argument("--episodes", type=int, default=None, help="evaluation episodes per training")
     swipe.add_argument("--no-nggp", action="store_true")
+    swipe.add_argument("--gate-lr-ratio", type=float, default=None,
+                       help="with --mixing state: the gate's learning rate relative to the OMGP "
+                            "base's (default 0.1)")
     swipe.add_argument("--report", action="store_true",
                        help="object-swiping: train nothing; summarise the trainings of the grid "
                             "that --out/cells.jsonl already holds (also while a run is going)")

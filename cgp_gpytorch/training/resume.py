@@ -126,9 +126,15 @@ def _same(a, b) -> bool:
 
 
 def _defaults(cls) -> dict:
-    """The default values of ``cls``'s keyword constructor arguments."""
-    return {name: p.default for name, p in inspect.signature(cls.__init__).parameters.items()
-            if p.default is not inspect.Parameter.empty}
+    """The default values of the keyword constructor arguments of ``cls`` and of the classes it
+    passes ``**kwargs`` on to (its bases; a subclass's default wins)."""
+    out: dict = {}
+    for klass in reversed(cls.__mro__):
+        init = klass.__dict__.get("__init__")
+        if init is not None:
+            out.update({name: p.default for name, p in inspect.signature(init).parameters.items()
+                        if p.default is not inspect.Parameter.empty})
+    return out
 
 
 def _differing(stored: dict, current: dict, defaults: dict) -> list[str]:

@@ -324,6 +324,18 @@ def test_cli_carries_resume_and_no_figures(tmp_path, monkeypatch):
     assert seen["resume"] is True and seen["figures"] is False
 
 
+def test_cli_refuses_the_swiping_only_gate_rate(tmp_path, monkeypatch):
+    """``--gate-lr-ratio`` reaches the object-swiping study only; grasping says so instead of
+    training with the default rate."""
+    import tasks.grasping.reproduce as rep
+    from tasks.cli import main
+
+    monkeypatch.setattr(rep, "reproduce", lambda *a, **k: {})
+    with pytest.raises(SystemExit, match="gate-lr-ratio.*object-swiping"):
+        main(["reproduce", "grasping", "--preset", "tiny", "--mixing", "state",
+              "--gate-lr-ratio", "10", "--out", str(tmp_path)])
+
+
 def test_flow_modes_replace_the_cgp_flow_rows(tmp_path, monkeypatch):
     from tasks.cli import main
     from tasks.grasping.reproduce import _select_specs
