@@ -57,9 +57,6 @@ def _reproduce(args) -> int:
         from tasks.object_swiping.study import run_from_args
 
         return run_from_args(args)
-    if getattr(args, "gate_lr_ratio", None) is not None:
-        raise SystemExit(f"--gate-lr-ratio is an object-swiping option; cgp-flows reproduce "
-                         f"{args.task} has none.")
     if args.task == "grasping":
         from tasks.grasping.reproduce import estimate_training_time
         from tasks.grasping.reproduce import reproduce as reproduce_grasping
@@ -73,7 +70,7 @@ def _reproduce(args) -> int:
         reproduce_grasping(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
                            batch_size=args.batch_size, executions=args.executions,
                            scaling=args.scaling, rnode=args.rnode, mixing=args.mixing,
-                           rounds=args.rounds,
+                           gate_lr_ratio=args.gate_lr_ratio, rounds=args.rounds,
                            m_steps=args.m_steps, lr_decay=args.lr_decay,
                            minibatch_bound=args.minibatch_bound,
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
@@ -87,7 +84,8 @@ def _reproduce(args) -> int:
     from tasks.ball_shooting.reproduce import reproduce
 
     reproduce(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
-              rnode=args.rnode, mixing=args.mixing, progress=not args.quiet)
+              rnode=args.rnode, mixing=args.mixing, gate_lr_ratio=args.gate_lr_ratio,
+              progress=not args.quiet)
     return 0
 
 
@@ -118,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--mixing", default=None, choices=["constant", "state"],
                         help="mixing weights of the OMGP-based models (default: the preset's, "
                              "constant); object-swiping too")
+    shared.add_argument("--gate-lr-ratio", type=float, default=None,
+                        help="with --mixing state: the gate's learning rate relative to the OMGP "
+                             "base's (default 0.1); object-swiping too")
     shared.add_argument("--batch-size", type=int, default=None,
                         help="grasping: M-step mini-batch size (0 = full batch)")
     shared.add_argument("--executions", type=int, default=None, help="grasping: test executions per model")
@@ -158,9 +159,6 @@ def build_parser() -> argparse.ArgumentParser:
     swipe.add_argument("--depths", type=int, nargs="+", default=None)
     swipe.add_argument("--episodes", type=int, default=None, help="evaluation episodes per training")
     swipe.add_argument("--no-nggp", action="store_true")
-    swipe.add_argument("--gate-lr-ratio", type=float, default=None,
-                       help="with --mixing state: the gate's learning rate relative to the OMGP "
-                            "base's (default 0.1)")
     swipe.add_argument("--report", action="store_true",
                        help="object-swiping: train nothing; summarise the trainings of the grid "
                             "that --out/cells.jsonl already holds (also while a run is going)")

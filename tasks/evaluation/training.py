@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -11,7 +12,7 @@ import torch
 
 import cgp_gpytorch as cg
 
-__all__ = ["ModelSpec", "train_policy", "MODEL_CLASSES", "with_model_options"]
+__all__ = ["ModelSpec", "train_policy", "MODEL_CLASSES", "with_model_options", "check_gate_lr_ratio"]
 
 MODEL_CLASSES = {
     "GP": cg.ExactGPPolicy,
@@ -36,17 +37,22 @@ class ModelSpec:
 
 
 def with_model_options(specs, *, rnode: float | None = None, mixing: str | None = None,
-                       trace: str | None = None) -> list[ModelSpec]:
+                       trace: str | None = None,
+                       gate_lr_ratio: float | None = None) -> list[ModelSpec]:
     """``specs`` with command-line model options added to the constructor arguments that take
     them: ``rnode`` (λ >= 0) and ``trace`` (``"auto"``/``"exact"``/``"hutchinson"``, the
     log-determinant's trace in training solves) for the flow models, ``mixing``
-    (``"constant"``/``"state"``) for the OMGP-based models. ``None`` leaves a spec as it is."""
+    (``"constant"``/``"state"``) and, with ``mixing="state"``, ``gate_lr_ratio`` (the state
+    gate's learning rate relative to the base's, finite >= 0) for the OMGP-based models.
+    ``None`` leaves a spec as it is."""
     if rnode is not None and (isinstance(rnode, bool) or not isinstance(rnode, (int, float)) or rnode < 0):
         raise ValueError(f"`rnode` must be None or a float >= 0, got {rnode!r}.")
     if mixing is not None and mixing not in ("constant", "state"):
         raise ValueError(f"`mixing` must be None, 'constant' or 'state', got {mixing!r}.")
     if trace is not None and trace not in ("auto", "exact", "hutchinson"):
         raise ValueError(f"`trace` must be None, 'auto', 'exact' or 'hutchinson', got {trace!r}.")
+    if gate_lr_ratio is not None:
+        gate_lr_ratio = check_gate_lr_ratio(gate_lr_ratio, mixing)
     out = []
     for spec in specs:
         extra = {}
@@ -56,9 +62,24 @@ def with_model_options(specs, *, rnode: float | None = None, mixing: str | None 
             extra["trace"] = trace
         if mixing is not None and spec.kind in ("OMGP", "CGP-Flow"):
             extra["mixing"] = mixing
+            if gate_lr_ratio is not None:
+                extra["gate_lr_ratio"] = float(gate_lr_ratio)
         out.append(ModelSpec(spec.name, spec.kind, {**spec.model_kwargs, **extra}, spec.fit_kwargs)
                    if extra else spec)
     return out
+
+
+def check_gate_lr_ratio(gate_lr_ratio, mixing) -> float:
+    """A command-line ``gate_lr_ratio`` as a float, refused (naming the argument) unless it is
+    finite and >= 0 and ``mixing`` is ``"state"``: constant mixing weights have no gate to train,
+    and a rate that changes nothing would pass unnoticed."""
+    if (isinstance(gate_lr_ratio, bool) or not isinstance(gate_lr_ratio, (int, float))
+            or not 0 <= gate_lr_ratio < math.inf):
+        raise ValueError(f"`gate_lr_ratio` must be None or a finite float >= 0, got {gate_lr_ratio!r}.")
+    if mixing != "state":
+        raise ValueError(f"`gate_lr_ratio` sets the state gate, so it needs mixing='state'; "
+                         f"got mixing={mixing!r}.")
+    return float(gate_lr_ratio)
 
 
 def train_policy(spec: ModelSpec, states, actions, *, seed: int, progress: bool = True,

@@ -197,7 +197,8 @@ def _check_count(name: str, value, minimum: int = 1) -> int:
 
 def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=None,
                   m_steps=None, lr_decay=None, full_batch_rounds=None,
-                  flow_modes=None, flow_noise_std=None, trace=None) -> list[ModelSpec]:
+                  flow_modes=None, flow_noise_std=None, trace=None,
+                  gate_lr_ratio=None) -> list[ModelSpec]:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     specs = list(PRESETS[preset]["models"])
@@ -231,7 +232,8 @@ def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=No
     if full_batch_rounds is not None:
         full_batch_rounds = _check_count("full_batch_rounds", full_batch_rounds, minimum=0)
         specs = [_with_full_batch_rounds(s, full_batch_rounds) for s in specs]
-    return with_model_options(specs, rnode=rnode, mixing=mixing, trace=trace)
+    return with_model_options(specs, rnode=rnode, mixing=mixing, trace=trace,
+                              gate_lr_ratio=gate_lr_ratio)
 
 
 def _with_flow_modes(specs: list[ModelSpec], modes) -> list[ModelSpec]:
@@ -408,8 +410,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               models: list[str] | None = None, batch_size: int | None = None,
               executions: int | None = None, scaling: str | None = None,
               rnode: float | None = None, mixing: str | None = None,
-              rounds: int | None = None, m_steps: int | None = None,
-              lr_decay: float | None = None,
+              gate_lr_ratio: float | None = None, rounds: int | None = None,
+              m_steps: int | None = None, lr_decay: float | None = None,
               minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
               flow_modes=None, flow_noise_std: float | None = None, trace: str | None = None,
               workers: int = 0,
@@ -436,6 +438,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :param rnode: RNODE weight for the flow models.
     :param mixing: ``"constant"`` or ``"state"`` mixing weights for the OMGP-based models
         (``None``: the preset's, constant).
+    :param gate_lr_ratio: with ``mixing="state"``, the state gate's learning rate relative to the
+        OMGP base's (``None``: the library's, 0.1).
     :param rounds: EM rounds of the OMGP-based models (``None``: the preset's).
     :param m_steps: Adam steps per EM round of the OMGP-based models (``None``: the preset's);
         with ``rounds``, the same total steps can be spread over more E-steps.
@@ -462,7 +466,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :returns: the report written to ``results.json``.
     """
     specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay,
-                          full_batch_rounds, flow_modes, flow_noise_std, trace)
+                          full_batch_rounds, flow_modes, flow_noise_std, trace, gate_lr_ratio)
     if minibatch_bound is None:  # the preset's, else the library's
         minibatch_bound = PRESETS[preset].get("minibatch_bound", cg.settings.minibatch_bound.default)
     minibatch_bound = cg.settings.minibatch_bound.check(minibatch_bound)  # before any training
@@ -504,7 +508,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     rows = [r["run"] for r in results]
     summary = _summarise(specs, rows)
     report = {"preset": preset, "seeds": seeds, "batch_size": batch_size, "rnode": rnode,
-              "mixing": mixing, "rounds": rounds, "m_steps": m_steps, "lr_decay": lr_decay,
+              "mixing": mixing, "gate_lr_ratio": gate_lr_ratio, "rounds": rounds,
+              "m_steps": m_steps, "lr_decay": lr_decay,
               "minibatch_bound": minibatch_bound, "full_batch_rounds": full_batch_rounds,
               "flow_modes": None if flow_modes is None else [int(m) for m in flow_modes],
               "flow_noise_std": flow_noise_std, "trace": trace,

@@ -83,7 +83,14 @@ import torch
 
 import cgp_gpytorch as cg
 
-from ..evaluation import ModelSpec, mean_and_spread, provenance, train_policy, training_provenance
+from ..evaluation import (
+    ModelSpec,
+    check_gate_lr_ratio,
+    mean_and_spread,
+    provenance,
+    train_policy,
+    training_provenance,
+)
 from ..evaluation.parallel import CONTEXTS, ray_handle, run_jobs
 from ..evaluation.sampling import sample_actions_or_nan, samples_at_state
 from .condition import ENCODINGS, RemainingObjectsCondition
@@ -752,11 +759,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
             raise ValueError(f"`mixing` must be None, 'constant' or 'state', got {mixing!r}.")
         overrides["mixing"] = mixing
     if gate_lr_ratio is not None:
-        if (isinstance(gate_lr_ratio, bool) or not isinstance(gate_lr_ratio, (int, float))
-                or not 0 <= gate_lr_ratio < math.inf):
-            raise ValueError("`gate_lr_ratio` must be None or a finite float >= 0, "
-                             f"got {gate_lr_ratio!r}.")
-        overrides["gate_lr_ratio"] = float(gate_lr_ratio)
+        overrides["gate_lr_ratio"] = check_gate_lr_ratio(gate_lr_ratio,
+                                                         overrides.get("mixing", cfg.mixing))
     if nggp is not None:
         if not isinstance(nggp, bool):
             raise ValueError(f"`nggp` must be a bool, got {nggp!r}.")

@@ -103,3 +103,12 @@ def test_with_model_options_sets_the_right_kinds():
         with_model_options(specs, mixing="gated")
     with pytest.raises(ValueError, match="rnode"):
         with_model_options(specs, rnode=-1.0)
+    gated = with_model_options(specs, mixing="state", gate_lr_ratio=10)
+    assert gated[1].model_kwargs == {"num_modes": 3, "mixing": "state", "gate_lr_ratio": 10.0}
+    assert gated[2].model_kwargs == {}  # NGGP: no mixing weights, no gate
+    for bad, match in (({"gate_lr_ratio": 1.0}, "mixing='state'"),
+                       ({"mixing": "constant", "gate_lr_ratio": 1.0}, "mixing='state'"),
+                       ({"mixing": "state", "gate_lr_ratio": -1.0}, "gate_lr_ratio"),
+                       ({"mixing": "state", "gate_lr_ratio": True}, "gate_lr_ratio")):
+        with pytest.raises(ValueError, match=match):
+            with_model_options(specs, **bad)

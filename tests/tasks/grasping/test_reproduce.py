@@ -324,16 +324,26 @@ def test_cli_carries_resume_and_no_figures(tmp_path, monkeypatch):
     assert seen["resume"] is True and seen["figures"] is False
 
 
-def test_cli_refuses_the_swiping_only_gate_rate(tmp_path, monkeypatch):
-    """``--gate-lr-ratio`` reaches the object-swiping study only; grasping says so instead of
-    training with the default rate."""
+def test_gate_rate_reaches_the_gated_models_and_needs_state_mixing(tmp_path, monkeypatch):
+    """``--gate-lr-ratio`` reaches grasping's OMGP-based rows (as a constructor argument, so a
+    checkpoint of another rate is refused on resume) and is refused without ``--mixing state``,
+    where there is no gate it could set."""
     import tasks.grasping.reproduce as rep
     from tasks.cli import main
 
-    monkeypatch.setattr(rep, "reproduce", lambda *a, **k: {})
-    with pytest.raises(SystemExit, match="gate-lr-ratio.*object-swiping"):
-        main(["reproduce", "grasping", "--preset", "tiny", "--mixing", "state",
-              "--gate-lr-ratio", "10", "--out", str(tmp_path)])
+    specs = rep._select_specs("tiny", None, None, None, mixing="state", gate_lr_ratio=10)
+    gated = {s.name: s.model_kwargs.get("gate_lr_ratio") for s in specs}
+    assert gated and all(gated[s.name] == 10.0 for s in specs if s.kind in ("OMGP", "CGP-Flow"))
+    assert all("gate_lr_ratio" not in s.model_kwargs for s in specs if s.kind == "NGGP")
+    seen = {}
+    monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
+    assert main(["reproduce", "grasping", "--preset", "tiny", "--mixing", "state",
+                 "--gate-lr-ratio", "10", "--out", str(tmp_path)]) == 0
+    assert seen["gate_lr_ratio"] == 10.0 and seen["mixing"] == "state"
+    with pytest.raises(ValueError, match="gate_lr_ratio.*mixing='state'"):
+        rep._select_specs("tiny", None, None, None, gate_lr_ratio=10)
+    with pytest.raises(ValueError, match="gate_lr_ratio"):
+        rep._select_specs("tiny", None, None, None, mixing="state", gate_lr_ratio=float("nan"))
 
 
 def test_flow_modes_replace_the_cgp_flow_rows(tmp_path, monkeypatch):

@@ -207,6 +207,7 @@ def test_evaluate_policy_counts_failed_actions_as_steps_that_swipe_nothing():
     ({"nggp": "yes"}, "nggp"),
     ({"mixing": "gated"}, "mixing"),
     ({"gate_lr_ratio": -1.0}, "gate_lr_ratio"),
+    ({"gate_lr_ratio": 1.0}, "gate_lr_ratio.*mixing='state'"),  # the preset's Π is constant
     ({"seed": -1}, "seed"),
     ({"out": ""}, "out"),
     ({"ray": object()}, "ray"),
