@@ -169,7 +169,7 @@ def test_learned_noise_stays_finite_and_sensible(lines):
     x, y, _ = lines
     model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=20)
     cg.fit(model, rounds=4, m_steps=150, lr=0.02, progress=False)
-    noise_std = float(model.likelihood.noise.sqrt()) * float(model.y_transform.scale)
+    noise_std = float(model.likelihood.noise.detach().sqrt()) * float(model.y_transform.scale)
     assert 0.05 < noise_std < 0.2  # true noise 0.1
 
 
