@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import re
 import statistics
@@ -391,7 +392,10 @@ def _job(job: dict) -> dict:
     latency = action_latency(model, [list(FIGURE_STATE)])
     fig_actions, fig_success = figure_grasps(model, seed)
     steps = len(history.objective)
-    run = {"model": spec.name, "seed": seed, "train_seconds": seconds, "steps": steps,
+    # CPU seconds (all parts of a resumed run; NaN for a checkpoint older than their count):
+    # the wall time the training would take on an idle core, where the wall time shares it
+    run = {"model": spec.name, "seed": seed, "train_seconds": seconds,
+           "train_cpu_seconds": float(history.total_cpu_seconds), "steps": steps,
            "seconds_per_step": seconds / max(1, steps), "action_ms": 1e3 * latency,
            "batch_size": spec.fit_kwargs.get("batch_size"), "scaling": job["scaling"],
            "provenance_parts": parts,
@@ -537,7 +541,8 @@ def _file_name(model_name: str) -> str:
 
 def _print_run(run: dict) -> None:
     print(f"  seed {run['seed']} {run['model']:15s} success {run['rate']:6.1%} "
-          f"(first {run['executions_40']}: {run['rate_40']:6.1%})  train {run['train_seconds']:7.1f} s  "
+          f"(first {run['executions_40']}: {run['rate_40']:6.1%})  train {run['train_seconds']:7.1f} s "
+          f"({run.get('train_cpu_seconds', math.nan):.1f} CPU s)  "
           f"action {run['action_ms']:6.1f} ms", flush=True)
 
 
@@ -551,7 +556,7 @@ def _json_default(obj):
 
 _CSV_FIELDS = ["model", "seed", "successes", "executions", "rate", "wilson_low", "wilson_high",
                "successes_40", "executions_40", "rate_40", "wilson_low_40", "wilson_high_40",
-               "train_seconds", "steps", "seconds_per_step", "action_ms", "batch_size",
+               "train_seconds", "train_cpu_seconds", "steps", "seconds_per_step", "action_ms", "batch_size",
                "mean_nfe_forward_per_step"]
 
 
@@ -598,6 +603,8 @@ def _summarise(specs, rows) -> dict:
             "wilson_low_40": low40, "wilson_high_40": high40,
             "rate_mean": rates.mean if rates else succ / n, "rate_std": rates.std if rates else 0.0,
             "train_seconds": float(statistics.median(x["train_seconds"] for x in r)),
+            "train_cpu_seconds": float(statistics.median(x.get("train_cpu_seconds", math.nan)
+                                                         for x in r)),
             "seconds_per_step": float(statistics.median(x["seconds_per_step"] for x in r)),
             "action_ms": float(statistics.median(x["action_ms"] for x in r)),
             "rate_by_num_modes": by_modes,
@@ -625,7 +632,7 @@ def format_table(summary: dict) -> str:
     first = next(iter(summary.values()), {"executions_40": 0, "executions": 0})
     n40, n = first["executions_40"], first["executions"]
     head = (f"{'model':15s} {f'succ. ({n40})':>10s} {'95% Wilson':>15s} {f'succ. ({n})':>11s} "
-            f"{'95% Wilson':>15s} {'p vs ref':>9s} {'train s':>8s} {'ms/act':>7s} "
+            f"{'95% Wilson':>15s} {'p vs ref':>9s} {'train s':>8s} {'CPU s':>8s} {'ms/act':>7s} "
             f"{'paper':>6s} {'by modes 1/2/3/4':>20s} {'fail mode/prec.':>16s}")
     lines = [head]
     for name, s in summary.items():
@@ -637,7 +644,8 @@ def format_table(summary: dict) -> str:
         fails = f"{kinds['obstacle'] + kinds['yaw']}/{kinds['expert']}"
         lines.append(
             f"{name:15s} {s['rate_40']:10.1%} {_interval(s, '_40'):>15s} {s['rate']:11.1%} "
-            f"{_interval(s, ''):>15s} {p:>9s} {s['train_seconds']:8.1f} {s['action_ms']:7.1f} "
+            f"{_interval(s, ''):>15s} {p:>9s} {s['train_seconds']:8.1f} "
+            f"{s.get('train_cpu_seconds', math.nan):8.1f} {s['action_ms']:7.1f} "
             f"{paper:>6s} {modes:>20s} {fails:>16s}")
     # the reference is CGP-Flow (M=3), or the first flow when it is not in the table
     ref = next((s["reference"] for s in summary.values() if "reference" in s), None)

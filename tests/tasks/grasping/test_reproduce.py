@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 import os
 
 import numpy as np
@@ -36,6 +37,7 @@ def test_tiny_pipeline_writes_json_csv_and_figure(tmp_path):
         assert 0 <= s["wilson_low"] <= s["rate"] <= s["wilson_high"] <= 1
         assert 0 <= s["wilson_low_40"] <= s["rate_40"] <= s["wilson_high_40"] <= 1
         assert s["train_seconds"] > 0 and s["action_ms"] > 0
+        assert 0 < s["train_cpu_seconds"] < math.inf  # the fit's own count, not the wall time
         if name != REFERENCE_MODEL:
             assert 0 <= s["p"] <= 1 and 0 <= s["p_40"] <= 1
         assert sum(s["failures_by_leg_kind"].values()) == s["executions"] - s["successes"]
@@ -49,6 +51,7 @@ def test_tiny_pipeline_writes_json_csv_and_figure(tmp_path):
     with open(tmp_path / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert [r["model"] for r in rows] == names
+    assert all(float(r["train_cpu_seconds"]) > 0 for r in rows)
     with open(tmp_path / "executions.csv") as f:
         execs = list(csv.DictReader(f))
     assert len(execs) == len(names) * config["executions"]
