@@ -12,7 +12,7 @@ record the simulator's success (:func:`tasks.grasping.evaluate_grasps`, with the
 Reported per model: the success rate over the first ``paper_executions`` (40, the paper's count)
 of those executions and over all of them (400, for a tighter interval), each with its Wilson 95 %
 interval; χ² tests of CGP-Flow (M = 3) against every other model on both counts; the training
-wall time and the median time to sample one action at one state; the success split by the
+wall and CPU time and the median time to sample one action at one state; the success split by the
 expert's number of modes at the test state and the failure reasons; the failures split into
 *mode* errors (the grasp is nearest a leg the expert does not offer) and *precision* errors
 (nearest one it offers; :func:`~tasks.grasping.expert.nearest_candidates`), with each
@@ -42,6 +42,9 @@ choice is marked *:
 * the flows train with the exact trace (the library's choice for D ≤ 4); ``trace="hutchinson"``
   is 1.9× faster per solve at this 2 × 180 net and, with σ = 0.2, as successful (two seeds,
   800 executions: 89.6 % against 89.5 %, in 911 / 917 against 1587 / 1531 CPU s of training).
+* the mixing weights are the paper's constant Π; ``mixing="state"`` with ``gate_lr_ratio=10``
+  (the gate at the flow's rate) gives CGP-Flow M = 3 86.5 % (seed 0), and with σ = 0.4 and
+  Hutchinson's trace 95.2 / 94.0 % (seeds 0, 1) in 1230 / 1237 CPU s.
 
 ``quick`` (≈ 7 min on a shared 2-core CPU): the same models with a 2 × 64 cCNF at tolerance 1e-3;
 OMGPs 5 × 100 steps at lr 1e-2; CGP-Flows 12 × 100 steps at lr 5e-3 starting from the OMGP's
