@@ -6,11 +6,11 @@ from .sampling import sample_actions_or_nan, samples_at_state
 from .statistics import Spread, chi2_test, mean_and_spread, wilson_interval
 from .timing import action_latency, median_seconds
 from .training import (
-           MODEL_CLASSES,
-           ModelSpec,
-           check_gate_lr_ratio,
-           train_policy,
-           with_model_options,
+    MODEL_CLASSES,
+    ModelSpec,
+    check_gate_lr_ratio,
+    train_policy,
+    with_model_options,
 )
 
 __all__ = ["wilson_interval", "chi2_test", "mean_and_spread", "Spread", "action_latency",

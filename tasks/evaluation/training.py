@@ -63,7 +63,7 @@ def with_model_options(specs, *, rnode: float | None = None, mixing: str | None 
         if mixing is not None and spec.kind in ("OMGP", "CGP-Flow"):
             extra["mixing"] = mixing
             if gate_lr_ratio is not None:
-                extra["gate_lr_ratio"] = float(gate_lr_ratio)
+                extra["gate_lr_ratio"] = gate_lr_ratio
         out.append(ModelSpec(spec.name, spec.kind, {**spec.model_kwargs, **extra}, spec.fit_kwargs)
                    if extra else spec)
     return out
