@@ -44,7 +44,7 @@ choice is marked *:
   800 executions: 89.6 % against 89.5 %, in 911 / 917 against 1587 / 1531 CPU s of training).
 * the mixing weights are the paper's constant Π; ``mixing="state"`` with ``gate_lr_ratio=10``
   (the gate at the flow's rate) gives CGP-Flow M = 3 86.5 % (seed 0), and with σ = 0.4 and
-  Hutchinson's trace 95.2 / 94.0 % (seeds 0, 1) in 1230 / 1237 CPU s.
+  Hutchinson's trace 95.2 / 94.0 / 96.2 % (seeds 0–2; 91.8 % pooled with the constant Π).
 
 ``quick`` (≈ 7 min on a shared 2-core CPU): the same models with a 2 × 64 cCNF at tolerance 1e-3;
 OMGPs 5 × 100 steps at lr 1e-2; CGP-Flows 12 × 100 steps at lr 5e-3 starting from the OMGP's
