@@ -64,7 +64,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import re
 import statistics
@@ -545,7 +544,7 @@ def _file_name(model_name: str) -> str:
 def _print_run(run: dict) -> None:
     print(f"  seed {run['seed']} {run['model']:15s} success {run['rate']:6.1%} "
           f"(first {run['executions_40']}: {run['rate_40']:6.1%})  train {run['train_seconds']:7.1f} s "
-          f"({run.get('train_cpu_seconds', math.nan):.1f} CPU s)  "
+          f"({run['train_cpu_seconds']:.1f} CPU s)  "
           f"action {run['action_ms']:6.1f} ms", flush=True)
 
 
@@ -606,8 +605,7 @@ def _summarise(specs, rows) -> dict:
             "wilson_low_40": low40, "wilson_high_40": high40,
             "rate_mean": rates.mean if rates else succ / n, "rate_std": rates.std if rates else 0.0,
             "train_seconds": float(statistics.median(x["train_seconds"] for x in r)),
-            "train_cpu_seconds": float(statistics.median(x.get("train_cpu_seconds", math.nan)
-                                                         for x in r)),
+            "train_cpu_seconds": float(statistics.median(x["train_cpu_seconds"] for x in r)),
             "seconds_per_step": float(statistics.median(x["seconds_per_step"] for x in r)),
             "action_ms": float(statistics.median(x["action_ms"] for x in r)),
             "rate_by_num_modes": by_modes,
@@ -648,7 +646,7 @@ def format_table(summary: dict) -> str:
         lines.append(
             f"{name:15s} {s['rate_40']:10.1%} {_interval(s, '_40'):>15s} {s['rate']:11.1%} "
             f"{_interval(s, ''):>15s} {p:>9s} {s['train_seconds']:8.1f} "
-            f"{s.get('train_cpu_seconds', math.nan):8.1f} {s['action_ms']:7.1f} "
+            f"{s['train_cpu_seconds']:8.1f} {s['action_ms']:7.1f} "
             f"{paper:>6s} {modes:>20s} {fails:>16s}")
     # the reference is CGP-Flow (M=3), or the first flow when it is not in the table
     ref = next((s["reference"] for s in summary.values() if "reference" in s), None)

@@ -335,8 +335,8 @@ def test_gate_rate_reaches_the_gated_models_and_needs_state_mixing(tmp_path, mon
     from tasks.cli import main
 
     specs = rep._select_specs("tiny", None, None, None, mixing="state", gate_lr_ratio=10)
-    gated = {s.name: s.model_kwargs.get("gate_lr_ratio") for s in specs}
-    assert gated and all(gated[s.name] == 10.0 for s in specs if s.kind in ("OMGP", "CGP-Flow"))
+    gated = [s for s in specs if s.kind in ("OMGP", "CGP-Flow")]
+    assert gated and all(s.model_kwargs["gate_lr_ratio"] == 10.0 for s in gated)
     assert all("gate_lr_ratio" not in s.model_kwargs for s in specs if s.kind == "NGGP")
     seen = {}
     monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
