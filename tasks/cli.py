@@ -1,4 +1,9 @@
-"""The ``cgp-flows`` command line."""
+"""The ``cgp-flows`` command line.
+
+An argument a task refuses (its ``ValueError`` / ``TypeError`` names the argument and what was
+expected) ends the command with that message on one line and exit status 2, as argparse does for
+the arguments it checks itself; ``--traceback`` shows where it was raised instead.
+"""
 
 from __future__ import annotations
 
@@ -80,7 +85,8 @@ def _reproduce(args) -> int:
                            figures=not args.no_figures, resume=args.resume)
         return 0
     if args.resume:
-        raise SystemExit("cgp-flows reproduce ball-shooting has no --resume (grasping and object-swiping have).")
+        raise ValueError("`--resume`: cgp-flows reproduce ball-shooting has none (grasping and "
+                         "object-swiping have).")
     from tasks.ball_shooting.reproduce import reproduce
 
     reproduce(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
@@ -90,15 +96,21 @@ def _reproduce(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cgp-flows", description=__doc__)
+    parser = argparse.ArgumentParser(prog="cgp-flows", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="fit the OMGP on a built-in multimodal toy set and plot it")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--traceback", action="store_true",
+                        help="on a refused argument, the full traceback instead of a one-line error")
+    demo = sub.add_parser("demo", parents=[common],
+                          help="fit the OMGP on a built-in multimodal toy set and plot it")
     demo.add_argument("--out", default="results/demo", help="output folder")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--rounds", type=int, default=10, help="EM rounds (paper: 10)")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_demo)
-    rep = sub.add_parser("reproduce", help="reproduce a task's table from the paper")
+    rep = sub.add_parser("reproduce", parents=[common],
+                         help="reproduce a task's table from the paper")
     rep.add_argument("task", choices=["ball-shooting", "object-swiping", "grasping"])
     rep.add_argument("--preset", default="quick", choices=["quick", "paper", "tiny"],
                      help="quick: minutes on a laptop CPU; paper: the paper's settings")
@@ -170,8 +182,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, TypeError) as err:
+        if args.traceback:
+            raise
+        parser.exit(2, f"{parser.prog} {args.command}: error: {err}\n"
+                       f"(--traceback shows where it was raised)\n")
 
 
 if __name__ == "__main__":

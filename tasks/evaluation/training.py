@@ -78,7 +78,8 @@ def check_gate_lr_ratio(gate_lr_ratio, mixing) -> float:
         raise ValueError(f"`gate_lr_ratio` must be None or a finite float >= 0, got {gate_lr_ratio!r}.")
     if mixing != "state":
         raise ValueError(f"`gate_lr_ratio` sets the state gate, so it needs mixing='state'; "
-                         f"got mixing={mixing!r}.")
+                         f"got mixing={mixing!r}"
+                         f"{' (the default: constant)' if mixing is None else ''}.")
     return float(gate_lr_ratio)
 
 

@@ -41,6 +41,22 @@ def test_reproduce_rejects_bad_arguments(tmp_path):
         reproduce("tiny", models=["SVM"], out=str(tmp_path))
 
 
+def test_cli_answers_a_refused_argument_in_one_line(tmp_path, capsys):
+    argv = ["reproduce", "grasping", "--preset", "tiny", "--gate-lr-ratio", "10", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("cgp-flows reproduce: error: `gate_lr_ratio`") and "Traceback" not in err
+    assert "mixing=None (the default: constant)" in err
+    assert not any(tmp_path.iterdir())  # refused before anything ran
+    with pytest.raises(ValueError, match="gate_lr_ratio"):  # --traceback: the exception itself
+        main([*argv, "--traceback"])
+    with pytest.raises(SystemExit) as exit_info:
+        main(["reproduce", "ball-shooting", "--resume", "--out", str(tmp_path)])
+    assert exit_info.value.code == 2 and "--resume" in capsys.readouterr().err
+
+
 def test_cli_parses_and_runs_a_subset(tmp_path, capsys):
     args = build_parser().parse_args(["reproduce", "ball-shooting", "--preset", "paper", "--seeds", "3"])
     assert args.preset == "paper" and args.seeds == 3

@@ -394,5 +394,6 @@ def test_cli_carries_resume(tmp_path, monkeypatch):
     assert seen["resume"] is True and seen["train"] is True
     assert main(["reproduce", "object-swiping", "--report", "--out", str(tmp_path)]) == 0
     assert seen["train"] is False
-    with pytest.raises(SystemExit, match="no --resume"):
-        main(["reproduce", "ball-shooting", "--preset", "tiny", "--resume", "--out", str(tmp_path)])
+    with pytest.raises(ValueError, match="--resume"):
+        main(["reproduce", "ball-shooting", "--preset", "tiny", "--resume", "--traceback",
+              "--out", str(tmp_path)])
