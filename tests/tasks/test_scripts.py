@@ -1,0 +1,62 @@
+"""The scripts a user runs by hand still run: every benchmark at a tiny size, ``cgp-flows demo``,
+and the generated notebooks match the ``make_notebook`` scripts that write them.
+
+The benchmarks are not tests of speed (nothing here asserts a time); these checks only keep
+them from rotting while the library changes under them.
+"""
+
+import importlib
+import json
+import pathlib
+import sys
+
+import nbformat
+import pytest
+
+from tasks.cli import main
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+# (module, tiny arguments, a line its report must print)
+BENCHMARKS = [
+    ("tasks.benchmarks.auto_modes_bench", ["--seeds", "1", "--rounds", "1", "--m-steps", "2"], "crossing lines"),
+    ("tasks.benchmarks.cgp_flow_bench", ["--scale", "0.002", "--rnode", "0.0"], "NFE/step"),
+    ("tasks.benchmarks.dp_bench", ["--repeats", "1", "--sizes", "50", "--steps", "2"], "SVI step median"),
+    ("tasks.benchmarks.exact_gp_bench", ["--n", "50", "--outputs", "1", "--repeats", "1"], "fused"),
+    ("tasks.benchmarks.flows_bench", ["--repeats", "1", "--train-steps", "2", "--only", "4", "6"],
+     "C++ solve"),
+    ("tasks.benchmarks.omgp_bench", ["--repeats", "1", "--predict-only"], "median"),
+    ("tasks.benchmarks.quality_check", ["--seeds", "1", "--n", "40", "--steps-scale", "0.01",
+                                        "--width", "8", "--only", "SparseOMGP (M=4)"],
+     "medians over 1 seeds"),
+    ("tasks.ball_shooting.benchmark", ["--batch", "10", "--single", "2", "--repeats", "1"], "per shot"),
+    ("tasks.object_swiping.benchmark", ["--steps", "2", "--episodes", "2", "--repeats", "1",
+                                        "--random-episodes", "5"], "random actions"),
+]
+
+
+@pytest.mark.parametrize("module, argv, expected", BENCHMARKS, ids=[b[0] for b in BENCHMARKS])
+def test_benchmark_script_runs_at_a_tiny_size(module, argv, expected, monkeypatch, capsys):
+    script = importlib.import_module(module)
+    monkeypatch.setattr(sys, "argv", [module, *argv])  # some scripts read sys.argv themselves
+    script.main()
+    assert expected in capsys.readouterr().out
+
+
+def test_demo_command_writes_its_figure_and_summary(tmp_path, capsys):
+    assert main(["demo", "--rounds", "1", "--quiet", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "demo.json").read_text())
+    assert summary == json.loads(capsys.readouterr().out)
+    assert summary["num_modes"] == 4 and summary["test_nll"] == summary["test_nll"]  # finite, not NaN
+    assert (tmp_path / "omgp_demo.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("module", ["tasks.object_swiping.make_notebook", "tasks.grasping.make_notebook"])
+def test_committed_notebook_is_what_its_script_writes(module):
+    script = importlib.import_module(module)
+    built = script.build()
+    committed = nbformat.read(script.DEFAULT_PATH, as_version=4)
+    cells = lambda nb: [(c.cell_type, c.source) for c in nb.cells]  # noqa: E731
+    assert cells(committed) == cells(built), (
+        f"{script.DEFAULT_PATH.name} differs from {module}: run `python -m {module}`")
+    assert script.DEFAULT_PATH.parent == ROOT / "notebooks"
