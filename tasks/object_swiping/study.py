@@ -114,6 +114,9 @@ __all__ = [
     "format_table2",
     "plot_study",
     "check_targets",
+    "format_targets",
+    "paper_seconds",
+    "PAPER_TABLE2",
     "run_from_args",
 ]
 
@@ -123,6 +126,16 @@ CHECKPOINT_EVERY = 600.0
 #: The settings that say which trainings a study has, not what one of them does: a study can
 #: grow along them (``resume=True`` with more modes, tolerances, depths or trainings).
 GRID_SETTINGS = ("modes", "tolerances", "depths", "trainings", "include_nggp")
+
+#: The paper's Table 2: training seconds (its GPU) per tolerance of NGGP and CGP-Flow M = 2..5.
+#: The paper gives no depth for it, so both depths are compared with the same row.
+PAPER_TABLE2 = {
+    1e-2: {"NGGP": 236, "M=2": 148, "M=3": 99, "M=4": 80, "M=5": 10},
+    1e-3: {"NGGP": 341, "M=2": 195, "M=3": 162, "M=4": 177, "M=5": 167},
+    1e-4: {"NGGP": 496, "M=2": 376, "M=3": 218, "M=4": 207, "M=5": 178},
+    1e-5: {"NGGP": 672, "M=2": 403, "M=3": 278, "M=4": 300, "M=5": 254},
+    1e-6: {"NGGP": 1230, "M=2": 540, "M=3": 423, "M=4": 412, "M=5": 355},
+}
 
 #: Training settings added after grids had started, with the value those grids ran with: a
 #: ``cells.jsonl`` header leaves them out at that value, so the earlier grids still resume.
@@ -437,9 +450,22 @@ def table2(summary: list[dict], column: str = "train_cpu_seconds") -> list[dict]
     return rows
 
 
+def paper_seconds(model: str, num_modes: int | None, tol: float) -> float:
+    """The paper's Table 2 entry for ``model`` (``"NGGP"`` or ``"CGP-Flow"`` with ``num_modes``)
+    at ``tol``; NaN where the table has none."""
+    column = "NGGP" if model == "NGGP" else f"M={num_modes}"
+    for paper_tol, row in PAPER_TABLE2.items():
+        if math.isclose(tol, paper_tol, rel_tol=1e-9):
+            return float(row.get(column, float("nan")))
+    return float("nan")
+
+
 def check_targets(summary: list[dict]) -> list[dict]:
-    """The issue's targets per (depth, tol, M >= 3): CGP-Flow scores higher than NGGP and needs
-    fewer training NFE (forward + backward)."""
+    """The issue's targets per (depth, tol, M >= 3): CGP-Flow scores higher than NGGP, needs
+    fewer training NFE (forward + backward), and trains in at most half the paper's Table 2
+    seconds at that tolerance (``twice_under``; judged on the mean CPU seconds, NaN-safe: False
+    where either is missing). Each entry carries both sides' training counts, so a comparison of
+    a complete cell with an incomplete one can be told apart."""
     out = []
     for s in summary:
         if s["model"] != "CGP-Flow" or s["num_modes"] < 3:
@@ -449,11 +475,41 @@ def check_targets(summary: list[dict]) -> list[dict]:
             continue
         nfe = s["nfe_forward"] + s["nfe_backward"]
         nfe_ng = ng["nfe_forward"] + ng["nfe_backward"]
+        paper = paper_seconds("CGP-Flow", s["num_modes"], s["tol"])
         out.append({"num_modes": s["num_modes"], "depth": s["depth"], "tol": s["tol"],
-                    "score": s["score_mean"], "score_nggp": ng["score_mean"],
+                    "trainings": s["trainings"] - s["failed"],
+                    "trainings_nggp": ng["trainings"] - ng["failed"],
+                    "score": s["score_mean"], "score_sem": s["score_sem"],
+                    "score_nggp": ng["score_mean"],
                     "higher_score": bool(s["score_mean"] > ng["score_mean"]),
-                    "nfe": nfe, "nfe_nggp": nfe_ng, "fewer_nfe": bool(nfe < nfe_ng)})
+                    "nfe": nfe, "nfe_nggp": nfe_ng, "fewer_nfe": bool(nfe < nfe_ng),
+                    "cpu_seconds": s["train_cpu_seconds"], "paper_seconds": paper,
+                    "twice_under": bool(2 * s["train_cpu_seconds"] <= paper)})
     return out
+
+
+def format_targets(targets: list[dict]) -> str:
+    """One line per :func:`check_targets` entry and a count of each target met."""
+    lines = []
+    for t in targets:
+        sem = "" if not math.isfinite(t["score_sem"]) else f" ± {t['score_sem']:.2f}"
+        lines.append(
+            f"target M={t['num_modes']} depth {t['depth']} tol {t['tol']:g}: score "
+            f"{t['score']:.2f}{sem} (n={t['trainings']}) vs NGGP {t['score_nggp']:.2f} "
+            f"(n={t['trainings_nggp']}) ({'higher' if t['higher_score'] else 'not higher'}); "
+            f"NFE {t['nfe']:.0f} vs {t['nfe_nggp']:.0f} "
+            f"({'fewer' if t['fewer_nfe'] else 'not fewer'}); CPU s {_fmt(t['cpu_seconds'], '.0f')} "
+            f"vs Table 2 {_fmt(t['paper_seconds'], '.0f')} "
+            f"({'>= 2x under' if t['twice_under'] else 'not 2x under'})")
+    if targets:
+        n = len(targets)
+        count = lambda key: sum(t[key] for t in targets)  # noqa: E731
+        complete = max(max(t["trainings"], t["trainings_nggp"]) for t in targets)
+        full = [t for t in targets if min(t["trainings"], t["trainings_nggp"]) == complete]
+        lines.append(f"targets met: higher score {count('higher_score')} of {n}, fewer NFE "
+                     f"{count('fewer_nfe')} of {n}, >= 2x under Table 2 {count('twice_under')} of "
+                     f"{n}; {len(full)} of the {n} comparisons have {complete} trainings on both sides")
+    return "\n".join(lines)
 
 
 def _fmt(v, spec: str) -> str:
@@ -837,11 +893,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     print(format_summary(summary))
     print()
     print(format_table2(t2))
-    for t in targets:
-        print(f"target M={t['num_modes']} depth {t['depth']} tol {t['tol']:g}: score "
-              f"{t['score']:.2f} vs NGGP {t['score_nggp']:.2f} "
-              f"({'higher' if t['higher_score'] else 'not higher'}); NFE {t['nfe']:.0f} vs "
-              f"{t['nfe_nggp']:.0f} ({'fewer' if t['fewer_nfe'] else 'not fewer'})")
+    if targets:
+        print(format_targets(targets))
     print(f"{len(cells)} trainings in {wall:.0f} s ({runner}); results in {out}")
     return report
 

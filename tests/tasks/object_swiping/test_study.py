@@ -14,9 +14,12 @@ from tasks.evaluation.parallel import run_jobs
 from tasks.object_swiping.study import (
     PRESETS,
     build_cells,
+    check_targets,
     evaluate_policy,
     format_summary,
     format_table2,
+    format_targets,
+    paper_seconds,
     reproduce,
     run_cell,
     summarise,
@@ -136,6 +139,33 @@ def test_summary_spread_and_table2_from_rows():
     t2 = table2(partial)
     assert [set(r) for r in t2] == [{"depth", "tol", "NGGP", "M=3"}] * 2
     assert "NGGP" in format_table2(t2).splitlines()[0]
+
+
+def test_targets_compare_with_nggp_and_the_paper_table():
+    def row(model, m, score, nfe, cpu, tol=1e-4):
+        return {"model": model, "num_modes": m, "depth": 3, "tol": tol, "score": score,
+                "error": None, "nfe_forward": nfe, "nfe_backward": nfe / 2,
+                "nfe_forward_per_step": 1.0, "nfe_backward_per_step": 0.5, "train_seconds": cpu,
+                "train_cpu_seconds": cpu}
+
+    rows = [row("NGGP", None, 4.0, 100.0, 300.0),
+            row("CGP-Flow", 3, 4.5, 80.0, 100.0), row("CGP-Flow", 3, 4.7, 80.0, 118.0),
+            row("CGP-Flow", 4, 3.5, 120.0, 150.0),  # Table 2 at 1e-4: M = 4 207 s
+            row("CGP-Flow", 2, 5.0, 1.0, 1.0)]  # M = 2 is not a target
+    targets = check_targets(summarise(rows))
+    assert [t["num_modes"] for t in targets] == [3, 4]
+    m3, m4 = targets
+    assert m3["higher_score"] and m3["fewer_nfe"] and m3["twice_under"]  # 109 <= 218 / 2
+    assert m3["paper_seconds"] == 218 and m3["trainings"] == 2 and m3["trainings_nggp"] == 1
+    assert not (m4["higher_score"] or m4["fewer_nfe"] or m4["twice_under"])  # 150 > 207 / 2
+    assert paper_seconds("NGGP", None, 1e-2) == 236 and math.isnan(paper_seconds("NGGP", None, 0.5))
+    text = format_targets(targets).splitlines()
+    assert text[-1] == ("targets met: higher score 1 of 2, fewer NFE 1 of 2, >= 2x under Table 2 "
+                        "1 of 2; 0 of the 2 comparisons have 2 trainings on both sides")
+    assert "score 4.60 ± 0.10 (n=2) vs NGGP 4.00 (n=1)" in text[0]
+    # a tolerance the paper has no row for: the time target cannot be met
+    (odd,) = check_targets(summarise([dict(r, tol=0.5) for r in rows[:2]]))
+    assert math.isnan(odd["paper_seconds"]) and not odd["twice_under"]
 
 
 def test_evaluate_policy_scores_a_perfect_policy():
