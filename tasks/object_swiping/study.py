@@ -115,6 +115,7 @@ __all__ = [
     "plot_study",
     "check_targets",
     "format_targets",
+    "remaining_estimate",
     "paper_seconds",
     "PAPER_TABLE2",
     "run_from_args",
@@ -512,6 +513,21 @@ def format_targets(targets: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def remaining_estimate(todo: list[Cell], finished: list[dict]) -> dict:
+    """The trainings ``todo`` still needs: ``{"trainings": n, "cpu_seconds": s}``, each counted
+    at the mean CPU seconds of its configuration's ``finished`` trainings (rows of
+    :func:`run_cell`), or of all of them where its configuration has none yet (NaN when nothing
+    has finished)."""
+    ok = [r for r in finished if math.isfinite(r.get("train_cpu_seconds", float("nan")))]
+    overall = float(np.mean([r["train_cpu_seconds"] for r in ok])) if ok else float("nan")
+    by_key: dict[tuple, list[float]] = {}
+    for r in ok:
+        by_key.setdefault((r["model"], r["num_modes"], r["depth"], r["tol"]), []).append(
+            r["train_cpu_seconds"])
+    total = sum(float(np.mean(by_key[c.key])) if c.key in by_key else overall for c in todo)
+    return {"trainings": len(todo), "cpu_seconds": float(total)}
+
+
 def _fmt(v, spec: str) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
@@ -844,6 +860,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     if train:  # an evaluation that failed as a whole runs again (the training is re-read)
         finished = {k: r for k, r in finished.items()
                     if not str(r.get("error") or "").startswith("evaluation:")}
+    remaining = remaining_estimate([c for c in cells if _cell_id(c) not in finished],
+                                   list(finished.values()))
     if not train:
         cells = [c for c in cells if _cell_id(c) in finished]
         if not cells:
@@ -887,6 +905,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         "expert_score": float(np.mean(info["scores"])), "runner": runner,
         "workers": workers, "wall_seconds": wall, "cells": rows, "summary": summary,
         "table2": t2, "targets": targets, "figures": paths, "provenance": provenance(),
+        "remaining_before": remaining,
     }
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(_jsonable(report), f, indent=1)
@@ -895,6 +914,11 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     print(format_table2(t2))
     if targets:
         print(format_targets(targets))
+    if not train and remaining["trainings"]:
+        print(f"{len(cells)} of the grid's {len(cells) + remaining['trainings']} trainings "
+              f"finished; the other {remaining['trainings']} need ≈ "
+              f"{remaining['cpu_seconds'] / 3600:.1f} core-hours (each at the mean CPU s of its "
+              f"configuration's finished trainings, or of all of them)")
     print(f"{len(cells)} trainings in {wall:.0f} s ({runner}); results in {out}")
     return report
 

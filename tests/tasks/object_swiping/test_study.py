@@ -20,6 +20,7 @@ from tasks.object_swiping.study import (
     format_table2,
     format_targets,
     paper_seconds,
+    remaining_estimate,
     reproduce,
     run_cell,
     summarise,
@@ -166,6 +167,22 @@ def test_targets_compare_with_nggp_and_the_paper_table():
     # a tolerance the paper has no row for: the time target cannot be met
     (odd,) = check_targets(summarise([dict(r, tol=0.5) for r in rows[:2]]))
     assert math.isnan(odd["paper_seconds"]) and not odd["twice_under"]
+
+
+def test_remaining_estimate_counts_each_training_at_its_configurations_mean():
+    from types import SimpleNamespace
+
+    def row(model, m, cpu):
+        return {"model": model, "num_modes": m, "depth": 3, "tol": 1e-2, "train_cpu_seconds": cpu}
+
+    finished = [row("CGP-Flow", 3, 100.0), row("CGP-Flow", 3, 200.0), row("NGGP", None, 50.0),
+                row("NGGP", None, float("nan"))]  # a failed training counts for nothing
+    todo = [SimpleNamespace(key=("CGP-Flow", 3, 3, 1e-2)),  # its configuration's mean: 150
+            SimpleNamespace(key=("CGP-Flow", 5, 3, 1e-2))]  # none yet: the mean of all, 350 / 3
+    est = remaining_estimate(todo, finished)
+    assert est["trainings"] == 2 and math.isclose(est["cpu_seconds"], 150.0 + 350.0 / 3)
+    assert remaining_estimate([], finished) == {"trainings": 0, "cpu_seconds": 0.0}
+    assert math.isnan(remaining_estimate(todo[:1], [])["cpu_seconds"])
 
 
 def test_evaluate_policy_scores_a_perfect_policy():
@@ -405,6 +422,10 @@ def test_report_summarises_the_finished_trainings_without_training(tiny_run, tmp
     assert log.read_text() == before and not (tmp_path / "demonstrations.npz").exists()
     assert _numbers(partial["cells"]) == _numbers(report["cells"][:1])
     assert (tmp_path / "results.json").exists() and (tmp_path / "table2.csv").exists()
+    # the rest of the grid, at the one finished training's CPU s where its configuration has none
+    rest = partial["remaining_before"]
+    assert rest["trainings"] == 2 * len(report["cells"]) - 1
+    assert rest["cpu_seconds"] > 0
     with pytest.raises(ValueError, match="no finished training"):
         reproduce("tiny", out=str(tmp_path / "empty"), workers=0, progress=False, train=False)
     monkeypatch.undo()
