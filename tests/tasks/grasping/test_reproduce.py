@@ -48,6 +48,9 @@ def test_tiny_pipeline_writes_json_csv_and_figure(tmp_path):
     assert saved["preset"] == "tiny" and len(saved["runs"]) == len(names)
     assert saved["provenance"]["cgp_gpytorch"] == cg.__version__
     assert os.path.basename(saved["figure"]) == "fig14_grasps.png"
+    targets = saved["targets"]  # the reference model against every other one of the preset
+    assert set(targets["above"]) == {"NGGP", "OMGP (M=3)", "OMGP (M=4)"} & set(names)
+    assert targets["rate"] == report["summary"][REFERENCE_MODEL]["rate"]
     with open(tmp_path / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert [r["model"] for r in rows] == names
@@ -426,3 +429,28 @@ def test_cli_estimate_prints_the_extrapolated_time(monkeypatch, capsys):
     assert main(["reproduce", "grasping", "--preset", "paper", "--estimate", "--quiet"]) == 0
     assert calls == [("paper", {"models": None, "batch_size": None, "progress": False})]
     assert "estimated training time of the paper preset: 2.0 min" in capsys.readouterr().out
+
+
+def test_targets_of_the_reference_model():
+    from tasks.grasping.reproduce import check_targets, format_targets
+
+    def entry(rate, p=None, cpu=500.0, cpu_max=600.0):
+        e = {"rate": rate, "executions": 400, "train_cpu_seconds": cpu, "train_cpu_seconds_max": cpu_max}
+        return e if p is None else {**e, "p": p}
+
+    summary = {"CGP-Flow (M=3)": entry(0.95, cpu=1000.0, cpu_max=1100.0),
+               "NGGP": entry(0.94, p=0.6), "OMGP (M=4)": entry(0.75, p=1e-12)}
+    t = check_targets(summary)
+    assert t["reaches_paper_rate"] and t["paper_rate"] == 0.9
+    assert t["above"]["NGGP"] == {"rate": 0.94, "p": 0.6, "higher": True, "significant": False}
+    assert t["above"]["OMGP (M=4)"]["significant"] and "OMGP (M=3)" not in t["above"]
+    assert not t["under_paper_time"]  # judged on the slowest seed: 1100 > 1072
+    text = format_targets(t)
+    assert "success 95.0% over 400 (≥ the paper's 90%)" in text
+    assert "NGGP 94.0% (higher, not significantly: p = 0.6)" in text
+    assert "(> the paper's 1072 GPU s)" in text
+    summary["CGP-Flow (M=3)"] = entry(0.85, cpu_max=1000.0)
+    t = check_targets(summary)
+    assert not t["reaches_paper_rate"] and t["under_paper_time"]
+    assert t["above"]["NGGP"]["higher"] is False and "NGGP 94.0% (not above" in format_targets(t)
+    assert check_targets({"NGGP": entry(0.9)}) is None and format_targets(None) == ""
