@@ -102,6 +102,30 @@ for k, (ax, f) in enumerate(zip(axes, frames, strict=True)):
     ax.set_title(f"step {k + 1}")
 print("this episode's score:", info["score"])"""),
     ("md", """\
+## The mixing weights: the paper's constant Π or state-dependent Π(x)
+
+The paper's OMGP base has one mixing weight per mode, the same at every state. Here a state with
+one object left has one mode in the data, and a base mode that owns no demonstration there
+predicts from its GP prior: its draws miss. `mixing="state"` learns Π(x) with a small gate
+(`gate_lr_ratio=10` trains it at the flow's rate), so such a mode's weight can vanish where it has
+no data. The same model and schedule with both, and the objects swiped at each of the five steps
+(the paper-preset grid measured this too: `docs/results/object_swiping.md`)."""),
+    ("code", """\
+def train(**mixing):
+    m = cg.CGPFlow(x, y, num_modes=4, condition=osw.RemainingObjectsCondition("mask"),
+                   hidden_dims=(8, 8, 8), activation="silu", rtol=tol, atol=tol,
+                   lengthscale=1.0, noise_std=0.1, num_inducing=20 if SMOKE else 50, seed=0,
+                   **mixing)
+    cg.fit(m, progress=False, **schedule)
+    return m
+
+
+for name, policy in (("constant Π", model),
+                     ("state Π(x)", train(mixing="state", gate_lr_ratio=10.0))):
+    run = evaluate_policy(policy, episodes, seed=1, details=True)
+    print(f"{name}: score {run['scores'].mean():.2f} / 5; objects swiped at steps 1-5:",
+          run["step_rewards"].mean(axis=0).round(2))"""),
+    ("md", """\
 The whole study — CGP-Flow with M = 2…5 against NGGP, dopri5 tolerances 1e-2…1e-6, 3- and
 5-layer flows, 10 trainings per cell, in parallel processes or on a Ray cluster — is
 `tasks.object_swiping.study.reproduce("paper")` (``"quick"``: minutes on a laptop CPU); it writes
