@@ -759,7 +759,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
 
     :param preset: ``"quick"``, ``"paper"`` or ``"tiny"`` (see :data:`PRESETS`).
     :param out: output folder: ``results.json`` (settings, every training, the summary, Table 2,
-        the target checks), ``cells.csv`` (one row per training), ``summary.csv`` (one row per
+        the target checks, ``remaining_before``: the trainings the grid still needed when the
+        call started and their estimated CPU seconds, :func:`remaining_estimate`), ``cells.csv`` (one row per training), ``summary.csv`` (one row per
         configuration), ``table2.csv``, ``demonstrations.npz`` and ``fig8_score.png``,
         ``fig9_nfe.png``, ``fig10_actions.png``.
     :param trainings: independent trainings per configuration (default: the preset's).
