@@ -5,6 +5,14 @@ import numpy as np
 import pytest
 import torch
 
+# The draws of a short variational fit leave a few points with Pareto k > 0.6 and a large
+# variance of their log density: arviz warns that PSIS-LOO / WAIC are then less reliable. These
+# tests check the plumbing and a difference far beyond the standard errors, not that reliability.
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:Estimated shape parameter of Pareto distribution:UserWarning"),
+    pytest.mark.filterwarnings("ignore:For one or more samples the posterior variance:UserWarning"),
+]
+
 
 @pytest.fixture(scope="module")
 def idata(fitted_branches):
