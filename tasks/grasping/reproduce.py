@@ -683,6 +683,7 @@ def check_targets(summary: dict, *, alpha: float = 0.05) -> dict | None:
             above[name] = {"rate": other["rate"], "p": other["p"], "higher": bool(higher),
                            "significant": bool(higher and other["p"] < alpha)}
     return {"model": REFERENCE_MODEL, "rate": ref["rate"], "executions": ref["executions"],
+            "alpha": alpha,
             "paper_rate": paper["rate"], "reaches_paper_rate": bool(ref["rate"] >= paper["rate"]),
             "above": above, "train_cpu_seconds": ref["train_cpu_seconds"],
             "train_cpu_seconds_max": ref["train_cpu_seconds_max"],
@@ -698,7 +699,7 @@ def format_targets(targets: dict | None) -> str:
     parts = [f"success {t['rate']:.1%} over {t['executions']} "
              f"({'≥' if t['reaches_paper_rate'] else '<'} the paper's {t['paper_rate']:.0%})"]
     for name, a in t["above"].items():
-        verdict = ("above, p < 0.05" if a["significant"] else
+        verdict = (f"above, p < {t['alpha']:g}" if a["significant"] else
                    "higher, not significantly" if a["higher"] else "not above")
         parts.append(f"{name} {a['rate']:.1%} ({verdict}: p = {a['p']:.2g})")
     parts.append(f"training {t['train_cpu_seconds']:.0f} CPU s median, "

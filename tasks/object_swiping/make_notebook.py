@@ -66,11 +66,20 @@ states, actions = osw.make_dataset(n_episodes, seed=0)
 x = torch.as_tensor(states)
 y = torch.as_tensor(actions)
 tol = 1e-2 if SMOKE else 1e-3
-model = cg.CGPFlow(x, y, num_modes=4, condition=osw.RemainingObjectsCondition("mask"),
-                   hidden_dims=(8, 8, 8), activation="silu", rtol=tol, atol=tol,
-                   lengthscale=1.0, noise_std=0.1, num_inducing=20 if SMOKE else 50, seed=0)
 schedule = {"rounds": 1, "m_steps": 5} if SMOKE else {"rounds": 4, "m_steps": 75, "lr": 1e-2}
-history = cg.fit(model, progress=False, **schedule)
+
+
+def train(**options):
+    # the notebook's CGP-Flow (M = 4, 3 x 8 SiLU, dopri5 at `tol`), fitted; `options` are
+    # further CGPFlow keyword arguments; returns the model and its training history
+    m = cg.CGPFlow(x, y, num_modes=4, condition=osw.RemainingObjectsCondition("mask"),
+                   hidden_dims=(8, 8, 8), activation="silu", rtol=tol, atol=tol,
+                   lengthscale=1.0, noise_std=0.1, num_inducing=20 if SMOKE else 50, seed=0,
+                   **options)
+    return m, cg.fit(m, progress=False, **schedule)
+
+
+model, history = train()
 print(f"{len(states)} pairs; trained in {history.total_seconds:.1f} s; training NFE forward "
       f"{sum(history.extras['nfe_forward'])}, backward {sum(history.extras['nfe_backward'])}")"""),
     ("md", "## Sampled actions at a state with four objects left (cf. the paper's Fig. 10)"),
@@ -111,17 +120,8 @@ predicts from its GP prior: its draws miss. `mixing="state"` learns Π(x) with a
 no data. The same model and schedule with both, and the objects swiped at each of the five steps
 (the paper-preset grid measured this too: `docs/results/object_swiping.md`)."""),
     ("code", """\
-def train(**mixing):
-    m = cg.CGPFlow(x, y, num_modes=4, condition=osw.RemainingObjectsCondition("mask"),
-                   hidden_dims=(8, 8, 8), activation="silu", rtol=tol, atol=tol,
-                   lengthscale=1.0, noise_std=0.1, num_inducing=20 if SMOKE else 50, seed=0,
-                   **mixing)
-    cg.fit(m, progress=False, **schedule)
-    return m
-
-
-for name, policy in (("constant Π", model),
-                     ("state Π(x)", train(mixing="state", gate_lr_ratio=10.0))):
+gated, _ = train(mixing="state", gate_lr_ratio=10.0)
+for name, policy in (("constant Π", model), ("state Π(x)", gated)):
     run = evaluate_policy(policy, episodes, seed=1, details=True)
     print(f"{name}: score {run['scores'].mean():.2f} / 5; objects swiped at steps 1-5:",
           run["step_rewards"].mean(axis=0).round(2))"""),

@@ -7,6 +7,7 @@ them from rotting while the library changes under them.
 
 import importlib
 import json
+import math
 import pathlib
 import sys
 
@@ -47,7 +48,7 @@ def test_demo_command_writes_its_figure_and_summary(tmp_path, capsys):
     assert main(["demo", "--rounds", "1", "--quiet", "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "demo.json").read_text())
     assert summary == json.loads(capsys.readouterr().out)
-    assert summary["num_modes"] == 4 and summary["test_nll"] == summary["test_nll"]  # finite, not NaN
+    assert summary["num_modes"] == 4 and math.isfinite(summary["test_nll"])
     assert (tmp_path / "omgp_demo.png").stat().st_size > 10_000
 
 

@@ -449,6 +449,8 @@ def test_targets_of_the_reference_model():
     assert "success 95.0% over 400 (≥ the paper's 90%)" in text
     assert "NGGP 94.0% (higher, not significantly: p = 0.6)" in text
     assert "(> the paper's 1072 GPU s)" in text
+    assert "OMGP (M=4) 75.0% (above, p < 0.05: p = 1e-12)" in text
+    assert "above, p < 0.01" in format_targets(check_targets(summary, alpha=0.01))
     summary["CGP-Flow (M=3)"] = entry(0.85, cpu_max=1000.0)
     t = check_targets(summary)
     assert not t["reaches_paper_rate"] and t["under_paper_time"]
