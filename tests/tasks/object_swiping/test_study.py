@@ -448,3 +448,36 @@ def test_cli_carries_resume(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="--resume"):
         main(["reproduce", "ball-shooting", "--preset", "tiny", "--resume", "--traceback",
               "--out", str(tmp_path)])
+
+
+#: The paper grid's record, committed as it grows across sessions (docs/results/object_swiping.md).
+PAPER_GRID_RECORD = os.path.join(os.path.dirname(__file__), "..", "..", "..", "docs", "results",
+                                 "runs", "object_swiping_paper", "cells.jsonl")
+PAPER_GRID = {"trainings": 10, "tolerances": (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)}
+
+
+@pytest.mark.skipif(not os.path.exists(PAPER_GRID_RECORD), reason="no committed paper-grid record")
+def test_the_committed_paper_grid_record_resumes_under_this_code(tmp_path, monkeypatch):
+    """The committed ``cells.jsonl`` of the paper grid is still this code's paper grid: its
+    header matches what ``reproduce`` would write (else ``--resume`` would refuse it and the
+    grid's finished trainings would have to run again), every row is one of the grid's
+    trainings, and ``--report`` summarises them without training."""
+    import shutil
+
+    import tasks.object_swiping.study as study
+
+    lines = [json.loads(line) for line in open(PAPER_GRID_RECORD) if line.strip()]
+    rows = lines[1:]
+    shutil.copy(PAPER_GRID_RECORD, tmp_path / "cells.jsonl")
+    monkeypatch.setattr(study, "run_cell", lambda cell: pytest.fail("trained"))
+    if not rows:  # a record just started: its header must still be this grid's
+        with pytest.raises(ValueError, match="no finished training"):
+            reproduce("paper", out=str(tmp_path), progress=False, figures=False, train=False,
+                      **PAPER_GRID)
+        return
+    report = reproduce("paper", out=str(tmp_path), progress=False, figures=False, train=False,
+                       **PAPER_GRID)
+    assert len(report["cells"]) == len({(r["model"], r["num_modes"], r["depth"], r["tol"],
+                                         r["training"]) for r in rows})
+    assert all(r["error"] is None and math.isfinite(r["score"]) for r in report["cells"])
+    assert report["remaining_before"]["trainings"] == 500 - len(report["cells"])
