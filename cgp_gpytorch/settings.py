@@ -119,9 +119,10 @@ class fused_dynamics(_Setting):
 
 class native_dynamics(_Setting):
     """Whether a fused evaluation of a small flow net on CPU runs in the C++ kernel of
-    :mod:`cgp_gpytorch.flows.native` (default True; built on first use, and skipped with a
-    warning where no compiler is found). ``False`` keeps the tensor-operation path of
-    :mod:`cgp_gpytorch.flows.fused`, which computes the same values and gradients."""
+    :mod:`cgp_gpytorch.flows.native`, and a wider net's elementwise steps per layer too
+    (:class:`~cgp_gpytorch.flows.native.NativeLayerSteps`; default True; built on first use, and
+    skipped with a warning where no compiler is found). ``False`` keeps the tensor-operation path
+    of :mod:`cgp_gpytorch.flows.fused`, which computes the same values and gradients."""
 
     name = "native_dynamics"
     default = True

@@ -239,8 +239,8 @@ class BoundDynamics:
         return h
 
     def with_tangents(self, t: Tensor | float, l: Tensor,  # noqa: E741
-                      tangents: Tensor | None = None, saved: list | None = None
-                      ) -> tuple[Tensor, Tensor]:
+                      tangents: Tensor | None = None, saved: list | None = None,
+                      steps=None) -> tuple[Tensor, Tensor]:
         """``(g [..., D], u [..., K, D])``: the dynamics and the Jacobian-vector products
         :math:`u_k = (\\partial g/\\partial l)\\,v_k` of ``tangents`` ``[..., K, D]`` (``None``: the
         standard basis), carried forward layer by layer: through layer :math:`k`,
@@ -251,21 +251,28 @@ class BoundDynamics:
         :param saved: if a list, each layer appends its intermediates
             ``(h_in, a, gate, z, h_out, sigma'(z) or None, m, u_in or None, u_in W^T)``, which
             is what the hand-written backward pass of :mod:`~cgp_gpytorch.flows.fused` reads.
+        :param steps: the layers' elementwise steps by the C++ kernel
+            (:class:`~cgp_gpytorch.flows.native.NativeLayerSteps`, no autograd), or ``None``:
+            tensor operations.
         """
         h, u, last = l, tangents, len(self.layers) - 1
         for k, (w_t, bias, terms) in enumerate(self.layers):
-            gate, shift = ConcatSquashLinear.gate_and_shift(terms, t)
             a = self._affine(h, w_t, bias)
-            z = torch.addcmul(shift, a, gate)
-            if k < last:
-                y, d = self.activation.value_and_derivative(z)
-                m = gate * d
-            else:
-                y, d, m = z, None, gate
             v = w_t if u is None else torch.matmul(u, w_t)  # identity tangents: W^T itself
+            if steps is not None:
+                gate, z, y, d, m, u_out = steps.forward(t, a, v, terms, k < last)
+            else:
+                gate, shift = ConcatSquashLinear.gate_and_shift(terms, t)
+                z = torch.addcmul(shift, a, gate)
+                if k < last:
+                    y, d = self.activation.value_and_derivative(z)
+                    m = gate * d
+                else:
+                    y, d, m = z, None, gate
+                u_out = v * m.unsqueeze(-2)
             if saved is not None:
                 saved.append((h, a, gate, z, y, d, m, u, v))
-            u, h = v * m.unsqueeze(-2), y
+            u, h = u_out, y
         # without a condition the gates carry no batch dims; give u those of g
         return h, u.expand(*h.shape[:-1], *u.shape[-2:])
 

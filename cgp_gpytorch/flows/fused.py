@@ -31,6 +31,12 @@ the flat derivative ``[N, D + 1 + R]`` = :math:`[g,\\ -\\operatorname{tr},\\ \\l
 :math:`\\bar a_k = \\bar z_k s_k`, :math:`\\bar h_{k-1} = \\bar a_k W_k`, and the parameter
 adjoints are the matching sums over the batch. ``tests/flows/test_flow_fused.py`` checks values
 and gradients against the autograd path and by ``gradcheck``.
+
+A small net on CPU runs all of this in the C++ kernel of :mod:`~cgp_gpytorch.flows.native`; a
+wider one keeps the products here and runs each layer's elementwise steps (everything above but
+the products with :math:`W_k`) by the kernel, one pass each way
+(:class:`~cgp_gpytorch.flows.native.NativeLayerSteps`, or :func:`_layer_adjoints` by tensor
+operations).
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from .native import native_function
+from .native import native_function, native_layer_steps
 
 __all__ = ["augmented_dynamics"]
 
@@ -64,6 +70,30 @@ def augmented_dynamics(bound, t: float, l: Tensor, noise: Tensor | None,  # noqa
     return function.apply(bound, float(t), bool(kinetic), bool(jacobian), l, noise, *params)
 
 
+def _layer_adjoints(grad_u: Tensor, grad_h: Tensor, layer, hidden: bool, activation):
+    """``(grad_v, grad_a, grad_p, grad_z, (Σ grad_a, Σ grad_p, Σ grad_z))``: the adjoints of one
+    layer's elementwise steps (the module docstring's backward, by tensor operations) from those
+    of its outputs ``u`` ``[N, K, out]`` and ``y`` ``[N, out]``; ``grad_p`` is the gate's
+    pre-activation's, the sums are over the points.
+    :class:`~cgp_gpytorch.flows.native.NativeLayerSteps` does the same in one pass."""
+    _, a, s, z, y, d, m, _, v = layer
+    # u_k = v * m
+    grad_v = grad_u * m.unsqueeze(-2)
+    grad_m = (grad_u * v).sum(-2)
+    # m = s sigma'(z) (hidden) or s (last); y = sigma(z) or z
+    if hidden:
+        grad_s = grad_m * d
+        grad_z = torch.addcmul(grad_h * d, grad_m * s, activation.second_derivative(z, y, d))
+    else:
+        grad_s = grad_m
+        grad_z = grad_h
+    # z = a s + q
+    grad_a = grad_z * s
+    grad_s = torch.addcmul(grad_s, grad_z, a)
+    grad_p = grad_s * torch.addcmul(s, s, s, value=-1.0)  # through the sigmoid: s (1 - s)
+    return grad_v, grad_a, grad_p, grad_z, (grad_a.sum(0), grad_p.sum(0), grad_z.sum(0))
+
+
 def _reduce_to(grad: Tensor, like: Tensor) -> Tensor:
     """Sum a per-sample adjoint ``[N, out]`` down to a broadcast input's shape ``[out]``."""
     return grad.sum(0) if like.dim() < grad.dim() else grad
@@ -73,7 +103,10 @@ class _AugmentedDynamics(torch.autograd.Function):
     @staticmethod
     def forward(ctx, bound, t, kinetic, jacobian, l, noise, *params):  # noqa: E741
         saved: list = []
-        h, u = bound.with_tangents(t, l, None if noise is None else noise.unsqueeze(-2), saved)
+        # a net too wide for the kernel: its elementwise steps still by the kernel, if it reads them
+        steps = native_layer_steps(bound, l)
+        h, u = bound.with_tangents(t, l, None if noise is None else noise.unsqueeze(-2), saved,
+                                   steps=steps)
         tr = u.diagonal(dim1=-2, dim2=-1).sum(-1) if noise is None else (u[:, 0, :] * noise).sum(-1)
         columns = [h, tr.neg().unsqueeze(-1)]
         if kinetic:
@@ -81,6 +114,7 @@ class _AugmentedDynamics(torch.autograd.Function):
         if jacobian:
             columns.append(u.pow(2).sum((-2, -1)).unsqueeze(-1))
         ctx.t, ctx.activation, ctx.kinetic, ctx.jacobian = t, bound.activation, kinetic, jacobian
+        ctx.steps = steps
         ctx.save_for_backward(l, noise, *params)  # the inputs, with their version checks
         ctx.layers, ctx.out = saved, (h, u)  # intermediates of this forward pass
         return torch.cat(columns, dim=-1)
@@ -108,12 +142,13 @@ class _AugmentedDynamics(torch.autograd.Function):
         needs = ctx.needs_input_grad[6:]
         last = len(ctx.layers) - 1
         for k in range(last, -1, -1):
-            h, a, s, z, y, d, m, u_prev, v = ctx.layers[k]
+            layer = ctx.layers[k]
+            h, u_prev = layer[0], layer[7]
             w_t = params[_PER_LAYER * k]
             gate_c, shift_c = params[_PER_LAYER * k + 2], params[_PER_LAYER * k + 4]
-            # u_k = v * m
-            grad_v = grad_u * m.unsqueeze(-2)
-            grad_m = (grad_u * v).sum(-2)
+            adjoints = _layer_adjoints if ctx.steps is None else ctx.steps.backward
+            grad_v, grad_a, grad_p, grad_z, (sum_a, sum_p, sum_z) = adjoints(
+                grad_u, grad_h, layer, k < last, activation)
             # v = u_prev W^T (or W^T itself for identity tangents)
             if u_prev is None:
                 grad_w = grad_v.sum(0)
@@ -121,27 +156,16 @@ class _AugmentedDynamics(torch.autograd.Function):
                 grad_w = u_prev.reshape(-1, u_prev.shape[-1]).t() @ grad_v.reshape(-1, grad_v.shape[-1])
                 if k > 0:  # (at k = 0, u_prev is the constant Hutchinson probe)
                     grad_u = grad_v @ w_t.t()
-            # m = s sigma'(z) (hidden) or s (last); y = sigma(z) or z
-            if k < last:
-                grad_s = grad_m * d
-                grad_z = torch.addcmul(grad_h * d, grad_m * s, activation.second_derivative(z, y, d))
-            else:
-                grad_s = grad_m
-                grad_z = grad_h
-            # z = a s + q
-            grad_a = grad_z * s
-            grad_s = torch.addcmul(grad_s, grad_z, a)
-            grad_p = grad_s * torch.addcmul(s, s, s, value=-1.0)  # through the sigmoid: s (1 - s)
             base = _PER_LAYER * k
             grad_w = torch.addmm(grad_w, h.t(), grad_a)
             grads[base] = grad_w
-            grads[base + 1] = grad_a.sum(0)
+            grads[base + 1] = sum_a
             if needs[base + 2]:
                 grads[base + 2] = _reduce_to(grad_p, gate_c)
-            grads[base + 3] = grad_p.sum(0) * t
+            grads[base + 3] = sum_p * t
             if shift_c is not None and needs[base + 4]:
                 grads[base + 4] = grad_z
-            grads[base + 5] = grad_z.sum(0) * t
+            grads[base + 5] = sum_z * t
             if k > 0 or ctx.needs_input_grad[4]:
                 grad_h = grad_a @ w_t.t()
         grad_l = grad_h if ctx.needs_input_grad[4] else None

@@ -29,7 +29,9 @@ path runs, with the same results to round-off:
 
 * ``cg.settings.native_dynamics`` is on (the default);
 * the state is a float32 or float64 ``[N, D]`` CPU tensor and every layer is at most
-  :data:`MAX_WIDTH` wide (wider nets are bound by arithmetic, which BLAS does better);
+  :data:`MAX_WIDTH` wide (wider nets are bound by arithmetic, which BLAS does better: they keep
+  the tensor path's products, with each layer's elementwise steps by the kernel,
+  :class:`NativeLayerSteps`, under the same conditions but the width);
 * the activation is one of :mod:`~cgp_gpytorch.flows.activations`;
 * the kernel builds: it is compiled with :func:`torch.utils.cpp_extension.load` on first use
   (about a minute; cached under ``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``).
@@ -59,14 +61,15 @@ from torch.autograd.function import once_differentiable
 
 from .. import settings
 
-__all__ = ["MAX_WIDTH", "extension", "native_available", "native_function", "native_dopri5",
-           "native_state_dopri5"]
+__all__ = ["MAX_WIDTH", "extension", "native_available", "native_function", "native_layer_steps",
+           "NativeLayerSteps", "native_dopri5", "native_state_dopri5"]
 
 #: The widest layer the kernel takes. A training solve by the C++ solve against the tensor path
 #: (``flows_bench --only 6``): the swiping 3 x 8 net ~5x faster, 3 x 64 1.7x, 2 x 64 at D = 4
 #: 2.2x, 2 x 96 1.55x, 3 x 128 0.58x, 2 x 128 at D = 4 0.71x, the grasping 2 x 180 0.70x: from
 #: about 100 units the tensor path's BLAS products beat the kernel's loops. (With the kernel
-#: alone, before the C++ solve and its blocks of 16 points, the limit was 32.)
+#: alone, before the C++ solve and its blocks of 16 points, the limit was 32. With its
+#: exponentials vectorised, 3 x 128: 0.83x.)
 MAX_WIDTH = 64
 
 #: The kernel's activation ids (``enum Activation`` in the C++ source).
@@ -108,8 +111,10 @@ def extension():
         if not _is_built(name):  # say why the first training pauses
             sys.stderr.write("cgp_gpytorch: building the C++ kernel of the flow dynamics (once "
                              "per machine, about a minute)...\n")
-        return load(name=name, sources=[_SOURCE], extra_cflags=["-O3", "-march=native"],
-                    verbose=False)
+        # -fno-trapping-math (as torch's own build): without it gcc keeps the clamps of
+        # fast_exp as branches, and no loop with an exponential vectorises
+        return load(name=name, sources=[_SOURCE],
+                    extra_cflags=["-O3", "-march=native", "-fno-trapping-math"], verbose=False)
     except Exception as error:  # noqa: BLE001 - any build failure means: use the tensor path
         warnings.warn("cgp_gpytorch: the C++ kernel of the flow dynamics could not be built "
                       f"({type(error).__name__}: {str(error).strip()[:500]}); using the "
@@ -123,25 +128,73 @@ def native_available() -> bool:
     return extension() is not None
 
 
-def native_function(bound, l: Tensor):  # noqa: E741
-    """The autograd function of the kernel if it applies to this evaluation, else ``None``."""
+def _kernel_reads(bound, l: Tensor) -> bool:  # noqa: E741
+    """Whether the kernel's functions can read this evaluation (its width aside)."""
     if not settings.native_dynamics.value():
-        return None
+        return False
     if l.device.type != "cpu" or l.dtype not in (torch.float32, torch.float64) or l.dim() != 2:
-        return None
+        return False
     if getattr(bound.activation, "name", None) not in _ACTIVATION_IDS:
-        return None
-    if max(w_t.shape[-1] for w_t, _, _ in bound.layers) > MAX_WIDTH:
-        return None
+        return False
     # the kernel reads a condition's terms row by row: [N, out] (or a shared [out]) only; other
     # shapes broadcast in the tensor path
     for w_t, _, (gate_c, _, shift_c, _) in bound.layers:
         rows = (l.shape[0], w_t.shape[-1])
         if gate_c.shape not in (rows, rows[1:]) or (shift_c is not None and shift_c.shape != rows):
-            return None
+            return False
+    return True
+
+
+def native_function(bound, l: Tensor):  # noqa: E741
+    """The autograd function of the kernel if it applies to this evaluation, else ``None``."""
+    if max(w_t.shape[-1] for w_t, _, _ in bound.layers) > MAX_WIDTH or not _kernel_reads(bound, l):
+        return None
     if extension() is None:
         return None
     return _NativeAugmentedDynamics
+
+
+def native_layer_steps(bound, l: Tensor) -> NativeLayerSteps | None:  # noqa: E741
+    """The kernel's elementwise steps of one layer for the tensor path
+    (:mod:`~cgp_gpytorch.flows.fused`) of a net too wide for :func:`native_function`, or
+    ``None`` where the kernel cannot read this evaluation (then the tensor operations run)."""
+    if not _kernel_reads(bound, l) or extension() is None:
+        return None
+    return NativeLayerSteps(_activation_spec(bound.activation))
+
+
+class NativeLayerSteps:
+    r"""One layer's elementwise steps by the kernel, each way, in one pass over ``[N, out]``
+    (``layer_forward`` and ``layer_backward`` in the C++ source): what the tensor path does
+    around its two matrix products per layer in some fifteen tensor operations (see
+    :mod:`~cgp_gpytorch.flows.fused` for the equations). A training solve of the grasping
+    2 x 180 net on 256 points is 1.1-1.25x faster with them, NGGP's on 2000 points 1.3-1.5x
+    (``flows_bench --only 8``)."""
+
+    def __init__(self, spec: tuple[int, float, float, float]):
+        self.spec = spec
+
+    def forward(self, t: float, a: Tensor, v: Tensor, terms, hidden: bool):
+        """``(gate, z, y, d, m, u)`` of a layer from ``a = h W^T + b`` ``[N, out]``, ``v = u W^T``
+        ``[N, K, out]`` (or a shared ``[K, out]``) and its condition ``terms``; ``y`` is ``z`` and
+        ``d`` ``None`` for the last layer."""
+        gate_c, gate_t, shift_c, shift_t = terms
+        shift_c = a.new_empty(0) if shift_c is None else shift_c
+        gate, z, y, d, m, u = extension().layer_forward(float(t), a, v, gate_c, gate_t, shift_c,
+                                                         shift_t, hidden, *self.spec)
+        return (gate, z, y, d, m, u) if hidden else (gate, z, z, None, m, u)
+
+    def backward(self, grad_u: Tensor, grad_h: Tensor, layer, hidden: bool, activation=None):
+        """``(grad_v, grad_a, grad_p, grad_z, (Σ grad_a, Σ grad_p, Σ grad_z))`` of a layer's
+        intermediates ``layer`` (as saved by the forward pass) from the adjoints of its outputs
+        ``u`` and ``y``; the sums are over the points (``activation``: unused, the kernel has
+        its own; the signature of the tensor path's ``fused._layer_adjoints``)."""
+        _, a, gate, z, y, d, m, _, v = layer
+        empty = a.new_empty(0)
+        grad_v, grad_a, grad_p, grad_z, sums = extension().layer_backward(
+            grad_u, grad_h, v, a, gate, z, empty if not hidden else y,
+            empty if d is None else d, m, hidden, *self.spec)
+        return grad_v, grad_a, grad_p, grad_z, sums.unbind()
 
 
 def _activation_spec(activation) -> tuple[int, float, float, float]:

@@ -29,6 +29,10 @@ Run from the repository root::
    training solve at wider nets (where the kernel's crossover lies).
 7. The same three paths over a whole object-swiping CGP-Flow training (one EM round of
    ``--train-steps`` M-steps; CPU seconds).
+8. Nets wider than ``MAX_WIDTH`` (the tensor path's products): their layers' elementwise steps
+   by the kernel (``NativeLayerSteps``, the default) against tensor operations
+   (``native_dynamics(False)``), a training solve + backward at the wide shapes of section 4
+   (grasping with both traces) and at NGGP's full batch on grasping (N = 2000).
 
 Section 2's library variant solves with fused evaluations, the other two per operation (their
 replacement trace is only seen by that path).
@@ -432,11 +436,43 @@ def bench_native_mstep(repeats: int, steps: int) -> None:
           f"path's); final objectives " + ", ".join(f"{v:.4f}" for v in objectives.values()))
 
 
+#: section 8's shapes: (name, N, D, condition dim, hidden dims, trace)
+WIDE_SHAPES = (("grasping, Hutchinson", 256, 4, 2, (180, 180), "hutchinson"),
+               ("grasping, exact", 256, 4, 2, (180, 180), "exact"),
+               ("grasping NGGP, N = 2000", 2000, 4, 2, (180, 180), "exact"),
+               ("ball shooting", 100, 1, 1, (256, 256, 256), "exact"))
+
+
+def bench_wide_layer_steps(repeats: int) -> None:
+    from cgp_gpytorch.flows import native
+
+    print(f"== 8. nets wider than {native.MAX_WIDTH} units: the kernel's elementwise layer steps "
+          f"(the default) against tensor operations (``native_dynamics(False)``), training solve + "
+          f"backward at tol 1e-5, {repeats} alternating repeats")
+    if not native.native_available():
+        print("  the kernel does not build here (see the warning); nothing to compare")
+        return
+    for name, n, dim, cdim, hidden, trace in WIDE_SHAPES:
+        torch.manual_seed(0)
+        flow = ConditionalODEFlow(dim, cdim, hidden, "silu", rtol=1e-5, atol=1e-5, trace=trace)
+        flow.dynamics.layers[-1].linear.reset_parameters()  # non-trivial dynamics
+        y, c = torch.randn(n, dim), torch.randn(n, cdim)
+        times: dict[bool, list[float]] = {True: [], False: []}
+        for kernel in times:  # warm-up (and the kernel's build)
+            _timed_solve(flow, y, c, True, kernel)
+        for _ in range(repeats):
+            for kernel in times:
+                times[kernel].append(_timed_solve(flow, y, c, True, kernel))
+        steps, plain = (1e3 * statistics.median(times[k]) for k in (True, False))
+        print(f"  {name:24s} layer steps {steps:7.1f} ms  tensor ops {plain:7.1f} ms "
+              f"({plain / steps:4.2f}x)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--train-steps", type=int, default=150)
-    parser.add_argument("--only", type=int, nargs="*", default=None, help="sections to run (1 2 3 4 5 6 7)")
+    parser.add_argument("--only", type=int, nargs="*", default=None, help="sections to run (1 2 3 4 5 6 7 8)")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float32, CPU")
     sections = {1: lambda: bench_solves(args.repeats, args.train_steps),
@@ -445,7 +481,8 @@ def main() -> None:
                 4: lambda: bench_fused(args.repeats),
                 5: lambda: bench_trace_estimators(args.repeats),
                 6: lambda: bench_native(args.repeats),
-                7: lambda: bench_native_mstep(min(args.repeats, 3), args.train_steps)}
+                7: lambda: bench_native_mstep(min(args.repeats, 3), args.train_steps),
+                8: lambda: bench_wide_layer_steps(args.repeats)}
     for number, run in sections.items():
         if args.only is None or number in args.only:
             run()

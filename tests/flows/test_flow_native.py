@@ -48,6 +48,52 @@ def test_kernel_matches_tensor_path(activation, case):
     _assert_equal_to_round_off(native, plain)
 
 
+@pytest.mark.parametrize("activation", ["silu", "tanh", "softplus", "relu", "elu"])
+@pytest.mark.parametrize("case", ["exact", "hutchinson", "no-context", "regularised"])
+def test_wide_layer_steps_match_tensor_path(activation, case):
+    """A net too wide for the kernel (products by BLAS) runs its layers' elementwise steps by
+    the kernel: the same values and gradients as the tensor operations."""
+    from cgp_gpytorch.flows.native import MAX_WIDTH, native_function, native_layer_steps
+
+    torch.manual_seed(4)
+    dim, cdim, n = 3, 0 if case == "no-context" else 4, 21
+    dyn = ConditionalDynamics(dim, cdim, (MAX_WIDTH + 3, 7), activation, init_scale=1.0).double()
+    l = torch.randn(n, dim, dtype=torch.float64)  # noqa: E741
+    context = torch.randn(n, cdim, dtype=torch.float64) if cdim else None
+    noise = torch.randn(n, dim, dtype=torch.float64).sign() if case == "hutchinson" else None
+    bound = dyn.bind(context)
+    assert native_function(bound, l) is None and native_layer_steps(bound, l) is not None
+    regularised = case == "regularised"
+    native = _evaluate(dyn, context, 0.37, l, noise, regularised, regularised, True)
+    plain = _evaluate(dyn, context, 0.37, l, noise, regularised, regularised, False)
+    _assert_equal_to_round_off(native, plain)
+
+
+def test_wide_layer_steps_gradcheck_and_float32():
+    """The wide path's backward against finite differences of its forward (float64), and its
+    float32 values (the kernel's fast exp) against the tensor operations'."""
+    from cgp_gpytorch.flows.native import MAX_WIDTH
+
+    torch.manual_seed(5)
+    dyn = ConditionalDynamics(2, 3, (MAX_WIDTH + 1,), "silu", init_scale=1.0).double()
+    context = torch.randn(5, 3, dtype=torch.float64)
+    l = torch.randn(5, 2, dtype=torch.float64, requires_grad=True)  # noqa: E741
+    noise = torch.randn(5, 2, dtype=torch.float64).sign()
+
+    def f(l, *_params):  # noqa: E741 - the parameters enter through dyn, bound afresh
+        return augmented_dynamics(dyn.bind(context), 0.6, l, noise, True, True)
+
+    with cg.settings.native_dynamics(True):
+        assert torch.autograd.gradcheck(f, (l, *dyn.parameters()), eps=1e-6, atol=1e-6)
+    dyn = dyn.float()
+    l32, c32 = torch.randn(9, 2), torch.randn(9, 3)  # noqa: E741
+    native = _evaluate(dyn, c32, 0.4, l32, None, True, True, True)
+    plain = _evaluate(dyn, c32, 0.4, l32, None, True, True, False)
+    torch.testing.assert_close(native[0], plain[0], rtol=1e-5, atol=1e-5)
+    for a, b in zip(native[1], plain[1], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
 def _swiping_flow(tol: float, n: int):
     """A float32 flow of the object-swiping shape (3 x 8, D = 2, a 5-D condition) with
     non-trivial dynamics, and ``n`` random targets and conditions."""
@@ -89,18 +135,21 @@ def test_kernel_gradcheck():
 
 
 def test_kernel_applies_only_where_it_pays():
-    """Small float nets on CPU go to the kernel; wider nets, other dtypes, or the setting off
-    keep the tensor path."""
-    from cgp_gpytorch.flows.native import MAX_WIDTH, native_function
+    """Small float nets on CPU go to the kernel; wider nets keep the tensor path's products
+    (with the kernel's elementwise steps); other dtypes, or the setting off, the tensor path."""
+    from cgp_gpytorch.flows.native import MAX_WIDTH, native_function, native_layer_steps
 
     l = torch.randn(4, 2)  # noqa: E741
     small = ConditionalDynamics(2, 0, (8, 8)).bind(None)
     wide = ConditionalDynamics(2, 0, (8, MAX_WIDTH + 1)).bind(None)
     assert native_function(small, l) is not None
     assert native_function(wide, l) is None
+    assert native_layer_steps(wide, l) is not None  # its elementwise steps still by the kernel
     assert native_function(small, l.to(torch.bfloat16)) is None
+    assert native_layer_steps(wide, l.to(torch.bfloat16)) is None
     with cg.settings.native_dynamics(False):
         assert native_function(small, l) is None
+        assert native_layer_steps(wide, l) is None
 
 
 def test_broadcast_condition_terms_take_the_tensor_path():
