@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from .activations import Activation, get_activation
 from .fused import augmented_dynamics
+from .layer_steps import TensorLayerSteps, gate_and_shift
 
 __all__ = ["ConcatSquashLinear", "ConditionalDynamics", "BoundDynamics"]
 
@@ -34,14 +35,6 @@ def _check_int(value, name: str, minimum: int) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}.")
     return value
-
-
-def _affine_in_time(const: Tensor, slope: Tensor, t: Tensor | float) -> Tensor:
-    """:math:`c + t\\,w` in one operation for a plain time; by tensor arithmetic for a time that
-    requires grad (so that, e.g., torchdiffeq's adjoint can differentiate in it)."""
-    if isinstance(t, Tensor) and t.requires_grad:
-        return const + t * slope
-    return torch.add(const, slope, alpha=float(t))
 
 
 class ConcatSquashLinear(nn.Module):
@@ -86,13 +79,9 @@ class ConcatSquashLinear(nn.Module):
         return (F.linear(context, g_w[:, 1:], self.hyper_gate.bias), g_w[:, 0],
                 F.linear(context, b_w[:, 1:]), b_w[:, 0])
 
-    @staticmethod
-    def gate_and_shift(terms, t: Tensor | float) -> tuple[Tensor, Tensor]:
-        """:math:`(\\mathrm{sigmoid}(G z + g),\\ B z)` at time ``t`` from :meth:`condition_terms`."""
-        gate_c, gate_t, shift_c, shift_t = terms
-        gate = torch.sigmoid(_affine_in_time(gate_c, gate_t, t))
-        shift = shift_t * t if shift_c is None else _affine_in_time(shift_c, shift_t, t)
-        return gate, shift
+    #: :math:`(\mathrm{sigmoid}(G z + g),\ B z)` at time ``t`` from :meth:`condition_terms`
+    #: (:func:`~cgp_gpytorch.flows.layer_steps.gate_and_shift`)
+    gate_and_shift = staticmethod(gate_and_shift)
 
     def forward(self, t: Tensor | float, x: Tensor, context: Tensor | None = None) -> Tensor:
         """:param t: scalar time. :param x: ``[..., in_dim]``. :param context: ``[..., H]``."""
@@ -232,7 +221,7 @@ class BoundDynamics:
     def __call__(self, t: Tensor | float, l: Tensor) -> Tensor:  # noqa: E741
         h, last = l, len(self.layers) - 1
         for k, (w_t, bias, terms) in enumerate(self.layers):
-            gate, shift = ConcatSquashLinear.gate_and_shift(terms, t)
+            gate, shift = gate_and_shift(terms, t)
             h = torch.addcmul(shift, self._affine(h, w_t, bias), gate)
             if k < last:
                 h = self.activation(h)
@@ -251,25 +240,17 @@ class BoundDynamics:
         :param saved: if a list, each layer appends its intermediates
             ``(h_in, a, gate, z, h_out, sigma'(z) or None, m, u_in or None, u_in W^T)``, which
             is what the hand-written backward pass of :mod:`~cgp_gpytorch.flows.fused` reads.
-        :param steps: the layers' elementwise steps by the C++ kernel
-            (:class:`~cgp_gpytorch.flows.native.NativeLayerSteps`, no autograd), or ``None``:
-            tensor operations.
+        :param steps: the layers' elementwise steps: a
+            :class:`~cgp_gpytorch.flows.fused.TensorLayerSteps` (``None``: this net's, by tensor
+            operations) or a :class:`~cgp_gpytorch.flows.native.NativeLayerSteps` (C++, no
+            autograd).
         """
+        steps = TensorLayerSteps(self.activation) if steps is None else steps
         h, u, last = l, tangents, len(self.layers) - 1
         for k, (w_t, bias, terms) in enumerate(self.layers):
             a = self._affine(h, w_t, bias)
             v = w_t if u is None else torch.matmul(u, w_t)  # identity tangents: W^T itself
-            if steps is not None:
-                gate, z, y, d, m, u_out = steps.forward(t, a, v, terms, k < last)
-            else:
-                gate, shift = ConcatSquashLinear.gate_and_shift(terms, t)
-                z = torch.addcmul(shift, a, gate)
-                if k < last:
-                    y, d = self.activation.value_and_derivative(z)
-                    m = gate * d
-                else:
-                    y, d, m = z, None, gate
-                u_out = v * m.unsqueeze(-2)
+            gate, z, y, d, m, u_out = steps.forward(t, a, v, terms, k < last)
             if saved is not None:
                 saved.append((h, a, gate, z, y, d, m, u, v))
             u, h = u_out, y

@@ -35,8 +35,8 @@ and gradients against the autograd path and by ``gradcheck``.
 A small net on CPU runs all of this in the C++ kernel of :mod:`~cgp_gpytorch.flows.native`; a
 wider one keeps the products here and runs each layer's elementwise steps (everything above but
 the products with :math:`W_k`) by the kernel, one pass each way
-(:class:`~cgp_gpytorch.flows.native.NativeLayerSteps`, or :func:`_layer_adjoints` by tensor
-operations).
+(:class:`~cgp_gpytorch.flows.native.NativeLayerSteps`, else
+:class:`~cgp_gpytorch.flows.layer_steps.TensorLayerSteps` by tensor operations).
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from .layer_steps import TensorLayerSteps
 from .native import native_function, native_layer_steps
 
 __all__ = ["augmented_dynamics"]
@@ -70,30 +71,6 @@ def augmented_dynamics(bound, t: float, l: Tensor, noise: Tensor | None,  # noqa
     return function.apply(bound, float(t), bool(kinetic), bool(jacobian), l, noise, *params)
 
 
-def _layer_adjoints(grad_u: Tensor, grad_h: Tensor, layer, hidden: bool, activation):
-    """``(grad_v, grad_a, grad_p, grad_z, (Σ grad_a, Σ grad_p, Σ grad_z))``: the adjoints of one
-    layer's elementwise steps (the module docstring's backward, by tensor operations) from those
-    of its outputs ``u`` ``[N, K, out]`` and ``y`` ``[N, out]``; ``grad_p`` is the gate's
-    pre-activation's, the sums are over the points.
-    :class:`~cgp_gpytorch.flows.native.NativeLayerSteps` does the same in one pass."""
-    _, a, s, z, y, d, m, _, v = layer
-    # u_k = v * m
-    grad_v = grad_u * m.unsqueeze(-2)
-    grad_m = (grad_u * v).sum(-2)
-    # m = s sigma'(z) (hidden) or s (last); y = sigma(z) or z
-    if hidden:
-        grad_s = grad_m * d
-        grad_z = torch.addcmul(grad_h * d, grad_m * s, activation.second_derivative(z, y, d))
-    else:
-        grad_s = grad_m
-        grad_z = grad_h
-    # z = a s + q
-    grad_a = grad_z * s
-    grad_s = torch.addcmul(grad_s, grad_z, a)
-    grad_p = grad_s * torch.addcmul(s, s, s, value=-1.0)  # through the sigmoid: s (1 - s)
-    return grad_v, grad_a, grad_p, grad_z, (grad_a.sum(0), grad_p.sum(0), grad_z.sum(0))
-
-
 def _reduce_to(grad: Tensor, like: Tensor) -> Tensor:
     """Sum a per-sample adjoint ``[N, out]`` down to a broadcast input's shape ``[out]``."""
     return grad.sum(0) if like.dim() < grad.dim() else grad
@@ -104,7 +81,7 @@ class _AugmentedDynamics(torch.autograd.Function):
     def forward(ctx, bound, t, kinetic, jacobian, l, noise, *params):  # noqa: E741
         saved: list = []
         # a net too wide for the kernel: its elementwise steps still by the kernel, if it reads them
-        steps = native_layer_steps(bound, l)
+        steps = native_layer_steps(bound, l) or TensorLayerSteps(bound.activation)
         h, u = bound.with_tangents(t, l, None if noise is None else noise.unsqueeze(-2), saved,
                                    steps=steps)
         tr = u.diagonal(dim1=-2, dim2=-1).sum(-1) if noise is None else (u[:, 0, :] * noise).sum(-1)
@@ -113,8 +90,7 @@ class _AugmentedDynamics(torch.autograd.Function):
             columns.append(h.pow(2).sum(-1, keepdim=True))
         if jacobian:
             columns.append(u.pow(2).sum((-2, -1)).unsqueeze(-1))
-        ctx.t, ctx.activation, ctx.kinetic, ctx.jacobian = t, bound.activation, kinetic, jacobian
-        ctx.steps = steps
+        ctx.t, ctx.steps, ctx.kinetic, ctx.jacobian = t, steps, kinetic, jacobian
         ctx.save_for_backward(l, noise, *params)  # the inputs, with their version checks
         ctx.layers, ctx.out = saved, (h, u)  # intermediates of this forward pass
         return torch.cat(columns, dim=-1)
@@ -122,7 +98,7 @@ class _AugmentedDynamics(torch.autograd.Function):
     @staticmethod
     @once_differentiable  # a second derivative through the solve raises instead of going wrong
     def backward(ctx, grad_out):
-        t, activation = ctx.t, ctx.activation
+        t = ctx.t
         _, noise, *params = ctx.saved_tensors
         g, u = ctx.out
         n, dim = g.shape
@@ -146,9 +122,8 @@ class _AugmentedDynamics(torch.autograd.Function):
             h, u_prev = layer[0], layer[7]
             w_t = params[_PER_LAYER * k]
             gate_c, shift_c = params[_PER_LAYER * k + 2], params[_PER_LAYER * k + 4]
-            adjoints = _layer_adjoints if ctx.steps is None else ctx.steps.backward
-            grad_v, grad_a, grad_p, grad_z, (sum_a, sum_p, sum_z) = adjoints(
-                grad_u, grad_h, layer, k < last, activation)
+            grad_v, grad_a, grad_p, grad_z, (sum_a, sum_p, sum_z) = ctx.steps.backward(
+                grad_u, grad_h, layer, k < last)
             # v = u_prev W^T (or W^T itself for identity tangents)
             if u_prev is None:
                 grad_w = grad_v.sum(0)

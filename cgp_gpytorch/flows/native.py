@@ -166,7 +166,8 @@ def native_layer_steps(bound, l: Tensor) -> NativeLayerSteps | None:  # noqa: E7
 class NativeLayerSteps:
     r"""One layer's elementwise steps by the kernel, each way, in one pass over ``[N, out]``
     (``layer_forward`` and ``layer_backward`` in the C++ source): what the tensor path does
-    around its two matrix products per layer in some fifteen tensor operations (see
+    around its two matrix products per layer in some fifteen tensor operations
+    (:class:`~cgp_gpytorch.flows.fused.TensorLayerSteps`, whose interface this is; see
     :mod:`~cgp_gpytorch.flows.fused` for the equations). A training solve of the grasping
     2 x 180 net on 256 points is 1.1-1.25x faster with them, NGGP's on 2000 points 1.3-1.5x
     (``flows_bench --only 8``)."""
@@ -184,11 +185,10 @@ class NativeLayerSteps:
                                                          shift_t, hidden, *self.spec)
         return (gate, z, y, d, m, u) if hidden else (gate, z, z, None, m, u)
 
-    def backward(self, grad_u: Tensor, grad_h: Tensor, layer, hidden: bool, activation=None):
+    def backward(self, grad_u: Tensor, grad_h: Tensor, layer, hidden: bool):
         """``(grad_v, grad_a, grad_p, grad_z, (Σ grad_a, Σ grad_p, Σ grad_z))`` of a layer's
         intermediates ``layer`` (as saved by the forward pass) from the adjoints of its outputs
-        ``u`` and ``y``; the sums are over the points (``activation``: unused, the kernel has
-        its own; the signature of the tensor path's ``fused._layer_adjoints``)."""
+        ``u`` and ``y``; the sums are over the points."""
         _, a, gate, z, y, d, m, _, v = layer
         empty = a.new_empty(0)
         grad_v, grad_a, grad_p, grad_z, sums = extension().layer_backward(

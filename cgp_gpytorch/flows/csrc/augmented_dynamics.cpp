@@ -1164,6 +1164,7 @@ std::vector<torch::Tensor> layer_backward(torch::Tensor grad_u, torch::Tensor gr
                                           torch::Tensor m, bool hidden, int64_t kind, double beta,
                                           double threshold, double alpha) {
   a = a.contiguous();
+  TORCH_CHECK(a.dim() == 2 && a.device().is_cpu(), "layer_backward: a must be a [N, out] CPU tensor");
   const int64_t n = a.size(0), out = a.size(1);
   const bool v_shared = v.dim() == 2;
   const int64_t k_count = v_shared ? v.size(0) : v.size(1);
