@@ -241,9 +241,9 @@ class BoundDynamics:
             ``(h_in, a, gate, z, h_out, sigma'(z) or None, m, u_in or None, u_in W^T)``, which
             is what the hand-written backward pass of :mod:`~cgp_gpytorch.flows.fused` reads.
         :param steps: the layers' elementwise steps: a
-            :class:`~cgp_gpytorch.flows.fused.TensorLayerSteps` (``None``: this net's, by tensor
-            operations) or a :class:`~cgp_gpytorch.flows.native.NativeLayerSteps` (C++, no
-            autograd).
+            :class:`~cgp_gpytorch.flows.layer_steps.TensorLayerSteps` (``None``: this net's, by
+            tensor operations) or a :class:`~cgp_gpytorch.flows.native.NativeLayerSteps` (C++,
+            no autograd).
         """
         steps = TensorLayerSteps(self.activation) if steps is None else steps
         h, u, last = l, tangents, len(self.layers) - 1

@@ -167,7 +167,7 @@ class NativeLayerSteps:
     r"""One layer's elementwise steps by the kernel, each way, in one pass over ``[N, out]``
     (``layer_forward`` and ``layer_backward`` in the C++ source): what the tensor path does
     around its two matrix products per layer in some fifteen tensor operations
-    (:class:`~cgp_gpytorch.flows.fused.TensorLayerSteps`, whose interface this is; see
+    (:class:`~cgp_gpytorch.flows.layer_steps.TensorLayerSteps`, whose interface this is; see
     :mod:`~cgp_gpytorch.flows.fused` for the equations). A training solve of the grasping
     2 x 180 net on 256 points is 1.1-1.25x faster with them, NGGP's on 2000 points 1.3-1.5x
     (``flows_bench --only 8``)."""
