@@ -162,16 +162,19 @@ class _Trainer:
         self.start = (state["period"], state["step"], state["optimizer"], state["period_seconds"],
                       state["total_seconds"])
 
-    def _save(self, period: int, step: int, optimizer, period_seconds: float) -> None:
-        """Write the checkpoint: the model as it is, and the run before ``step`` of ``period``."""
+    def _save(self, period: int, step: int, optimizer, period_seconds: float
+              ) -> tuple[float, float]:
+        """Write the checkpoint: the model as it is, and the run before ``step`` of ``period``.
+        Returns the run's ``(total_seconds, total_cpu_seconds)`` as stored."""
         from ..serialization import save
 
+        totals = (self.start[4] + time.perf_counter() - self.run_start, self._cpu_seconds())
         state = _resume.training_state(
             opts=self.opts, period=period, step=step, period_seconds=period_seconds,
-            total_seconds=self.start[4] + time.perf_counter() - self.run_start,
-            total_cpu_seconds=self._cpu_seconds(), history=self.history, best=self.best,
-            optimizer=optimizer, generator=self.generator, model=self.model)
+            total_seconds=totals[0], total_cpu_seconds=totals[1], history=self.history,
+            best=self.best, optimizer=optimizer, generator=self.generator, model=self.model)
         save(self.model, self.checkpoint, training=state)
+        return totals
 
     def _cpu_seconds(self) -> float:
         return self.cpu_before + time.process_time() - self.cpu_start
@@ -185,8 +188,12 @@ class _Trainer:
             total, every = opts["steps"], opts["decay_every"]
             periods = [(r, min(every, total - r * every)) for r in range(math.ceil(total / every))]
         start_period, start_step = self.start[:2]
+        # a stored run that had finished: nothing to train, and its record (times included) and
+        # file stay as they are; re-reading it is not part of the training
+        finished = start_period >= len(periods)
         self.run_start, self.cpu_start = time.perf_counter(), time.process_time()
         model.train()
+        totals = (self.start[4], self.cpu_before) if finished else None
         bar = tqdm(total=sum(n for _, n in periods), disable=not self.progress,
                    desc=f"fit {type(model).__name__}", leave=False,
                    initial=sum(n for _, n in periods[:start_period]) + start_step)
@@ -210,12 +217,13 @@ class _Trainer:
             raise
         else:
             self._finish()
-            if self.checkpoint:  # the file of a finished run holds the model fit returns
-                self._save(len(periods), 0, None, 0.0)
+            if self.checkpoint and not finished:  # the file of a finished run holds the model
+                totals = self._save(len(periods), 0, None, 0.0)  # fit returns, and its times
         finally:
             bar.close()
-            self.history.total_seconds = self.start[4] + time.perf_counter() - self.run_start
-            self.history.total_cpu_seconds = self._cpu_seconds()
+            if totals is None:
+                totals = (self.start[4] + time.perf_counter() - self.run_start, self._cpu_seconds())
+            self.history.total_seconds, self.history.total_cpu_seconds = totals
         return self.history
 
     def _period(self, index: int, num_steps: int, bar, first_step: int = 0,

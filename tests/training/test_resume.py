@@ -86,9 +86,14 @@ def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(tmp_path, 
         assert torch.equal(stored.state_dict()[key], value), key
     again = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
     _kill_at(monkeypatch, cg.SparseOMGP, 1)  # a finished run must not evaluate its objective
+    stored_bytes = path.read_bytes()
     second = cg.fit(again, progress=False, checkpoint=path, resume=True, **schedule)
     monkeypatch.undo()
     assert second.objective == first.objective  # nothing left to train: the stored run's record
+    # its times too (re-reading is not training), and the file is left as it was
+    assert (second.total_seconds, second.total_cpu_seconds) == (first.total_seconds,
+                                                                first.total_cpu_seconds)
+    assert path.read_bytes() == stored_bytes
     for key, value in model.state_dict().items():
         assert torch.equal(again.state_dict()[key], value), key
 
