@@ -92,11 +92,13 @@ def _build_name() -> str:
 
 
 def _is_built(name: str) -> bool:
-    """Whether a build of ``name`` is cached (False where that cannot be told)."""
+    """Whether a build of ``name`` is cached and newer than the C++ source (ninja rebuilds an
+    older one: after an upgrade, or in a fresh clone); False where that cannot be told."""
     try:
         from torch.utils.cpp_extension import _get_build_directory  # private: may go away
 
-        return os.path.exists(os.path.join(_get_build_directory(name, verbose=False), f"{name}.so"))
+        built = os.path.join(_get_build_directory(name, verbose=False), f"{name}.so")
+        return os.path.getmtime(built) >= os.path.getmtime(_SOURCE)
     except Exception:  # noqa: BLE001 - only decides whether to print a message
         return False
 

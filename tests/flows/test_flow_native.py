@@ -294,3 +294,23 @@ def test_native_state_solve_matches_the_python_integrator(dtype):
                                           max_num_steps=100) is not None
     assert native.native_state_dopri5(bound, latent, 0.0, 1.0, rtol=1e-3, atol=1e-3,
                                       max_num_steps=100) is None  # parameters need a gradient
+
+
+def test_the_build_message_is_shown_when_a_build_will_run(tmp_path, monkeypatch):
+    """The first-use message says why a training pauses: no cached build, or one older than the
+    C++ source (which ninja rebuilds), but not for a current build."""
+    import os
+
+    import torch.utils.cpp_extension as cpp_extension
+
+    from cgp_gpytorch.flows import native
+
+    monkeypatch.setattr(cpp_extension, "_get_build_directory", lambda name, verbose: str(tmp_path))
+    assert not native._is_built("kernel")  # nothing cached
+    built = tmp_path / "kernel.so"
+    built.write_bytes(b"")
+    source_time = os.path.getmtime(native._SOURCE)
+    os.utime(built, (source_time - 10, source_time - 10))
+    assert not native._is_built("kernel")  # older than the source: ninja rebuilds it
+    os.utime(built, (source_time + 10, source_time + 10))
+    assert native._is_built("kernel")
