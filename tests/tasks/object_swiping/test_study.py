@@ -466,7 +466,12 @@ def test_the_committed_paper_grid_record_resumes_under_this_code(tmp_path, monke
 
     import tasks.object_swiping.study as study
 
-    lines = [json.loads(line) for line in open(PAPER_GRID_RECORD) if line.strip()]
+    text = [line for line in open(PAPER_GRID_RECORD) if line.strip()]
+    lines = [json.loads(line) for line in text[:-1]]
+    try:  # the last row may be cut off (committed while the grid appended it): reproduce skips it
+        lines.append(json.loads(text[-1]))
+    except json.JSONDecodeError:
+        pass
     rows = lines[1:]
     shutil.copy(PAPER_GRID_RECORD, tmp_path / "cells.jsonl")
     monkeypatch.setattr(study, "run_cell", lambda cell: pytest.fail("trained"))
