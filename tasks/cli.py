@@ -58,6 +58,8 @@ def _reproduce(args) -> int:
 
     torch.set_num_threads(1)
     args.out = args.out or f"results/{args.task}"
+    if args.gate_fit_iterations is not None and args.task != "grasping":
+        raise ValueError(f"`--gate-fit-iterations`: grasping only, not {args.task}.")
     if args.task == "object-swiping":
         from tasks.object_swiping.study import run_from_args
 
@@ -75,7 +77,8 @@ def _reproduce(args) -> int:
         reproduce_grasping(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
                            batch_size=args.batch_size, executions=args.executions,
                            scaling=args.scaling, rnode=args.rnode, mixing=args.mixing,
-                           gate_lr_ratio=args.gate_lr_ratio, rounds=args.rounds,
+                           gate_lr_ratio=args.gate_lr_ratio,
+                           gate_fit_iterations=args.gate_fit_iterations, rounds=args.rounds,
                            m_steps=args.m_steps, lr_decay=args.lr_decay,
                            minibatch_bound=args.minibatch_bound,
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
@@ -131,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--gate-lr-ratio", type=float, default=None,
                         help="with --mixing state: the gate's learning rate relative to the OMGP "
                              "base's (default 0.1); object-swiping too")
+    shared.add_argument("--gate-fit-iterations", type=int, default=None,
+                        help="grasping, with --mixing state: L-BFGS iterations fitting the gate "
+                             "to the final responsibilities after training (default 0, none)")
     shared.add_argument("--batch-size", type=int, default=None,
                         help="grasping: M-step mini-batch size (0 = full batch)")
     shared.add_argument("--executions", type=int, default=None, help="grasping: test executions per model")

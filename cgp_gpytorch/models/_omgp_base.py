@@ -39,9 +39,9 @@ class OMGPComponents(ApproximateGP):
                  num_data: int, *, lengthscale: float, outputscale: float,
                  learn_inducing_locations: bool, learn_mixing_weights: bool,
                  mixing_concentration: float, mixing: str, jitter: float | None,
-                 gate_lr_ratio: float = 0.1):
+                 gate_lr_ratio: float = 0.1, gate_fit_iterations: int = 0):
         gating = make_gating(mixing, inducing_points.shape[-1], num_modes, inducing_points.dtype,
-                             gate_lr_ratio)
+                             gate_lr_ratio, gate_fit_iterations)
         strategy = OMGPVariationalStrategy(
             self, inducing_points, num_modes, num_outputs, num_data,
             learn_inducing_locations=learn_inducing_locations,
@@ -68,7 +68,8 @@ class OMGPBase(Module):
                  lengthscale: float, outputscale: float, noise_std: float,
                  learn_inducing_locations: bool, learn_mixing_weights: bool,
                  mixing_concentration: float = 1.0, mixing: str = "constant",
-                 jitter: float | None = None, gate_lr_ratio: float = 0.1):
+                 jitter: float | None = None, gate_lr_ratio: float = 0.1,
+                 gate_fit_iterations: int = 0):
         super().__init__()
         if inducing_points is None:
             inducing_points = initial_inducing_points(train_inputs, num_inducing)
@@ -78,6 +79,7 @@ class OMGPBase(Module):
             learn_inducing_locations=learn_inducing_locations,
             learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
             mixing=mixing, jitter=jitter, gate_lr_ratio=gate_lr_ratio,
+            gate_fit_iterations=gate_fit_iterations,
         )
         self.likelihood = ComponentGaussianLikelihood(output_transform, noise_std=noise_std)
         self.mll = SparseOMGPBound(self.likelihood, self.gp)
@@ -151,6 +153,13 @@ class OMGPBase(Module):
                    "lr": lr * getattr(gating, "lr_ratio", 1.0)}]
         return [g for g in groups if g["params"]]  # e.g. a gate the user froze
 
+    def fit_gate(self, x: torch.Tensor, max_iter: int | None = None) -> tuple[float, float]:
+        """Fit a state gate to the current q(Z)
+        (:meth:`~cgp_gpytorch.variational.OMGPVariationalStrategy.fit_gate`)."""
+        result = self.strategy.fit_gate(x, max_iter)
+        self.strategy.clear_cache()
+        return result
+
     @torch.no_grad()
     def mixing_matrix(self, x: torch.Tensor) -> torch.Tensor:
         """Π at standardised inputs ``x`` ``[n, Dx]``: ``[n, M]`` (constant rows without a gate)."""
@@ -184,3 +193,22 @@ class OMGPAssignments:
     def mixing_matrix(self, x) -> torch.Tensor:
         """Π at user-unit states ``x`` ``[n, Dx]``: ``[n, M]``."""
         return self.base.mixing_matrix(self.x_transform(self._check_x(x)))
+
+    def fit_gate(self, max_iter: int | None = None) -> tuple[float, float]:
+        r"""With ``mixing="state"``, fit the whole gate to the current q(Z) by L-BFGS: the
+        gate's exact M-step, :math:`\max\frac1N\sum_{nm} r_{nm}\log\Pi_m(\mathbf x_n)`
+        (see :meth:`~cgp_gpytorch.variational.OMGPVariationalStrategy.fit_gate`; kept only if
+        that rises). Training does this itself at the end with ``gate_fit_iterations > 0``.
+
+        :param max_iter: L-BFGS iterations (default: the model's ``gate_fit_iterations``).
+        :returns: the mean log-prior of the assignments before and after.
+        """
+        if self.base.strategy.gating is None:
+            raise ValueError(f"fit_gate needs a state gate; this {type(self).__name__} was built "
+                             "with mixing='constant'.")
+        return self.base.fit_gate(self.train_inputs, max_iter)
+
+    def _end_of_training(self) -> None:
+        """After the final E-step: fit the gate to the final q(Z) (``gate_fit_iterations``)."""
+        if self.base.strategy.gating is not None:
+            self.base.fit_gate(self.train_inputs)

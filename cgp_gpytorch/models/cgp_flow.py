@@ -53,7 +53,8 @@ class CGPFlow(OMGPAssignments, PolicyModel):
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
                  noise_std: float = 0.1, learn_inducing_locations: bool = True,
                  learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
-                 mixing: str = "constant", gate_lr_ratio: float = 0.1, init: str = "sequential",
+                 mixing: str = "constant", gate_lr_ratio: float = 0.1,
+                 gate_fit_iterations: int = 0, init: str = "sequential",
                  jitter: float | None = None, base_lr_ratio: float = 0.1, condition=None,
                  hidden_dims: Sequence[int] = (256, 256, 256), activation="silu",
                  method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-5,
@@ -65,7 +66,8 @@ class CGPFlow(OMGPAssignments, PolicyModel):
             self, num_modes, num_inducing, inducing_points, lengthscale, outputscale, noise_std, init,
             learn_inducing_locations=learn_inducing_locations,
             learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
-            mixing=mixing, gate_lr_ratio=gate_lr_ratio, jitter=jitter)
+            mixing=mixing, gate_lr_ratio=gate_lr_ratio, gate_fit_iterations=gate_fit_iterations,
+            jitter=jitter)
         self.base_lr_ratio = check_positive_float("base_lr_ratio", base_lr_ratio)
         flow_kwargs = flow_arguments(hidden_dims, activation, method, rtol, atol, trace, adjoint,
                                      rnode, max_num_steps, step_size)
@@ -74,8 +76,8 @@ class CGPFlow(OMGPAssignments, PolicyModel):
                        learn_inducing_locations=learn_inducing_locations,
                        learn_mixing_weights=learn_mixing_weights,
                        mixing_concentration=mixing_concentration, mixing=mixing,
-                       gate_lr_ratio=gate_lr_ratio, init=init,
-                       jitter=jitter,
+                       gate_lr_ratio=gate_lr_ratio, gate_fit_iterations=gate_fit_iterations,
+                       init=init, jitter=jitter,
                        base_lr_ratio=base_lr_ratio, condition=condition, flow_dtype=flow_dtype,
                        hidden_dims=hidden_dims, activation=activation, method=method, rtol=rtol,
                        atol=atol, trace=trace, adjoint=adjoint, rnode=rnode,
@@ -121,7 +123,9 @@ class CGPFlow(OMGPAssignments, PolicyModel):
         self.base.strategy.clear_cache()
 
     def _end_of_training(self) -> None:
-        """A flow trained with a fixed-step solver is checked against dopri5 (see ``FlowHead``)."""
+        """The gate's final fit (``gate_fit_iterations``); a flow trained with a fixed-step
+        solver is checked against dopri5 (see ``FlowHead``)."""
+        super()._end_of_training()
         self.fixed_step_validation = self.head.validate_fixed_step(self.train_targets, self.train_x)
 
     def round_extras(self) -> dict:

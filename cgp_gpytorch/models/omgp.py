@@ -45,6 +45,10 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
     :param gate_lr_ratio: with ``mixing="state"``, the gate's M-step learning rate relative to the
         base's (default 0.1, see :class:`~cgp_gpytorch.variational.gating.StateGating`; in a
         CGP-Flow the base's rate is itself ``base_lr_ratio`` of the flow's).
+    :param gate_fit_iterations: with ``mixing="state"``, L-BFGS iterations that fit the whole
+        gate to the final q(Z) after training (:meth:`fit_gate`; default 0, none). The M-step's
+        slow gate stays short of the final responsibilities; on the grasping task 300 iterations
+        (≈ 2 s) halved the CGP-Flow's grasps at legs the obstacle removes.
     :param init: q(Z) initialisation: ``"sequential"`` (deterministic, default), ``"uniform"``,
         ``"random"`` (seeded by ``seed``).
     :param jitter: Cholesky jitter for K_uu (default by dtype).
@@ -59,21 +63,23 @@ class SparseOMGP(OMGPAssignments, PolicyModel):
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
                  noise_std: float = 0.05, learn_inducing_locations: bool = True,
                  learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
-                 mixing: str = "constant", gate_lr_ratio: float = 0.1, init: str = "sequential",
+                 mixing: str = "constant", gate_lr_ratio: float = 0.1,
+                 gate_fit_iterations: int = 0, init: str = "sequential",
                  jitter: float | None = None, **kwargs):
         super().__init__(train_x, train_y, **kwargs)
         base_kwargs = omgp_base_arguments(
             self, num_modes, num_inducing, inducing_points, lengthscale, outputscale, noise_std, init,
             learn_inducing_locations=learn_inducing_locations,
             learn_mixing_weights=learn_mixing_weights, mixing_concentration=mixing_concentration,
-            mixing=mixing, gate_lr_ratio=gate_lr_ratio, jitter=jitter)
+            mixing=mixing, gate_lr_ratio=gate_lr_ratio, gate_fit_iterations=gate_fit_iterations,
+            jitter=jitter)
         self._remember(num_modes=base_kwargs["num_modes"], num_inducing=base_kwargs["num_inducing"],
                        lengthscale=lengthscale, outputscale=outputscale, noise_std=noise_std,
                        learn_inducing_locations=learn_inducing_locations,
                        learn_mixing_weights=learn_mixing_weights,
                        mixing_concentration=mixing_concentration, mixing=mixing,
-                       gate_lr_ratio=gate_lr_ratio, init=init,
-                       jitter=jitter)
+                       gate_lr_ratio=gate_lr_ratio, gate_fit_iterations=gate_fit_iterations,
+                       init=init, jitter=jitter)
         with self._seeded():  # the state gate's hidden layers draw their initial weights
             self.base = OMGPBase(self.train_inputs, self.num_outputs, self.y_transform, **base_kwargs)
         self.to(device=self.device, dtype=self.dtype)
@@ -134,6 +140,12 @@ def omgp_base_arguments(model: PolicyModel, num_modes, num_inducing, inducing_po
     if "gate_lr_ratio" in options:
         options["gate_lr_ratio"] = check_positive_float("gate_lr_ratio", options["gate_lr_ratio"],
                                                         allow_zero=True)
+    if "gate_fit_iterations" in options:
+        options["gate_fit_iterations"] = check_positive_int(
+            "gate_fit_iterations", options["gate_fit_iterations"], minimum=0)
+        if options["gate_fit_iterations"] and options.get("mixing") != "state":
+            raise ValueError("`gate_fit_iterations` fits the state gate, so it needs mixing='state'; "
+                             f"got mixing={options.get('mixing')!r}.")
     if inducing_points is not None:
         z = model._check_x(inducing_points, name="inducing_points")
         inducing = model.x_transform(z)

@@ -6,7 +6,9 @@ with the state, a constant :math:`\\Pi` keeps giving a component its share at st
 branch has ended (that mass is wasted) and under-weights a branch that exists only in a small
 region. A gate lets the weights follow the state. The OMGP strategy fits its output bias (the
 constant part of the logits) in the E-step, the way the paper's constant Π is updated there, and
-the whole gate in the M-step.
+the whole gate in the M-step; after training it can fit the gate to the final q(Z) outright
+(``fit_iterations``, :meth:`OMGPVariationalStrategy.fit_gate
+<cgp_gpytorch.variational.OMGPVariationalStrategy.fit_gate>`).
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
+
+from .._validation import check_positive_int
 
 __all__ = ["StateGating"]
 
@@ -27,6 +31,13 @@ class StateGating(nn.Module):
     :param hidden_dims: hidden widths.
     :param lr_ratio: the gate's M-step learning rate relative to the base's (default 0.1; 0
         leaves the state dependence at zero, which is exactly the paper's constant Π).
+    :param fit_iterations: L-BFGS iterations with which the model fits the whole gate to the
+        final q(Z) once training has ended (default 0: none). The M-step moves the gate only as
+        far as its few hundred Adam steps per round take it, and the slow rate that keeps EM
+        mobile (below) leaves it short of what the final responsibilities say: on the grasping
+        task the trained gate still gave a mode 12 % on average (up to 25 %) at the one-leg
+        states, where no demonstration belonged to it. There is no later E-step for a sharp gate to lock, so fitting it fully
+        at the end is safe.
 
     The last layer starts at zero, so :math:`\\Pi(\\mathbf x) = 1/M` everywhere until the E-step
     has seen the responsibilities. Why the slower rate: a gate fitted at the base's rate follows
@@ -36,12 +47,13 @@ class StateGating(nn.Module):
     """
 
     def __init__(self, num_inputs: int, num_modes: int, hidden_dims: Sequence[int] = (32, 32),
-                 lr_ratio: float = 0.1):
+                 lr_ratio: float = 0.1, fit_iterations: int = 0):
         super().__init__()
         if not (isinstance(lr_ratio, (int, float)) and not isinstance(lr_ratio, bool)
                 and 0.0 <= float(lr_ratio) < float("inf")):
             raise ValueError(f"`lr_ratio` must be a finite float >= 0, got {lr_ratio!r}.")
         self.lr_ratio = float(lr_ratio)
+        self.fit_iterations = check_positive_int("fit_iterations", fit_iterations, minimum=0)
         dims = (int(num_inputs), *(int(h) for h in hidden_dims))
         layers: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:], strict=True):
@@ -62,11 +74,12 @@ class StateGating(nn.Module):
 
 
 def make_gating(mixing: str, num_inputs: int, num_modes: int, dtype: torch.dtype,
-                lr_ratio: float = 0.1) -> nn.Module | None:
+                lr_ratio: float = 0.1, fit_iterations: int = 0) -> nn.Module | None:
     """The gate for a model's ``mixing`` option: ``"constant"`` → None, ``"state"`` →
-    :class:`StateGating` (with ``lr_ratio``)."""
+    :class:`StateGating` (with ``lr_ratio`` and ``fit_iterations``)."""
     if mixing == "constant":
         return None
     if mixing == "state":
-        return StateGating(num_inputs, num_modes, lr_ratio=lr_ratio).to(dtype)
+        return StateGating(num_inputs, num_modes, lr_ratio=lr_ratio,
+                           fit_iterations=fit_iterations).to(dtype)
     raise ValueError(f"`mixing` must be 'constant' or 'state', got {mixing!r}.")

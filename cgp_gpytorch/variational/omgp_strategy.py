@@ -276,19 +276,69 @@ class OMGPVariationalStrategy(Module):
         bias = getattr(self.gating, "output_bias", None)
         if x is None or bias is None:
             return
-        r = self.responsibilities
-
-        def fit() -> torch.Tensor:  # Σ r log Π(x) up to q(Z)'s entropy, fixed here
-            return -om.assignment_kl(r, self.mixing_matrix(x))
-
-        start, best = bias.detach().clone(), fit()
+        start, best = bias.detach().clone(), self._prior_fit(x)
         logits = self.gating(x) - bias  # the state-dependent part, fixed here
-        target = r.mean(0).clamp_min(1e-12).log()
+        target = self.responsibilities.mean(0).clamp_min(1e-12).log()
         for _ in range(GATE_BIAS_ITERATIONS):
             average = torch.softmax(logits + bias, dim=-1).mean(0)
             bias.add_(target - average.clamp_min(1e-300).log())
-        if not fit() > best:
+        if not self._prior_fit(x) > best:
             bias.copy_(start)
+
+    def _prior_fit(self, x: torch.Tensor) -> torch.Tensor:
+        r""":math:`\sum_{nm} r_{nm}\log\Pi_m(\mathbf x_n)` up to q(Z)'s entropy (the part of
+        :math:`-\mathrm{KL}(q(Z)\,\|\,p(Z))` that Π moves)."""
+        return -om.assignment_kl(self.responsibilities, self.mixing_matrix(x))
+
+    def fit_gate(self, x: torch.Tensor, max_iter: int | None = None) -> tuple[float, float]:
+        r"""Fit the whole gate to the current q(Z): the gate's exact M-step.
+
+        The gate enters the bound only through :math:`-\mathrm{KL}(q(Z)\,\|\,p(Z\mid\mathbf X))`,
+        so with q(Z) fixed its optimum maximises :math:`F = \frac1N\sum_{nm} r_{nm}\log
+        \Pi_m(\mathbf x_n)` (a cross-entropy to the responsibilities). L-BFGS with a strong-Wolfe
+        line search runs on every trainable parameter of the gate; the result is kept only if
+        :math:`F` rose (else the gate is put back), so this never lowers the bound. The
+        constant Π's E-step update is this optimum in closed form.
+
+        :param x: the standardised training inputs ``[N, Dx]`` (the rows of q(Z)).
+        :param max_iter: L-BFGS iterations (default: the gate's ``fit_iterations``; 0 or a model
+            without a gate: nothing is done).
+        :returns: :math:`F` before and after (equal when nothing changed).
+        """
+        gate = self.gating
+        if max_iter is None:
+            max_iter = getattr(gate, "fit_iterations", 0)
+        max_iter = check_positive_int("max_iter", max_iter, minimum=0)
+
+        def fit() -> torch.Tensor:
+            return self._prior_fit(x) / x.shape[0]
+
+        with torch.no_grad():
+            start = float(fit())
+        params = [] if gate is None else [p for p in gate.parameters() if p.requires_grad]
+        if not max_iter or not params:
+            return start, start
+        saved = [p.detach().clone() for p in params]
+        optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, history_size=GATE_FIT_HISTORY,
+                                      line_search_fn="strong_wolfe")
+
+        def closure() -> torch.Tensor:
+            optimizer.zero_grad()
+            loss = -fit()
+            loss.backward()
+            return loss
+
+        with torch.enable_grad():
+            optimizer.step(closure)
+        for p in params:
+            p.grad = None
+        with torch.no_grad():
+            end = float(fit())
+            if not end > start:  # NaN included
+                for p, old in zip(params, saved, strict=True):
+                    p.copy_(old)
+                end = start
+        return start, end
 
     @torch.no_grad()
     def e_step(self, x: torch.Tensor, y: torch.Tensor, noise: torch.Tensor, *,
@@ -309,6 +359,7 @@ class OMGPVariationalStrategy(Module):
 
 
 GATE_BIAS_ITERATIONS = 20  # iterative-scaling sweeps per E-step update (each a softmax on [N, M])
+GATE_FIT_HISTORY = 20  # L-BFGS memory of fit_gate (the gate has ~1.2k parameters)
 
 
 def _softmax_with_prior(ell: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

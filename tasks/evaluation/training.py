@@ -12,7 +12,8 @@ import torch
 
 import cgp_gpytorch as cg
 
-__all__ = ["ModelSpec", "train_policy", "MODEL_CLASSES", "with_model_options", "check_gate_lr_ratio"]
+__all__ = ["ModelSpec", "train_policy", "MODEL_CLASSES", "with_model_options", "check_gate_lr_ratio",
+           "check_gate_fit_iterations"]
 
 MODEL_CLASSES = {
     "GP": cg.ExactGPPolicy,
@@ -37,14 +38,15 @@ class ModelSpec:
 
 
 def with_model_options(specs, *, rnode: float | None = None, mixing: str | None = None,
-                       trace: str | None = None,
-                       gate_lr_ratio: float | None = None) -> list[ModelSpec]:
+                       trace: str | None = None, gate_lr_ratio: float | None = None,
+                       gate_fit_iterations: int | None = None) -> list[ModelSpec]:
     """``specs`` with command-line model options added to the constructor arguments that take
     them: ``rnode`` (λ >= 0) and ``trace`` (``"auto"``/``"exact"``/``"hutchinson"``, the
     log-determinant's trace in training solves) for the flow models, ``mixing``
     (``"constant"``/``"state"``) and, with ``mixing="state"``, ``gate_lr_ratio`` (the state
-    gate's learning rate relative to the base's, finite >= 0) for the OMGP-based models.
-    ``None`` leaves a spec as it is."""
+    gate's learning rate relative to the base's, finite >= 0) and ``gate_fit_iterations`` (the
+    gate's final L-BFGS fit, an int >= 0) for the OMGP-based models. ``None`` leaves a spec as
+    it is."""
     if rnode is not None and (isinstance(rnode, bool) or not isinstance(rnode, (int, float)) or rnode < 0):
         raise ValueError(f"`rnode` must be None or a float >= 0, got {rnode!r}.")
     if mixing is not None and mixing not in ("constant", "state"):
@@ -53,6 +55,8 @@ def with_model_options(specs, *, rnode: float | None = None, mixing: str | None 
         raise ValueError(f"`trace` must be None, 'auto', 'exact' or 'hutchinson', got {trace!r}.")
     if gate_lr_ratio is not None:
         gate_lr_ratio = check_gate_lr_ratio(gate_lr_ratio, mixing)
+    if gate_fit_iterations is not None:
+        gate_fit_iterations = check_gate_fit_iterations(gate_fit_iterations, mixing)
     out = []
     for spec in specs:
         extra = {}
@@ -64,6 +68,8 @@ def with_model_options(specs, *, rnode: float | None = None, mixing: str | None 
             extra["mixing"] = mixing
             if gate_lr_ratio is not None:
                 extra["gate_lr_ratio"] = gate_lr_ratio
+            if gate_fit_iterations is not None:
+                extra["gate_fit_iterations"] = gate_fit_iterations
         out.append(ModelSpec(spec.name, spec.kind, {**spec.model_kwargs, **extra}, spec.fit_kwargs)
                    if extra else spec)
     return out
@@ -76,11 +82,25 @@ def check_gate_lr_ratio(gate_lr_ratio, mixing) -> float:
     if (isinstance(gate_lr_ratio, bool) or not isinstance(gate_lr_ratio, (int, float))
             or not 0 <= gate_lr_ratio < math.inf):
         raise ValueError(f"`gate_lr_ratio` must be None or a finite float >= 0, got {gate_lr_ratio!r}.")
+    _check_state_mixing("gate_lr_ratio", mixing)
+    return float(gate_lr_ratio)
+
+
+def check_gate_fit_iterations(gate_fit_iterations, mixing) -> int:
+    """A command-line ``gate_fit_iterations`` as an int, refused (naming the argument) unless it
+    is an integer >= 0 and ``mixing`` is ``"state"`` (see :func:`check_gate_lr_ratio`)."""
+    if (isinstance(gate_fit_iterations, bool) or not isinstance(gate_fit_iterations, int)
+            or gate_fit_iterations < 0):
+        raise ValueError(f"`gate_fit_iterations` must be None or an integer >= 0, got {gate_fit_iterations!r}.")
+    _check_state_mixing("gate_fit_iterations", mixing)
+    return int(gate_fit_iterations)
+
+
+def _check_state_mixing(name: str, mixing) -> None:
     if mixing != "state":
-        raise ValueError(f"`gate_lr_ratio` sets the state gate, so it needs mixing='state'; "
+        raise ValueError(f"`{name}` sets the state gate, so it needs mixing='state'; "
                          f"got mixing={mixing!r}"
                          f"{' (the default: constant)' if mixing is None else ''}.")
-    return float(gate_lr_ratio)
 
 
 def train_policy(spec: ModelSpec, states, actions, *, seed: int, progress: bool = True,

@@ -204,7 +204,7 @@ def _check_count(name: str, value, minimum: int = 1) -> int:
 def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=None,
                   m_steps=None, lr_decay=None, full_batch_rounds=None,
                   flow_modes=None, flow_noise_std=None, trace=None,
-                  gate_lr_ratio=None) -> list[ModelSpec]:
+                  gate_lr_ratio=None, gate_fit_iterations=None) -> list[ModelSpec]:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     specs = list(PRESETS[preset]["models"])
@@ -239,7 +239,7 @@ def _select_specs(preset: str, models, batch_size, rnode, mixing=None, rounds=No
         full_batch_rounds = _check_count("full_batch_rounds", full_batch_rounds, minimum=0)
         specs = [_with_full_batch_rounds(s, full_batch_rounds) for s in specs]
     return with_model_options(specs, rnode=rnode, mixing=mixing, trace=trace,
-                              gate_lr_ratio=gate_lr_ratio)
+                              gate_lr_ratio=gate_lr_ratio, gate_fit_iterations=gate_fit_iterations)
 
 
 def _with_flow_modes(specs: list[ModelSpec], modes) -> list[ModelSpec]:
@@ -419,9 +419,9 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               models: list[str] | None = None, batch_size: int | None = None,
               executions: int | None = None, scaling: str | None = None,
               rnode: float | None = None, mixing: str | None = None,
-              gate_lr_ratio: float | None = None, rounds: int | None = None,
-              m_steps: int | None = None, lr_decay: float | None = None,
-              minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
+              gate_lr_ratio: float | None = None, gate_fit_iterations: int | None = None,
+              rounds: int | None = None, m_steps: int | None = None,
+              lr_decay: float | None = None, minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
               flow_modes=None, flow_noise_std: float | None = None, trace: str | None = None,
               workers: int = 0,
               progress: bool = True,
@@ -449,6 +449,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         (``None``: the preset's, constant).
     :param gate_lr_ratio: with ``mixing="state"``, the state gate's learning rate relative to the
         OMGP base's (``None``: the library's, 0.1).
+    :param gate_fit_iterations: with ``mixing="state"``, L-BFGS iterations that fit the gate to
+        the final q(Z) after training (``cg.CGPFlow(gate_fit_iterations=)``; ``None``: 0, none).
     :param rounds: EM rounds of the OMGP-based models (``None``: the preset's).
     :param m_steps: Adam steps per EM round of the OMGP-based models (``None``: the preset's);
         with ``rounds``, the same total steps can be spread over more E-steps.
@@ -475,7 +477,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :returns: the report written to ``results.json``.
     """
     specs = _select_specs(preset, models, batch_size, rnode, mixing, rounds, m_steps, lr_decay,
-                          full_batch_rounds, flow_modes, flow_noise_std, trace, gate_lr_ratio)
+                          full_batch_rounds, flow_modes, flow_noise_std, trace, gate_lr_ratio,
+                          gate_fit_iterations)
     if minibatch_bound is None:  # the preset's, else the library's
         minibatch_bound = PRESETS[preset].get("minibatch_bound", cg.settings.minibatch_bound.default)
     minibatch_bound = cg.settings.minibatch_bound.check(minibatch_bound)  # before any training
@@ -517,7 +520,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     rows = [r["run"] for r in results]
     summary = _summarise(specs, rows)
     report = {"preset": preset, "seeds": seeds, "batch_size": batch_size, "rnode": rnode,
-              "mixing": mixing, "gate_lr_ratio": gate_lr_ratio, "rounds": rounds,
+              "mixing": mixing, "gate_lr_ratio": gate_lr_ratio,
+              "gate_fit_iterations": gate_fit_iterations, "rounds": rounds,
               "m_steps": m_steps, "lr_decay": lr_decay,
               "minibatch_bound": minibatch_bound, "full_batch_rounds": full_batch_rounds,
               "flow_modes": None if flow_modes is None else [int(m) for m in flow_modes],
