@@ -109,6 +109,12 @@ def test_with_model_options_sets_the_right_kinds():
     for bad, match in (({"gate_lr_ratio": 1.0}, "mixing='state'"),
                        ({"mixing": "constant", "gate_lr_ratio": 1.0}, "mixing='state'"),
                        ({"mixing": "state", "gate_lr_ratio": -1.0}, "gate_lr_ratio"),
-                       ({"mixing": "state", "gate_lr_ratio": True}, "gate_lr_ratio")):
+                       ({"mixing": "state", "gate_lr_ratio": True}, "gate_lr_ratio"),
+                       ({"gate_fit_iterations": 10}, "mixing='state'"),
+                       ({"mixing": "state", "gate_fit_iterations": -1}, "gate_fit_iterations"),
+                       ({"mixing": "state", "gate_fit_iterations": 2.5}, "gate_fit_iterations")):
         with pytest.raises(ValueError, match=match):
             with_model_options(specs, **bad)
+    fitted = with_model_options(specs, mixing="state", gate_fit_iterations=100)
+    assert fitted[3].model_kwargs == {"num_modes": 2, "mixing": "state", "gate_fit_iterations": 100}
+    assert fitted[2].model_kwargs == {}

@@ -1,5 +1,7 @@
 """State-dependent mixing weights (``mixing="state"``, :class:`StateGating`)."""
 
+import math
+
 import pytest
 import torch
 
@@ -153,3 +155,62 @@ def test_models_with_a_gate_built_alike_are_alike():
     assert not torch.equal(other.base.strategy.gating.net[0].weight, a.base.strategy.gating.net[0].weight)
     histories = [cg.fit(m, rounds=2, m_steps=5, progress=False).objective for m in (a, b)]
     assert histories[0] == histories[1]
+
+
+def _step_responsibilities(x):
+    """q(Z) that is a function of the state: mode 0 left of 0, mode 1 right of it."""
+    left = (x[:, 0] < 0).to(x.dtype)
+    return torch.stack([left, 1 - left], dim=-1)
+
+
+def test_fit_gate_fits_the_gate_to_the_responsibilities_and_never_lowers_their_log_prior():
+    """The gate's exact M-step: with q(Z) fixed to a step in the state, a fresh (uniform) gate
+    fitted by ``fit_gate`` follows the step; the mean log-prior F of the assignments rises from
+    log(1/2), a second fit never lowers it, and 0 iterations change nothing."""
+    x, y = _ending_branch(n=80, seed=5)
+    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10, mixing="state",
+                          learn_mixing_weights=False)
+    strategy = model.base.strategy
+    strategy.responsibilities.copy_(_step_responsibilities(model.train_inputs))
+    before = [p.detach().clone() for p in strategy.gating.parameters()]
+    assert model.fit_gate(0) == pytest.approx((math.log(0.5), math.log(0.5)))
+    assert all(torch.equal(p, q) for p, q in zip(strategy.gating.parameters(), before, strict=True))
+    start, end = model.fit_gate(200)
+    assert start == pytest.approx(math.log(0.5)) and end > -0.05
+    pi = model.mixing_matrix(torch.tensor([[-1.0], [1.0]], dtype=torch.float64))
+    assert float(pi[0, 0]) > 0.97 and float(pi[1, 1]) > 0.97
+    again = model.fit_gate(20)
+    assert again[0] == pytest.approx(end) and again[1] >= again[0]
+
+
+@pytest.mark.parametrize("cls", [cg.SparseOMGP, cg.CGPFlow])
+def test_gate_fit_iterations_fit_the_gate_once_training_has_ended(cls, tmp_path):
+    """``gate_fit_iterations``: the same training as without it up to the final E-step (the
+    same q(Z)), then a gate whose assignments' log-prior is higher; a saved model keeps the
+    fitted gate and the option."""
+    x, y = _ending_branch(n=60, seed=6)
+    extra = {"hidden_dims": (8,), "rtol": 1e-3, "atol": 1e-3} if cls is cg.CGPFlow else {}
+    plain, fitted = (cls(x, y, num_modes=2, num_inducing=8, mixing="state", seed=1,
+                         gate_fit_iterations=k, **extra) for k in (0, 50))
+    for model in (plain, fitted):
+        cg.fit(model, rounds=2, m_steps=10, lr=0.02, progress=False)
+    torch.testing.assert_close(fitted.responsibilities, plain.responsibilities)
+    with torch.no_grad():
+        f_plain, f_fitted = (float(m.base.strategy._prior_fit(m.train_inputs)) for m in (plain, fitted))
+    assert f_fitted > f_plain
+    fitted.save(tmp_path / "fitted.pt")
+    loaded = cg.load(tmp_path / "fitted.pt")
+    assert loaded.base.strategy.gating.fit_iterations == 50
+    torch.testing.assert_close(loaded.mixing_matrix(x), fitted.mixing_matrix(x))
+
+
+def test_gate_fit_errors():
+    x, y = _ending_branch(n=30)
+    with pytest.raises(ValueError, match="gate_fit_iterations.*mixing='state'"):
+        cg.SparseOMGP(x, y, num_modes=2, num_inducing=8, gate_fit_iterations=10)
+    with pytest.raises(ValueError, match="gate_fit_iterations"):
+        cg.SparseOMGP(x, y, num_modes=2, num_inducing=8, mixing="state", gate_fit_iterations=-1)
+    with pytest.raises(ValueError, match="mixing='constant'"):
+        cg.SparseOMGP(x, y, num_modes=2, num_inducing=8).fit_gate(10)
+    with pytest.raises(ValueError, match="max_iter"):
+        cg.SparseOMGP(x, y, num_modes=2, num_inducing=8, mixing="state").fit_gate(-3)

@@ -352,6 +352,28 @@ def test_gate_rate_reaches_the_gated_models_and_needs_state_mixing(tmp_path, mon
         rep._select_specs("tiny", None, None, None, mixing="state", gate_lr_ratio=float("nan"))
 
 
+def test_gate_fit_iterations_reach_the_gated_models_from_the_command_line(tmp_path, monkeypatch):
+    """``--gate-fit-iterations``: passed to the OMGP-based models with ``--mixing state``,
+    refused without it and for the other tasks (which have no such option)."""
+    import tasks.grasping.reproduce as rep
+    from tasks.cli import main
+
+    specs = rep._select_specs("tiny", None, None, None, mixing="state", gate_fit_iterations=100)
+    assert {s.name: s.model_kwargs.get("gate_fit_iterations") for s in specs} == {
+        "OMGP (M=3)": 100, "OMGP (M=4)": 100, "NGGP": None, "CGP-Flow (M=2)": 100,
+        "CGP-Flow (M=3)": 100}
+    seen = {}
+    monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
+    assert main(["reproduce", "grasping", "--preset", "tiny", "--mixing", "state",
+                 "--gate-fit-iterations", "100", "--out", str(tmp_path)]) == 0
+    assert seen["gate_fit_iterations"] == 100
+    with pytest.raises(ValueError, match="gate_fit_iterations.*mixing='state'"):
+        rep._select_specs("tiny", None, None, None, gate_fit_iterations=100)
+    with pytest.raises(SystemExit) as exit_:
+        main(["reproduce", "ball-shooting", "--gate-fit-iterations", "100", "--out", str(tmp_path)])
+    assert exit_.value.code == 2
+
+
 def test_flow_modes_replace_the_cgp_flow_rows(tmp_path, monkeypatch):
     from tasks.cli import main
     from tasks.grasping.reproduce import _select_specs
