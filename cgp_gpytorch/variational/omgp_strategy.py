@@ -276,34 +276,50 @@ class OMGPVariationalStrategy(Module):
         bias = getattr(self.gating, "output_bias", None)
         if x is None or bias is None:
             return
-        start, best = bias.detach().clone(), self._prior_fit(x)
+        r = self.responsibilities
+
+        def fit() -> torch.Tensor:  # Σ r log Π(x) up to q(Z)'s entropy, fixed here
+            return -om.assignment_kl(r, self.mixing_matrix(x))
+
+        start, best = bias.detach().clone(), fit()
         logits = self.gating(x) - bias  # the state-dependent part, fixed here
-        target = self.responsibilities.mean(0).clamp_min(1e-12).log()
+        target = r.mean(0).clamp_min(1e-12).log()
         for _ in range(GATE_BIAS_ITERATIONS):
             average = torch.softmax(logits + bias, dim=-1).mean(0)
             bias.add_(target - average.clamp_min(1e-300).log())
-        if not self._prior_fit(x) > best:
+        if not fit() > best:
             bias.copy_(start)
 
-    def _prior_fit(self, x: torch.Tensor) -> torch.Tensor:
-        r""":math:`\sum_{nm} r_{nm}\log\Pi_m(\mathbf x_n)` up to q(Z)'s entropy (the part of
-        :math:`-\mathrm{KL}(q(Z)\,\|\,p(Z))` that Π moves)."""
-        return -om.assignment_kl(self.responsibilities, self.mixing_matrix(x))
+    def assignment_log_prior(self, x: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        r""":math:`F = \frac1{|R|}\sum_{n\in R}\sum_m r_{nm}\log\Pi_m(\mathbf x_n)`, the mean
+        log-prior of the assignments over the rows R (all N by default): the part of
+        :math:`-\mathrm{KL}(q(Z)\,\|\,p(Z))` that Π moves. Differentiable in the gate.
 
-    def fit_gate(self, x: torch.Tensor, max_iter: int | None = None) -> tuple[float, float]:
+        :param x: the standardised training inputs ``[N, Dx]``. :param rows: indices into them.
+        """
+        r = self.responsibilities
+        if rows is not None:
+            x, r = x[rows], r[rows]
+        return (r * self.mixing_matrix(x).clamp_min(1e-300).log()).sum() / r.shape[0]
+
+    def fit_gate(self, x: torch.Tensor, max_iter: int | None = None,
+                 rows: torch.Tensor | None = None) -> tuple[float, float]:
         r"""Fit the whole gate to the current q(Z): the gate's exact M-step.
 
         The gate enters the bound only through :math:`-\mathrm{KL}(q(Z)\,\|\,p(Z\mid\mathbf X))`,
-        so with q(Z) fixed its optimum maximises :math:`F = \frac1N\sum_{nm} r_{nm}\log
-        \Pi_m(\mathbf x_n)` (a cross-entropy to the responsibilities). L-BFGS with a strong-Wolfe
-        line search runs on every trainable parameter of the gate; the result is kept only if
-        :math:`F` rose (else the gate is put back), so this never lowers the bound. The
-        constant Π's E-step update is this optimum in closed form.
+        so with q(Z) fixed its optimum maximises :math:`F` (:meth:`assignment_log_prior`, a
+        negative cross-entropy to the responsibilities). L-BFGS with a strong-Wolfe line search
+        runs on every trainable parameter of the gate; the result is kept only if :math:`F`
+        rose (else the gate is put back), so this never lowers the bound. The constant Π's
+        E-step update is this optimum in closed form. A flexible gate can raise :math:`F` far
+        past what generalises (it learns which of several valid modes each demonstration took),
+        so the iterations are a regulariser: hold rows out (``rows``) to choose them.
 
         :param x: the standardised training inputs ``[N, Dx]`` (the rows of q(Z)).
         :param max_iter: L-BFGS iterations (default: the gate's ``fit_iterations``; 0 or a model
             without a gate: nothing is done).
-        :returns: :math:`F` before and after (equal when nothing changed).
+        :param rows: fit to these rows of q(Z) only (default: all).
+        :returns: :math:`F` on ``rows`` before and after (equal when nothing changed).
         """
         gate = self.gating
         if max_iter is None:
@@ -311,7 +327,7 @@ class OMGPVariationalStrategy(Module):
         max_iter = check_positive_int("max_iter", max_iter, minimum=0)
 
         def fit() -> torch.Tensor:
-            return self._prior_fit(x) / x.shape[0]
+            return self.assignment_log_prior(x, rows)
 
         with torch.no_grad():
             start = float(fit())

@@ -196,7 +196,7 @@ def test_gate_fit_iterations_fit_the_gate_once_training_has_ended(cls, tmp_path)
         cg.fit(model, rounds=2, m_steps=10, lr=0.02, progress=False)
     torch.testing.assert_close(fitted.responsibilities, plain.responsibilities)
     with torch.no_grad():
-        f_plain, f_fitted = (float(m.base.strategy._prior_fit(m.train_inputs)) for m in (plain, fitted))
+        f_plain, f_fitted = (float(m.base.strategy.assignment_log_prior(m.train_inputs)) for m in (plain, fitted))
     assert f_fitted > f_plain
     fitted.save(tmp_path / "fitted.pt")
     loaded = cg.load(tmp_path / "fitted.pt")

@@ -478,3 +478,28 @@ def test_targets_of_the_reference_model():
     assert not t["reaches_paper_rate"] and t["under_paper_time"]
     assert t["above"]["NGGP"]["higher"] is False and "NGGP 94.0% (not above" in format_targets(t)
     assert check_targets({"NGGP": entry(0.9)}) is None and format_targets(None) == ""
+
+
+def test_gate_diagnostics_report_a_gated_run_and_leave_its_gate_as_trained(tmp_path, capsys):
+    """``python -m tasks.grasping.gate_diagnostics``: the gate's weights by number of modes and
+    the held-out fits of a tiny gated run with a final gate fit; the fits start from the
+    trained gate each time and put it back."""
+    from tasks.grasping import gate_diagnostics
+    from tasks.grasping.dataset import load_dataset
+
+    reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=2)"], mixing="state",
+              gate_fit_iterations=5, progress=False, figures=False)
+    assert gate_diagnostics.main([str(tmp_path), "--iterations", "0", "5"]) == 0
+    printed = capsys.readouterr().out
+    assert "mode(s)" in printed and printed.count("fit_gate(") == 2
+    model = cg.load(str(tmp_path / "checkpoints" / "CGP-Flow_M_2_seed0.pt"))
+    assert model.base.strategy.gating.fit_iterations == 5
+    before = model.mixing_matrix(model.train_x)
+    rows = gate_diagnostics.held_out_fit(model, [0, 5])
+    assert rows[0]["iterations"] == 0 and rows[1]["fitted_rows"] >= rows[0]["fitted_rows"]
+    torch.testing.assert_close(model.mixing_matrix(model.train_x), before)
+    states = load_dataset(str(tmp_path / "demonstrations_seed0.npz"))["states"]
+    by_modes = gate_diagnostics.weights_by_num_modes(model, states)
+    assert sum(v["count"] for v in by_modes.values()) == model.num_data
+    for v in by_modes.values():
+        assert sum(v["gate"]) == pytest.approx(1.0) and sum(v["responsibilities"]) == pytest.approx(1.0)
