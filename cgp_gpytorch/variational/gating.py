@@ -35,9 +35,11 @@ class StateGating(nn.Module):
         final q(Z) once training has ended (default 0: none). The M-step moves the gate only as
         far as its few hundred Adam steps per round take it, and the slow rate that keeps EM
         mobile (below) leaves it short of what the final responsibilities say: on the grasping
-        task the trained gate still gave a mode 12 % on average (up to 25 %) at the one-leg
-        states, where no demonstration belonged to it. There is no later E-step for a sharp gate to lock, so fitting it fully
-        at the end is safe.
+        task a trained CGP-Flow's gate still gave its least-used mode 6-13 % at the one-leg
+        states, where the responsibilities gave it at most 0.2 %. After training no E-step
+        follows that a sharp gate could lock, so the fit is safe there. Few iterations act as
+        a regulariser: a gate this flexible keeps raising its fit by learning which of several
+        valid modes each demonstration took.
 
     The last layer starts at zero, so :math:`\\Pi(\\mathbf x) = 1/M` everywhere until the E-step
     has seen the responsibilities. Why the slower rate: a gate fitted at the base's rate follows
