@@ -196,7 +196,7 @@ class OMGPAssignments:
 
     def fit_gate(self, max_iter: int | None = None) -> tuple[float, float]:
         r"""With ``mixing="state"``, fit the whole gate to the current q(Z) by L-BFGS: the
-        gate's exact M-step, :math:`\max\frac1N\sum_{nm} r_{nm}\log\Pi_m(\mathbf x_n)`
+        gate's M-step run towards :math:`\max\frac1N\sum_{nm} r_{nm}\log\Pi_m(\mathbf x_n)`
         (see :meth:`~cgp_gpytorch.variational.OMGPVariationalStrategy.fit_gate`; kept only if
         that rises). Training does this itself at the end with ``gate_fit_iterations > 0``.
 

@@ -304,7 +304,7 @@ class OMGPVariationalStrategy(Module):
 
     def fit_gate(self, x: torch.Tensor, max_iter: int | None = None,
                  rows: torch.Tensor | None = None) -> tuple[float, float]:
-        r"""Fit the whole gate to the current q(Z): the gate's exact M-step.
+        r"""Fit the whole gate to the current q(Z): the gate's M-step, run towards its optimum.
 
         The gate enters the bound only through :math:`-\mathrm{KL}(q(Z)\,\|\,p(Z\mid\mathbf X))`,
         so with q(Z) fixed its optimum maximises :math:`F` (:meth:`assignment_log_prior`, a
