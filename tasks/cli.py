@@ -58,8 +58,8 @@ def _reproduce(args) -> int:
 
     torch.set_num_threads(1)
     args.out = args.out or f"results/{args.task}"
-    if args.gate_fit_iterations is not None and args.task != "grasping":
-        raise ValueError(f"`--gate-fit-iterations`: grasping only, not {args.task}.")
+    if args.gate_fit_iterations is not None and args.task == "object-swiping":
+        raise ValueError("`--gate-fit-iterations`: ball-shooting and grasping only, not object-swiping.")
     if args.task == "object-swiping":
         from tasks.object_swiping.study import run_from_args
 
@@ -94,7 +94,7 @@ def _reproduce(args) -> int:
 
     reproduce(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
               rnode=args.rnode, mixing=args.mixing, gate_lr_ratio=args.gate_lr_ratio,
-              progress=not args.quiet)
+              gate_fit_iterations=args.gate_fit_iterations, progress=not args.quiet)
     return 0
 
 
@@ -135,8 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="with --mixing state: the gate's learning rate relative to the OMGP "
                              "base's (default 0.1); object-swiping too")
     shared.add_argument("--gate-fit-iterations", type=int, default=None,
-                        help="grasping, with --mixing state: L-BFGS iterations fitting the gate "
-                             "to the final responsibilities after training (default 0, none)")
+                        help="with --mixing state: L-BFGS iterations fitting the gate to the "
+                             "final responsibilities after training (default 0, none)")
     shared.add_argument("--batch-size", type=int, default=None,
                         help="grasping: M-step mini-batch size (0 = full batch)")
     shared.add_argument("--executions", type=int, default=None, help="grasping: test executions per model")

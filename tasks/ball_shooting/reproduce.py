@@ -98,12 +98,13 @@ def evaluate_policy(model, executions: int, seed: int) -> dict:
 def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/ball_shooting",
               models: list[str] | None = None, rnode: float | None = None,
               mixing: str | None = None, gate_lr_ratio: float | None = None,
+              gate_fit_iterations: int | None = None,
               progress: bool = True, figures: bool = True) -> dict:
     """Run the study; write ``results.json``, ``results.csv`` and figures under ``out``.
 
     ``rnode`` (λ), ``mixing`` (``"constant"``/``"state"``) and, with state mixing,
-    ``gate_lr_ratio`` override the presets' flow and OMGP options (see
-    :func:`tasks.evaluation.with_model_options`)."""
+    ``gate_lr_ratio`` and ``gate_fit_iterations`` override the presets' flow and OMGP options
+    (see :func:`tasks.evaluation.with_model_options`)."""
     if preset not in PRESETS:
         raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}.")
     if not isinstance(seeds, int) or seeds < 1:
@@ -115,7 +116,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/ball
         if unknown:
             raise ValueError(f"`models` has unknown entries {unknown}; choose from {[s.kind for s in specs]}.")
         specs = [s for s in specs if s.kind in models]
-    specs = with_model_options(specs, rnode=rnode, mixing=mixing, gate_lr_ratio=gate_lr_ratio)
+    specs = with_model_options(specs, rnode=rnode, mixing=mixing, gate_lr_ratio=gate_lr_ratio,
+                               gate_fit_iterations=gate_fit_iterations)
     os.makedirs(out, exist_ok=True)
     rows, runs = [], {s.name: [] for s in specs}
     for seed in range(seeds):
@@ -139,7 +141,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/ball
                 _figures(out, spec.name, model, states, actions, evaluation)
     summary = _summarise(specs, runs)
     report = {"preset": preset, "seeds": seeds, "rnode": rnode, "mixing": mixing,
-              "gate_lr_ratio": gate_lr_ratio, "runs": rows, "summary": summary,
+              "gate_lr_ratio": gate_lr_ratio, "gate_fit_iterations": gate_fit_iterations,
+              "runs": rows, "summary": summary,
               "specs": [asdict(s) for s in specs], "provenance": provenance()}
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(report, f, indent=2, default=str)

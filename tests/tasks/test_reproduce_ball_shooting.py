@@ -63,3 +63,12 @@ def test_cli_parses_and_runs_a_subset(tmp_path, capsys):
     assert main(["reproduce", "ball-shooting", "--preset", "tiny", "--models", "OMGP",
                  "--out", str(tmp_path), "--quiet"]) == 0
     assert "OMGP" in capsys.readouterr().out
+
+
+def test_gate_fit_iterations_reach_the_gated_ball_shooting_models(tmp_path):
+    report = reproduce("tiny", out=str(tmp_path), models=["OMGP"], mixing="state",
+                       gate_fit_iterations=5, progress=False, figures=False)
+    assert report["gate_fit_iterations"] == 5
+    assert [s["model_kwargs"]["gate_fit_iterations"] for s in report["specs"]] == [5]
+    with pytest.raises(ValueError, match="gate_fit_iterations"):
+        reproduce("tiny", out=str(tmp_path), gate_fit_iterations=5)

@@ -354,7 +354,7 @@ def test_gate_rate_reaches_the_gated_models_and_needs_state_mixing(tmp_path, mon
 
 def test_gate_fit_iterations_reach_the_gated_models_from_the_command_line(tmp_path, monkeypatch):
     """``--gate-fit-iterations``: passed to the OMGP-based models with ``--mixing state``,
-    refused without it and for the other tasks (which have no such option)."""
+    refused without it and for object swiping (whose grid has no such option)."""
     import tasks.grasping.reproduce as rep
     from tasks.cli import main
 
@@ -370,7 +370,7 @@ def test_gate_fit_iterations_reach_the_gated_models_from_the_command_line(tmp_pa
     with pytest.raises(ValueError, match="gate_fit_iterations.*mixing='state'"):
         rep._select_specs("tiny", None, None, None, gate_fit_iterations=100)
     with pytest.raises(SystemExit) as exit_:
-        main(["reproduce", "ball-shooting", "--gate-fit-iterations", "100", "--out", str(tmp_path)])
+        main(["reproduce", "object-swiping", "--gate-fit-iterations", "100", "--out", str(tmp_path)])
     assert exit_.value.code == 2
 
 
