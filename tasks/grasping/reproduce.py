@@ -46,7 +46,9 @@ choice is marked *:
   (the gate at the flow's rate) gives CGP-Flow M = 3 86.5 % (seed 0), and with σ = 0.4 and
   Hutchinson's trace 95.2 / 94.0 / 96.2 % (seeds 0–2; 91.8 % pooled with the constant Π);
   ``rnode=0.03`` on top trains in 924 / 1039 / 1062 CPU s (the paper's GPU: 1072 s) at 93.2 /
-  92.2 / 95.8 %.
+  92.2 / 95.8 %; ``gate_fit_iterations=100`` instead (the gate fitted to the final q(Z)) gives
+  96.0 / 94.75 / 97.25 %, and with ``flow_modes=[4]`` 97.75 / 96.0 / 97.0 % (above NGGP,
+  p = 0.039; ``docs/results/grasping.md``).
 
 ``quick`` (≈ 7 min on a shared 2-core CPU): the same models with a 2 × 64 cCNF at tolerance 1e-3;
 OMGPs 5 × 100 steps at lr 1e-2; CGP-Flows 12 × 100 steps at lr 5e-3 starting from the OMGP's
