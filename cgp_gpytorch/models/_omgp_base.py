@@ -153,13 +153,6 @@ class OMGPBase(Module):
                    "lr": lr * getattr(gating, "lr_ratio", 1.0)}]
         return [g for g in groups if g["params"]]  # e.g. a gate the user froze
 
-    def fit_gate(self, x: torch.Tensor, max_iter: int | None = None) -> tuple[float, float]:
-        """Fit a state gate to the current q(Z)
-        (:meth:`~cgp_gpytorch.variational.OMGPVariationalStrategy.fit_gate`)."""
-        result = self.strategy.fit_gate(x, max_iter)
-        self.strategy.clear_cache()
-        return result
-
     @torch.no_grad()
     def mixing_matrix(self, x: torch.Tensor) -> torch.Tensor:
         """Π at standardised inputs ``x`` ``[n, Dx]``: ``[n, M]`` (constant rows without a gate)."""
@@ -206,9 +199,9 @@ class OMGPAssignments:
         if self.base.strategy.gating is None:
             raise ValueError(f"fit_gate needs a state gate; this {type(self).__name__} was built "
                              "with mixing='constant'.")
-        return self.base.fit_gate(self.train_inputs, max_iter)
+        return self.base.strategy.fit_gate(self.train_inputs, max_iter)
 
     def _end_of_training(self) -> None:
         """After the final E-step: fit the gate to the final q(Z) (``gate_fit_iterations``)."""
-        if self.base.strategy.gating is not None:
-            self.base.fit_gate(self.train_inputs)
+        if self.base.strategy.gating is not None:  # (the prediction caches do not hold Π)
+            self.base.strategy.fit_gate(self.train_inputs)

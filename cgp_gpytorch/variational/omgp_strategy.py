@@ -278,7 +278,9 @@ class OMGPVariationalStrategy(Module):
             return
         r = self.responsibilities
 
-        def fit() -> torch.Tensor:  # Σ r log Π(x) up to q(Z)'s entropy, fixed here
+        # Σ r log Π(x) up to q(Z)'s entropy, fixed here: assignment_log_prior without the 1/N
+        # and the entropy, kept in this form so the accept test rounds as in the recorded runs
+        def fit() -> torch.Tensor:
             return -om.assignment_kl(r, self.mixing_matrix(x))
 
         start, best = bias.detach().clone(), fit()
