@@ -61,6 +61,17 @@ class FlowMixture(Distribution):
                          rtol=self.rtol, atol=self.atol, logdet=False)
         return y.to(latent.dtype) * self.scale + self.shift
 
+    @torch.no_grad()
+    def component_sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:  # noqa: B008
+        """Draws of every base component pushed through the flow, ``[*sample_shape, n, M, D]``
+        actions in user units: column ``m`` is what :meth:`sample` returns when it picks
+        component m (the flow bends each component on its own, so this shows where each base
+        mode goes). One batched solve for all of them."""
+        latent = self.base.component_sample(sample_shape).movedim(-2, -3)  # [*S, M, n, D]
+        y, _ = self.flow(latent.to(self._flow_dtype()), self._context_like(latent.shape[:-2]),
+                         rtol=self.rtol, atol=self.atol, logdet=False)
+        return (y.to(latent.dtype) * self.scale + self.shift).movedim(-3, -2)
+
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
         """Log-density of actions ``[..., n, D]`` (user units) → ``[..., n]``."""
         y = (value - self.shift) / self.scale

@@ -57,6 +57,11 @@ class GaussianMixture(MixtureSameFamily):
         """Component variances ``[n, M, D]``."""
         return self.component_distribution.base_dist.scale.square()
 
+    def component_sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:  # noqa: B008
+        """A draw of every component, ``[*sample_shape, n, M, D]`` (column ``m``: what
+        :meth:`sample` returns when it picks component m)."""
+        return self.component_distribution.sample(sample_shape)
+
     @property
     def num_components(self) -> int:
         return self.component_means.shape[-2]

@@ -209,3 +209,28 @@ def test_round_nfe_records_count_every_training_evaluation(cls, kwargs, schedule
     with torch.no_grad():  # what fit does after it: one solve of the training points
         model.head.inverse(model.train_targets, model.train_x)
     assert after == (model.head.flow.nfe_forward, 0)
+
+
+def test_component_samples_are_the_base_components_pushed_through_the_flow(data):
+    """``FlowMixture.component_sample``: pulled back through the flow (each with its own state's
+    condition), every column is the draw of its base component that the same random numbers
+    give; the OMGP's ``GaussianMixture.component_sample`` draws each component."""
+    model = cg.CGPFlow(*data, num_modes=2, num_inducing=12, **SMALL)
+    cg.fit(model, rounds=1, m_steps=15, lr=0.02, progress=False)
+    x = torch.linspace(-0.9, 0.9, 5, dtype=torch.float64).unsqueeze(-1)
+    policy = model.predict(x)
+    torch.manual_seed(3)
+    actions = policy.component_sample(torch.Size([4]))
+    assert actions.shape == (4, 5, 2, 1)
+    torch.manual_seed(3)
+    latents = policy.base.component_sample(torch.Size([4]))  # [4, n, M, D], standardised
+    head = model.head
+    y_std = (actions - policy.shift) / policy.scale
+    context = policy.context.unsqueeze(-2).expand(4, 5, 2, -1)  # state i's condition in row i
+    back, _ = head.flow.inverse(y_std.to(head.flow_dtype), context.to(head.flow_dtype))
+    torch.testing.assert_close(back.to(latents.dtype), latents, atol=1e-4, rtol=0)
+    assert not torch.allclose(y_std, latents, atol=1e-3)  # the trained flow is not the identity
+    omgp = cg.SparseOMGP(*data, num_modes=2, num_inducing=12)
+    mixture = omgp.predict(x)
+    draws = mixture.component_sample(torch.Size([4000]))
+    torch.testing.assert_close(draws.mean(0), mixture.component_means, atol=0.1, rtol=0)

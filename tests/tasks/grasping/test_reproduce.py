@@ -503,3 +503,45 @@ def test_gate_diagnostics_report_a_gated_run_and_leave_its_gate_as_trained(tmp_p
     assert sum(v["count"] for v in by_modes.values()) == model.num_data
     for v in by_modes.values():
         assert sum(v["gate"]) == pytest.approx(1.0) and sum(v["responsibilities"]) == pytest.approx(1.0)
+
+
+def test_mode_diagnostics_flag_modes_at_removed_legs_and_bound_the_gate(tmp_path, capsys):
+    """``python -m tasks.grasping.mode_diagnostics``: hand-made mode samples at the expert's legs
+    and at the leg the obstacle removes are told apart, the oracle gate switches off exactly
+    the latter (and then every grasp is an expert one), and a threshold that flags nothing
+    leaves the success as it was, draw for draw; the command runs on a tiny trained run."""
+    from tasks.grasping import mode_diagnostics as md
+    from tasks.grasping.expert import candidate_grasps, modes
+    from tasks.grasping.scene import leg_azimuths
+
+    states = np.array([[10.0, leg_azimuths(10.0)[k]] for k in range(4)])  # obstacle at leg k
+    actions = np.zeros((2, 4, 2, 4))
+    for i, state in enumerate(states):
+        grasps, _, _ = candidate_grasps(state)
+        actions[:, i, 0] = modes(state)[0]  # mode 0: a leg the expert offers
+        actions[:, i, 1] = grasps[i]  # mode 1: the leg the obstacle removes
+    share, invalid = md.invalid_modes(states, actions)
+    np.testing.assert_array_equal(share, [[0.0, 1.0]] * 4)
+    weights = np.full((4, 2), 0.5)
+    off = md._switch_off(weights, invalid)
+    np.testing.assert_array_equal(off, [[1.0, 0.0]] * 4)
+    assert md.gated_success(states, actions, off, seed=0, repeats=2) == 1.0
+    _, none = md.invalid_modes(states, actions, invalid_fraction=1.0)
+    assert not none.any()
+    assert (md.gated_success(states, actions, md._switch_off(weights, none), seed=3)
+            == md.gated_success(states, actions, weights, seed=3))
+    with pytest.raises(ValueError, match="invalid_fraction"):
+        md.invalid_modes(states, actions, invalid_fraction=1.5)
+    with pytest.raises(ValueError, match="repeats"):
+        md.gated_success(states, actions, weights, seed=0, repeats=3)
+
+    reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=2)"], mixing="state",
+              progress=False, figures=False)
+    assert md.main([str(tmp_path), "--samples", "3", "--repeats", "2", "--executions", "12"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("demonstrations at leg") == 4 and "oracle gate" in printed
+    from tasks.grasping.dataset import load_dataset
+    demos = load_dataset(str(tmp_path / "demonstrations_seed0.npz"))
+    model = cg.load(str(tmp_path / "checkpoints" / "CGP-Flow_M_2_seed0.pt"))
+    table = md.mode_legs(model, demos["states"], demos["actions"])
+    assert table.shape == (4, 2) and table.sum() == model.num_data
