@@ -6,13 +6,14 @@ For every ``checkpoints/<model>_seed<k>.pt`` of a grasping run (``cgp-flows repr
 ... --out RUN_FOLDER``) with a mixture predictive (OMGP, CGP-Flow) it prints
 
 * **the demonstrations' modes by leg**: how many demonstrations at each leg each base mode holds
-  (the argmax of its responsibilities). With fewer modes than legs, one mode serves different
-  legs in different parts of the state space, so *which* mode a state needs changes across the
-  state space as well as *how many*;
+  (the argmax of its responsibilities). One mode can serve different legs in different parts
+  of the state space (with three modes for four legs it must), so *which* modes a state needs
+  changes across the state space as well as *how many*;
 * **where each mode's samples land** at the seed's test states (``--samples`` per state and
   mode): by the expert's number of modes there, the gate's mean weight on modes whose samples
-  mostly (``--invalid-fraction``) land at a leg the expert does not offer (removed by the
-  obstacle or outside the wrist's range), and the expected share of grasps at such legs;
+  land at a leg the expert does not offer (removed by the obstacle or outside the wrist's
+  range) more often than ``--invalid-fraction`` (default 0.5), and the expected share of
+  grasps at such legs;
 * **simulated success** (``--repeats`` draws per test state) with the trained weights and with
   those modes switched off (their weight given to the others). The second is an *oracle* gate:
   it knows the expert's legs, so no policy has it; it bounds what a better gate alone could
@@ -177,9 +178,10 @@ def main(argv: list[str] | None = None) -> int:
         modes = num_modes(states)
         for k in np.unique(modes):
             sel = modes == k
-            print(f"  {k} mode(s), {sel.sum():3d} test states: weight on modes mostly at invalid "
-                  f"legs {np.mean((weights * invalid).sum(-1)[sel]):.3f}, expected grasps at "
-                  f"invalid legs {np.mean((weights * share).sum(-1)[sel]):.3f}")
+            print(f"  {k} mode(s), {sel.sum():3d} test states: weight on modes with more than "
+                  f"{args.invalid_fraction:g} of their grasps at invalid legs "
+                  f"{np.mean((weights * invalid).sum(-1)[sel]):.3f}, expected grasps at invalid "
+                  f"legs {np.mean((weights * share).sum(-1)[sel]):.3f}")
         trained = gated_success(states, actions, weights, 50_000 + seed, args.repeats)
         oracle = gated_success(states, actions, _switch_off(weights, invalid), 50_000 + seed,
                                args.repeats)
