@@ -60,6 +60,8 @@ def _reproduce(args) -> int:
     args.out = args.out or f"results/{args.task}"
     if args.gate_fit_iterations is not None and args.task == "object-swiping":
         raise ValueError("`--gate-fit-iterations`: ball-shooting and grasping only, not object-swiping.")
+    if args.temperature is not None and args.task != "grasping":
+        raise ValueError("`--temperature`: grasping only.")
     if args.task == "object-swiping":
         from tasks.object_swiping.study import run_from_args
 
@@ -83,7 +85,7 @@ def _reproduce(args) -> int:
                            minibatch_bound=args.minibatch_bound,
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
                            flow_modes=args.modes, flow_noise_std=args.flow_noise_std,
-                           trace=args.trace,
+                           trace=args.trace, temperature=args.temperature,
                            progress=not args.quiet,
                            figures=not args.no_figures, resume=args.resume)
         return 0
@@ -96,6 +98,16 @@ def _reproduce(args) -> int:
               rnode=args.rnode, mixing=args.mixing, gate_lr_ratio=args.gate_lr_ratio,
               gate_fit_iterations=args.gate_fit_iterations, progress=not args.quiet)
     return 0
+
+
+def _temperature(text: str):
+    """``--temperature``: a number, or ``validation``."""
+    if text == "validation":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a number > 0 or 'validation', got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -155,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     shared.add_argument("--trace", default=None, choices=["auto", "exact", "hutchinson"],
                         help="grasping: the flow models' trace estimator in training solves "
                              "(default: auto, exact for D <= 4)")
+    shared.add_argument("--temperature", default=None, type=_temperature,
+                        help="grasping: execute every policy at this sampling temperature (each "
+                             "base component's standard deviation times it; default 1), or "
+                             "'validation' to choose it per training on validation executions")
     shared.add_argument("--scaling", default=None, choices=["task", "standardize"],
                         help="grasping: the units the models learn in (default: the preset's, task)")
     shared.add_argument("--estimate", action="store_true",

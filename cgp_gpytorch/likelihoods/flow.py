@@ -38,9 +38,22 @@ class FlowLikelihood(Likelihood):
         """``(L [N, D], log|det ∂L/∂y| [N])`` for standardised actions at user-unit states ``x``."""
         return self._head.inverse(y_std, x, **solver)
 
-    def __call__(self, latent, *args, x=None, rtol=None, atol=None, **kwargs) -> FlowMixture:
+    def __call__(self, latent, *args, x=None, rtol=None, atol=None, temperature: float = 1.0,
+                 **kwargs) -> FlowMixture:
+        """The policy at user-unit states ``x`` from ``model(x)``.
+
+        :param rtol: per-distribution override of the flow's relative tolerance (and ``atol``).
+        :param temperature: τ > 0 scales the base components' standard deviations before the
+            flow (see :meth:`PolicyGaussianLikelihood.__call__`). With a mixture base (CGP-Flow)
+            each mode keeps its weight and its samples move towards the flow's image of its
+            centre; with a single Gaussian (NGGP) the modes are all made by the flow spreading
+            that one Gaussian, so a small τ draws the samples towards one image point.
+        """
         if x is None:
             raise ValueError("FlowLikelihood needs the states: call likelihood(model(x), x=x).")
+        if kwargs:
+            raise TypeError(f"unexpected argument(s) {sorted(kwargs)}")
         transform = self.base.output_transform
-        return FlowMixture(self.base.standardized(latent), self._head.flow, self._head.context(x),
-                           transform.mean, transform.scale, rtol=rtol, atol=atol)
+        return FlowMixture(self.base.standardized(latent, temperature), self._head.flow,
+                           self._head.context(x), transform.mean, transform.scale, rtol=rtol,
+                           atol=atol)

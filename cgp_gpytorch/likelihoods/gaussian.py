@@ -10,6 +10,7 @@ from gpytorch.distributions import MultivariateNormal
 from gpytorch.likelihoods import Likelihood
 from gpytorch.likelihoods.noise_models import HomoskedasticNoise
 
+from .._validation import check_positive_float
 from ..distributions import GaussianMixture, MixtureOfGPs
 from ..transforms import Standardizer
 
@@ -56,13 +57,16 @@ class PolicyGaussianLikelihood(Likelihood):
         """:math:`\\tfrac12\\log 2\\pi\\sigma^2` per noise."""
         return 0.5 * torch.log(2 * math.pi * self.noise)
 
-    def standardized(self, latent) -> GaussianMixture:
-        """The predictive of ``model(x)`` with noise added, in standardised units."""
-        return GaussianMixture(*self._noisy_moments(latent))
+    def standardized(self, latent, temperature: float = 1.0) -> GaussianMixture:
+        """The predictive of ``model(x)`` with noise added, in standardised units (each
+        component's standard deviation times ``temperature``, see :meth:`__call__`)."""
+        return GaussianMixture(*self._noisy_moments(latent, temperature))
 
-    def _noisy_moments(self, latent) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _noisy_moments(self, latent, temperature: float = 1.0
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Weights ``[n, M]`` or ``[M]``, means and variances ``[n, M, D]`` of
         :meth:`standardized`."""
+        temperature = check_positive_float("temperature", temperature)
         if isinstance(latent, MixtureOfGPs):
             weights = latent.weights
             means = latent.mean.permute(2, 1, 0)
@@ -76,14 +80,20 @@ class PolicyGaussianLikelihood(Likelihood):
                 f"expected the output of model(x) (a MultivariateNormal or MixtureOfGPs), got {type(latent).__name__}"
             )
         noise = self.noise if self.noise.numel() == 1 else self.noise.reshape(1, 1, -1)
-        return weights, means, variances + noise
+        return weights, means, (variances + noise) * temperature**2
 
-    def __call__(self, latent, *args, x=None, **kwargs) -> GaussianMixture:
+    def __call__(self, latent, *args, x=None, temperature: float = 1.0, **kwargs) -> GaussianMixture:
         """Predictive policy from ``model(x)`` (a GP posterior with batch ``[D]`` or a
-        :class:`MixtureOfGPs`), in user units."""
+        :class:`MixtureOfGPs`), in user units.
+
+        :param temperature: τ > 0 scales every component's standard deviation (its q(f)
+            variance and the noise); the means and the mixing weights stay. τ = 1 is the
+            model's predictive; τ < 1 samples each mode closer to its centre, and keeps the
+            modes (a tempered policy, chosen on held-out data like any other setting).
+        """
         if kwargs:
             raise TypeError(f"unexpected argument(s) {sorted(kwargs)} (solver tolerances apply to flow models only)")
-        weights, means, variances = self._noisy_moments(latent)
+        weights, means, variances = self._noisy_moments(latent, temperature)
         shift, scale = self.output_transform.mean, self.output_transform.scale
         return GaussianMixture(weights, means * scale + shift, variances * scale.square())
 

@@ -118,8 +118,10 @@ class PolicyModel(Module):
         """The policy p(a | s = x): a ``torch.distributions.Distribution`` with batch ``[n]`` and
         event ``[D]``, in the user's units. Equals ``model.likelihood(model(x), x=x)``.
 
-        Flow models accept ``rtol=``/``atol=`` to override the solver tolerances of the
-        returned distribution's solves."""
+        ``temperature=τ`` (τ > 0, default 1) scales the standard deviation of every base
+        component (a tempered policy: the same means and weights, narrower modes). Flow models
+        also accept ``rtol=``/``atol=`` to override the solver tolerances of the returned
+        distribution's solves."""
         x = self._check_x(x)
         was_training = self.training
         if was_training:  # a module-tree walk costs ~1 ms: skip it when already in eval mode

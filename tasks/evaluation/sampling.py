@@ -12,7 +12,34 @@ import torch
 
 import cgp_gpytorch as cg
 
-__all__ = ["sample_actions_or_nan", "samples_at_state"]
+__all__ = ["sample_actions_or_nan", "samples_at_state", "TemperedPolicy"]
+
+
+class TemperedPolicy:
+    """A trained policy sampled at temperature τ: ``predict(x, **kwargs)`` is
+    ``policy.predict(x, temperature=τ, **kwargs)`` (every base component's standard deviation
+    times τ, see :meth:`cgp_gpytorch.models.base.PolicyModel.predict`); every other attribute
+    is the policy's own.
+
+    :param policy: a model, or a wrapper with the same ``predict`` (e.g. the grasping task's
+        ``ScaledPolicy``).
+    :param temperature: τ > 0.
+    """
+
+    def __init__(self, policy, temperature: float):
+        if (isinstance(temperature, bool) or not isinstance(temperature, (int, float))
+                or not 0 < temperature < float("inf")):
+            raise ValueError(f"`temperature` must be a finite number > 0, got {temperature!r}.")
+        self.policy = policy
+        self.temperature = float(temperature)
+
+    def predict(self, x, **kwargs) -> torch.distributions.Distribution:
+        return self.policy.predict(x, temperature=self.temperature, **kwargs)
+
+    def __getattr__(self, name):  # dtype, device, num_outputs, ... of the policy
+        if name in ("policy", "temperature"):
+            raise AttributeError(name)
+        return getattr(self.policy, name)
 
 
 def sample_actions_or_nan(model, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:

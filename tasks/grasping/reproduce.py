@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import re
 import statistics
@@ -82,6 +83,7 @@ import cgp_gpytorch as cg
 from ..evaluation import (
     MODEL_CLASSES,
     ModelSpec,
+    TemperedPolicy,
     action_latency,
     chi2_test,
     mean_and_spread,
@@ -121,6 +123,11 @@ REFERENCE_MODEL = "CGP-Flow (M=3)"
 #: front of leg 0 (chair_rot = 10 deg, obstacle_rot = 55 deg).
 FIGURE_STATE = (10.0, 55.0)
 FIGURE_SAMPLES = 20
+
+#: The temperatures ``temperature="validation"`` chooses from, and its validation executions:
+#: states of their own random stream (not the test states), one sampled grasp each.
+TEMPERATURES = (1.0, 0.5, 0.3, 0.1)
+VALIDATION_EXECUTIONS = 400
 
 _PAPER_FLOW = {"hidden_dims": (180, 180), "activation": "silu", "rtol": 1e-5, "atol": 1e-5}
 _PAPER_EM = {"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9}
@@ -177,6 +184,7 @@ PRESETS: dict[str, dict] = {
     "tiny": {  # for the tests: seconds, not a result
         "demonstrations": 60,
         "executions": 16,
+        "validation_executions": 12,
         "paper_executions": 8,
         "scaling": "task",
         "models": [
@@ -381,6 +389,46 @@ def figure_grasps(model, seed: int, state=FIGURE_STATE, k: int = FIGURE_SAMPLES)
     return a, np.asarray(evaluate_grasps(np.asarray(state, dtype=np.float64), a).success)
 
 
+def draw_validation_states(executions: int, seed: int) -> np.ndarray:
+    """The ``executions`` validation states ``[n, 2]`` of a seed: uniform like the test states,
+    from another random stream, so a setting chosen on them has not seen the test executions."""
+    return sample_states(_check_count("executions", executions), np.random.default_rng(60_000 + seed))
+
+
+def choose_temperature(model, seed: int, temperatures=TEMPERATURES,
+                       executions: int = VALIDATION_EXECUTIONS) -> tuple[float, dict[str, float]]:
+    """The sampling temperature of a trained policy, chosen on validation executions.
+
+    Each τ in ``temperatures`` is executed at the same :func:`draw_validation_states` (one
+    grasp per state, common random numbers); the choice is the largest τ whose success is
+    within one binomial standard error of the best, so a setting closer to the model's own
+    predictive (τ = 1) wins a tie.
+
+    :returns: ``(τ, {str(τ): success rate})``.
+    """
+    if not temperatures or any(not (isinstance(t, (int, float)) and not isinstance(t, bool)
+                                    and t > 0) for t in temperatures):
+        raise ValueError(f"`temperatures` must be a non-empty list of numbers > 0, got {temperatures!r}")
+    states = draw_validation_states(executions, seed)
+    rates = {}
+    for t in temperatures:
+        torch.manual_seed(70_000 + seed)
+        actions, no_action = sample_actions_or_nan(
+            TemperedPolicy(model, float(t)), torch.as_tensor(states, dtype=model.dtype))
+        actions = np.clip(actions.reshape(len(states), 4), ACTION_LOW.astype(np.float64),
+                          ACTION_HIGH.astype(np.float64))
+        rates[str(float(t))] = float(_executed(states, actions, no_action)[0].mean())
+    return pick_temperature(rates, executions), rates
+
+
+def pick_temperature(rates: dict[str, float], executions: int) -> float:
+    """The largest τ (the keys of ``rates``) whose success rate is within one binomial standard
+    error (at ``executions`` trials) of the best rate."""
+    best = max(rates.values())
+    margin = math.sqrt(best * (1 - best) / executions)
+    return max(float(t) for t, rate in rates.items() if rate >= best - margin)
+
+
 def _job(job: dict) -> dict:
     """Train one model on one seed's demonstrations and evaluate it (a module-level function,
     so :func:`tasks.evaluation.parallel.run_jobs` can run it in a worker process)."""
@@ -395,6 +443,12 @@ def _job(job: dict) -> dict:
                                                      checkpoint=job.get("checkpoint"),
                                                      checkpoint_every=CHECKPOINT_EVERY,
                                                      resume=job.get("resume", False))
+    temperature, validation = job.get("temperature"), None
+    if temperature == "validation":
+        temperature, validation = choose_temperature(model, seed,
+                                                     executions=job["validation_executions"])
+    if temperature is not None and temperature != 1.0:
+        model = TemperedPolicy(model, temperature)
     evaluation = evaluate_policy(model, job["executions"], seed, job["paper_executions"])
     latency = action_latency(model, [list(FIGURE_STATE)])
     fig_actions, fig_success = figure_grasps(model, seed)
@@ -405,6 +459,8 @@ def _job(job: dict) -> dict:
            "train_cpu_seconds": float(history.total_cpu_seconds), "steps": steps,
            "seconds_per_step": seconds / max(1, steps), "action_ms": 1e3 * latency,
            "batch_size": spec.fit_kwargs.get("batch_size"), "scaling": job["scaling"],
+           "temperature": 1.0 if temperature is None else float(temperature),
+           **({"validation_rates": validation} if validation is not None else {}),
            "provenance_parts": parts,
            **{k: v for k, v in evaluation.items()
               if k not in ("states", "actions", "success", "reason", "num_modes", "nearest")}}
@@ -425,7 +481,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               rounds: int | None = None, m_steps: int | None = None,
               lr_decay: float | None = None, minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
               flow_modes=None, flow_noise_std: float | None = None, trace: str | None = None,
-              workers: int = 0,
+              temperature: float | str | None = None, workers: int = 0,
               progress: bool = True,
               figures: bool = True, resume: bool = False) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
@@ -471,6 +527,12 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         0.1, the OMGPs' 0.02).
     :param trace: the flow models' trace estimator in training solves (``"exact"``,
         ``"hutchinson"``; ``None``: the library's ``"auto"``, exact for this 4-D action).
+    :param temperature: the temperature every model's policy is executed at
+        (``predict(x, temperature=τ)``: each base component's standard deviation times τ; a
+        finished training can be evaluated again at another): a number τ > 0, or
+        ``"validation"`` to choose τ per training from :data:`TEMPERATURES` on
+        :data:`VALIDATION_EXECUTIONS` executions at other states than the test ones
+        (:func:`choose_temperature`); ``None``: 1, the model's predictive.
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
@@ -485,6 +547,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         minibatch_bound = PRESETS[preset].get("minibatch_bound", cg.settings.minibatch_bound.default)
     minibatch_bound = cg.settings.minibatch_bound.check(minibatch_bound)  # before any training
     seeds = _check_count("seeds", seeds)
+    if temperature is not None and temperature != "validation":
+        temperature = TemperedPolicy(None, temperature).temperature  # checked before training
     config = dict(PRESETS[preset])
     if executions is not None:
         config["executions"] = _check_count("executions", executions)
@@ -504,6 +568,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
              "executions": config["executions"], "paper_executions": config["paper_executions"],
              "scaling": config["scaling"], "progress": progress and workers == 0,
              "minibatch_bound": minibatch_bound, "resume": bool(resume),
+             "temperature": temperature,
+             "validation_executions": config.get("validation_executions", VALIDATION_EXECUTIONS),
              "checkpoint": os.path.join(out, "checkpoints", f"{_file_name(spec.name)}_seed{seed}.pt")}
             for seed in range(seeds) for spec in specs]
     if workers == 0:
@@ -527,7 +593,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               "m_steps": m_steps, "lr_decay": lr_decay,
               "minibatch_bound": minibatch_bound, "full_batch_rounds": full_batch_rounds,
               "flow_modes": None if flow_modes is None else [int(m) for m in flow_modes],
-              "flow_noise_std": flow_noise_std, "trace": trace,
+              "flow_noise_std": flow_noise_std, "trace": trace, "temperature": temperature,
               "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),

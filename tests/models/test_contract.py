@@ -93,6 +93,32 @@ def test_density_integrates_to_one(fitted):
     assert float(torch.trapezoid(dens, grid)) == pytest.approx(1.0, abs=tol)
 
 
+def test_temperature_scales_every_base_component_and_keeps_a_density(fitted):
+    """``predict(x, temperature=τ)``: the base components' standard deviations times τ, the
+    means and weights as they were; the tempered policy still integrates to one, and is
+    narrower; bad temperatures are refused by name."""
+    cls, model, _ = fitted
+    x = torch.tensor([[-0.3], [0.5]], dtype=torch.float64)
+    plain, cold = model.predict(x), model.predict(x, temperature=0.5)
+    base, cold_base = (plain.base, cold.base) if cls in FLOWS else (plain, cold)
+    torch.testing.assert_close(cold_base.component_means, base.component_means)
+    torch.testing.assert_close(cold_base.weights, base.weights)
+    torch.testing.assert_close(cold_base.component_variances, 0.25 * base.component_variances)
+    grid = torch.linspace(-6, 6, 3001, dtype=torch.float64)
+    dens = cold.log_prob(grid.reshape(-1, 1, 1).expand(-1, 2, 1)).exp()
+    tol = 1e-3 if cls in FLOWS else 1e-6
+    assert torch.trapezoid(dens, grid, dim=0).tolist() == pytest.approx([1.0, 1.0], abs=tol)
+    torch.manual_seed(0)
+    spread = plain.sample(torch.Size([2000])).std(0)
+    torch.manual_seed(0)
+    assert (cold.sample(torch.Size([2000])).std(0) < spread).all()
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="temperature"):
+            model.predict(x, temperature=bad)
+    with pytest.raises(TypeError, match="temperature"):
+        model.predict(x, temperature="cold")
+
+
 def test_save_load_identical_predictions(fitted, tmp_path):
     cls, model, _ = fitted
     path = tmp_path / "model.pt"

@@ -545,3 +545,40 @@ def test_mode_diagnostics_flag_modes_at_removed_legs_and_bound_the_gate(tmp_path
     model = cg.load(str(tmp_path / "checkpoints" / "CGP-Flow_M_2_seed0.pt"))
     table = md.mode_legs(model, demos["states"], demos["actions"])
     assert table.shape == (4, 2) and table.sum() == model.num_data
+
+
+def test_temperature_reaches_the_evaluation_and_is_chosen_on_validation_states(tmp_path, monkeypatch):
+    """``temperature``: a number executes every policy at it; ``"validation"`` picks, per
+    training, the largest τ within one standard error of the best validation success (at states
+    other than the test states); bad values are refused before any training."""
+    import tasks.grasping.reproduce as rep
+    from tasks.cli import main
+
+    assert rep.pick_temperature({"1.0": 0.90, "0.5": 0.95, "0.3": 0.951}, 400) == 0.5
+    assert rep.pick_temperature({"1.0": 0.90, "0.5": 0.80}, 400) == 1.0
+    assert rep.pick_temperature({"1.0": 1.0, "0.5": 1.0}, 10) == 1.0
+    assert not np.array_equal(rep.draw_validation_states(5, 0), rep.draw_test_states(5, 0))
+    report = rep.reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=2)"],
+                           temperature="validation", progress=False, figures=False)
+    run = report["runs"][0]
+    assert run["temperature"] in rep.TEMPERATURES
+    assert set(run["validation_rates"]) == {str(t) for t in rep.TEMPERATURES}
+    assert run["temperature"] == rep.pick_temperature(run["validation_rates"], 12)
+    cold = rep.reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=2)"], temperature=0.3,
+                         resume=True, progress=False, figures=False)["runs"][0]
+    assert cold["temperature"] == 0.3 and "validation_rates" not in cold
+    for bad in (0, -1.0, "warm"):
+        with pytest.raises(ValueError, match="temperature"):
+            rep.reproduce("tiny", out=str(tmp_path / "bad"), temperature=bad, progress=False)
+    seen = {}
+    monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
+    assert main(["reproduce", "grasping", "--preset", "tiny", "--temperature", "validation",
+                 "--out", str(tmp_path)]) == 0 and seen["temperature"] == "validation"
+    assert main(["reproduce", "grasping", "--preset", "tiny", "--temperature", "0.5",
+                 "--out", str(tmp_path)]) == 0 and seen["temperature"] == 0.5
+    with pytest.raises(SystemExit) as exit_:
+        main(["reproduce", "grasping", "--temperature", "cold", "--out", str(tmp_path)])
+    assert exit_.value.code == 2
+    with pytest.raises(SystemExit) as exit_:
+        main(["reproduce", "ball-shooting", "--temperature", "0.5", "--out", str(tmp_path)])
+    assert exit_.value.code == 2
