@@ -125,9 +125,12 @@ FIGURE_STATE = (10.0, 55.0)
 FIGURE_SAMPLES = 20
 
 #: The temperatures ``temperature="validation"`` chooses from, and its validation executions:
-#: states of their own random stream (not the test states), one sampled grasp each.
+#: states of their own random stream (not the test states), with VALIDATION_DRAWS sampled
+#: grasps at each (one draw at 400 states left a standard error of 1 point, as large as the
+#: differences it had to tell apart).
 TEMPERATURES = (1.0, 0.5, 0.3, 0.1)
 VALIDATION_EXECUTIONS = 400
+VALIDATION_DRAWS = 3
 
 _PAPER_FLOW = {"hidden_dims": (180, 180), "activation": "silu", "rtol": 1e-5, "atol": 1e-5}
 _PAPER_EM = {"rounds": 10, "m_steps": 500, "lr": 2e-3, "lr_decay": 0.9}
@@ -396,20 +399,22 @@ def draw_validation_states(executions: int, seed: int) -> np.ndarray:
 
 
 def choose_temperature(model, seed: int, temperatures=TEMPERATURES,
-                       executions: int = VALIDATION_EXECUTIONS) -> tuple[float, dict[str, float]]:
+                       executions: int = VALIDATION_EXECUTIONS, draws: int = VALIDATION_DRAWS
+                       ) -> tuple[float, dict[str, float]]:
     """The sampling temperature of a trained policy, chosen on validation executions.
 
-    Each τ in ``temperatures`` is executed at the same :func:`draw_validation_states` (one
-    grasp per state, common random numbers); the choice is the largest τ whose success is
-    within one binomial standard error of the best, so a setting closer to the model's own
-    predictive (τ = 1) wins a tie.
+    Each τ in ``temperatures`` is executed ``draws`` times at each of the same
+    :func:`draw_validation_states` (common random numbers); the choice is the largest τ whose
+    success is within one binomial standard error (of ``executions × draws`` trials) of the
+    best, so a setting closer to the model's own predictive (τ = 1) wins a tie.
 
     :returns: ``(τ, {str(τ): success rate})``.
     """
     if not temperatures or any(not (isinstance(t, (int, float)) and not isinstance(t, bool)
                                     and t > 0) for t in temperatures):
         raise ValueError(f"`temperatures` must be a non-empty list of numbers > 0, got {temperatures!r}")
-    states = draw_validation_states(executions, seed)
+    draws = _check_count("draws", draws)
+    states = np.tile(draw_validation_states(executions, seed), (draws, 1))
     rates = {}
     for t in temperatures:
         torch.manual_seed(70_000 + seed)
@@ -418,7 +423,7 @@ def choose_temperature(model, seed: int, temperatures=TEMPERATURES,
         actions = np.clip(actions.reshape(len(states), 4), ACTION_LOW.astype(np.float64),
                           ACTION_HIGH.astype(np.float64))
         rates[str(float(t))] = float(_executed(states, actions, no_action)[0].mean())
-    return pick_temperature(rates, executions), rates
+    return pick_temperature(rates, len(states)), rates
 
 
 def pick_temperature(rates: dict[str, float], executions: int) -> float:

@@ -563,7 +563,7 @@ def test_temperature_reaches_the_evaluation_and_is_chosen_on_validation_states(t
     run = report["runs"][0]
     assert run["temperature"] in rep.TEMPERATURES
     assert set(run["validation_rates"]) == {str(t) for t in rep.TEMPERATURES}
-    assert run["temperature"] == rep.pick_temperature(run["validation_rates"], 12)
+    assert run["temperature"] == rep.pick_temperature(run["validation_rates"], 12 * rep.VALIDATION_DRAWS)
     cold = rep.reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=2)"], temperature=0.3,
                          resume=True, progress=False, figures=False)["runs"][0]
     assert cold["temperature"] == 0.3 and "validation_rates" not in cold
