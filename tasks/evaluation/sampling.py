@@ -12,7 +12,15 @@ import torch
 
 import cgp_gpytorch as cg
 
-__all__ = ["sample_actions_or_nan", "samples_at_state", "TemperedPolicy"]
+__all__ = ["sample_actions_or_nan", "samples_at_state", "TemperedPolicy", "check_temperature"]
+
+
+def check_temperature(temperature) -> float:
+    """``temperature`` as a finite float > 0, else a ``ValueError`` naming it."""
+    if (isinstance(temperature, bool) or not isinstance(temperature, (int, float))
+            or not 0 < temperature < float("inf")):
+        raise ValueError(f"`temperature` must be a finite number > 0, got {temperature!r}.")
+    return float(temperature)
 
 
 class TemperedPolicy:
@@ -27,11 +35,8 @@ class TemperedPolicy:
     """
 
     def __init__(self, policy, temperature: float):
-        if (isinstance(temperature, bool) or not isinstance(temperature, (int, float))
-                or not 0 < temperature < float("inf")):
-            raise ValueError(f"`temperature` must be a finite number > 0, got {temperature!r}.")
         self.policy = policy
-        self.temperature = float(temperature)
+        self.temperature = check_temperature(temperature)
 
     def predict(self, x, **kwargs) -> torch.distributions.Distribution:
         return self.policy.predict(x, temperature=self.temperature, **kwargs)

@@ -85,6 +85,7 @@ from ..evaluation import (
     ModelSpec,
     TemperedPolicy,
     action_latency,
+    check_temperature,
     chi2_test,
     mean_and_spread,
     provenance,
@@ -553,7 +554,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     minibatch_bound = cg.settings.minibatch_bound.check(minibatch_bound)  # before any training
     seeds = _check_count("seeds", seeds)
     if temperature is not None and temperature != "validation":
-        temperature = TemperedPolicy(None, temperature).temperature  # checked before training
+        temperature = check_temperature(temperature)  # before any training
     config = dict(PRESETS[preset])
     if executions is not None:
         config["executions"] = _check_count("executions", executions)
