@@ -411,19 +411,19 @@ def choose_temperature(model, seed: int, temperatures=TEMPERATURES,
 
     :returns: ``(τ, {str(τ): success rate})``.
     """
-    if not temperatures or any(not (isinstance(t, (int, float)) and not isinstance(t, bool)
-                                    and t > 0) for t in temperatures):
-        raise ValueError(f"`temperatures` must be a non-empty list of numbers > 0, got {temperatures!r}")
+    if not temperatures:
+        raise ValueError("`temperatures` must be a non-empty list of numbers > 0.")
+    temperatures = [check_temperature(t) for t in temperatures]
     draws = _check_count("draws", draws)
     states = np.tile(draw_validation_states(executions, seed), (draws, 1))
     rates = {}
     for t in temperatures:
         torch.manual_seed(70_000 + seed)
         actions, no_action = sample_actions_or_nan(
-            TemperedPolicy(model, float(t)), torch.as_tensor(states, dtype=model.dtype))
+            TemperedPolicy(model, t), torch.as_tensor(states, dtype=model.dtype))
         actions = np.clip(actions.reshape(len(states), 4), ACTION_LOW.astype(np.float64),
                           ACTION_HIGH.astype(np.float64))
-        rates[str(float(t))] = float(_executed(states, actions, no_action)[0].mean())
+        rates[str(t)] = float(_executed(states, actions, no_action)[0].mean())
     return pick_temperature(rates, len(states)), rates
 
 
@@ -537,8 +537,8 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         (``predict(x, temperature=τ)``: each base component's standard deviation times τ; a
         finished training can be evaluated again at another): a number τ > 0, or
         ``"validation"`` to choose τ per training from :data:`TEMPERATURES` on
-        :data:`VALIDATION_EXECUTIONS` executions at other states than the test ones
-        (:func:`choose_temperature`); ``None``: 1, the model's predictive.
+        :data:`VALIDATION_DRAWS` executions at each of :data:`VALIDATION_EXECUTIONS` states other
+        than the test ones (:func:`choose_temperature`); ``None``: 1, the model's predictive.
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.

@@ -558,6 +558,9 @@ def test_temperature_reaches_the_evaluation_and_is_chosen_on_validation_states(t
     assert rep.pick_temperature({"1.0": 0.90, "0.5": 0.80}, 400) == 1.0
     assert rep.pick_temperature({"1.0": 1.0, "0.5": 1.0}, 10) == 1.0
     assert not np.array_equal(rep.draw_validation_states(5, 0), rep.draw_test_states(5, 0))
+    for bad in ([], [0.5, -1.0]):
+        with pytest.raises(ValueError, match="temperature"):
+            rep.choose_temperature(None, 0, temperatures=bad)
     report = rep.reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=2)"],
                            temperature="validation", progress=False, figures=False)
     run = report["runs"][0]
