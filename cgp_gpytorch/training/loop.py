@@ -62,7 +62,9 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         job's time): the model's and the run's state are loaded from it and training goes on where
         it stopped, repeating the uninterrupted run step for step; the returned history is the
         whole run's.  Without a file at ``checkpoint`` the run starts from the beginning, so one
-        command both starts and continues a long run.  Steps after the last checkpoint are redone.
+        command both starts and continues a long run; for a run that had finished it trains
+        nothing and returns the stored record, the model holding exactly the state that run
+        returned.  Steps after the last checkpoint are redone.
         It also restores torch's global random state (stochastic trace estimates draw from it).
     :param keep_best: end on the state with the best objective seen at the end of a round (the
         full-data objective of the state the round ended in, evaluated once more without
@@ -216,9 +218,15 @@ class _Trainer:
             model.eval()
             raise
         else:
-            self._finish()
-            if self.checkpoint and not finished:  # the file of a finished run holds the model
-                totals = self._save(len(periods), 0, None, 0.0)  # fit returns, and its times
+            if finished:
+                # the file holds the model the run returned (after keep_best, the final E-step
+                # and the gate's fit): repeating those would not re-read it but change it (a
+                # Hutchinson E-step draws new probes), so the loaded state is the result
+                model.eval()
+            else:
+                self._finish()
+                if self.checkpoint:  # the model fit returns, and its times
+                    totals = self._save(len(periods), 0, None, 0.0)
         finally:
             bar.close()
             if totals is None:

@@ -74,18 +74,29 @@ def test_resumed_run_equals_the_uninterrupted_run(name, kill_at, tmp_path, monke
         assert torch.equal(resumed.state_dict()[key], value), key
 
 
-def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(tmp_path, monkeypatch):
+FINISHED_CASES = {
+    "SparseOMGP": (cg.SparseOMGP, {"num_modes": 2, "num_inducing": 8}, {"rounds": 2, "m_steps": 3}),
+    # a Hutchinson E-step draws new probes and the gate's fit moves its parameters: re-running
+    # the end of training on re-reading would change the model
+    "CGPFlow": (cg.CGPFlow, {"num_modes": 2, "num_inducing": 8, "trace": "hutchinson",
+                             "mixing": "state", **SMALL_FLOW}, {"rounds": 2, "m_steps": 2}),
+}
+
+
+@pytest.mark.parametrize("name", list(FINISHED_CASES))
+def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(name, tmp_path, monkeypatch):
+    cls, kwargs, schedule = FINISHED_CASES[name]
     x, y = _data()
     path = tmp_path / "run.pt"
-    model = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
-    schedule = {"rounds": 2, "m_steps": 3}
+    model = cls(x, y, **kwargs)
     first = cg.fit(model, progress=False, checkpoint=path, resume=True, **schedule)
-    assert len(first.objective) == 6
+    assert len(first.objective) == schedule["rounds"] * schedule["m_steps"]
     stored = cg.load(path)  # after the run, the file holds the model fit returned
     for key, value in model.state_dict().items():
         assert torch.equal(stored.state_dict()[key], value), key
-    again = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
-    _kill_at(monkeypatch, cg.SparseOMGP, 1)  # a finished run must not evaluate its objective
+    again = cls(x, y, **kwargs)
+    _kill_at(monkeypatch, cls, 1)  # a finished run must not evaluate its objective
+    monkeypatch.setattr(cls, "e_step", _fails)  # nor repeat its final E-step
     stored_bytes = path.read_bytes()
     second = cg.fit(again, progress=False, checkpoint=path, resume=True, **schedule)
     monkeypatch.undo()
@@ -96,6 +107,10 @@ def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(tmp_path, 
     assert path.read_bytes() == stored_bytes
     for key, value in model.state_dict().items():
         assert torch.equal(again.state_dict()[key], value), key
+
+
+def _fails(*args, **kwargs):
+    raise AssertionError("re-reading a finished run ran an E-step")
 
 
 def test_resume_refuses_another_run(tmp_path):
