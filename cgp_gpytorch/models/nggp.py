@@ -75,7 +75,8 @@ class NGGP(PolicyModel):
         self.gaussian.to(device=self.device, dtype=self.dtype)
         self.head.to(device=self.device)
         self.register_buffer("train_latents", torch.zeros_like(self.train_y))
-        self._end_of_training()
+        self.fixed_step_validation = None  # a record of fit's end, as for CGPFlow
+        self._cache_latents()  # an untrained model predicts too
 
     def objective(self) -> torch.Tensor:
         latents, logdet = self.head.inverse(self.train_targets, self.train_x)
@@ -83,11 +84,16 @@ class NGGP(PolicyModel):
         return value - self.num_data * self.head.regularization()
 
     @torch.no_grad()
-    def _end_of_training(self) -> None:
+    def _cache_latents(self) -> None:
         """Cache the training latents L = φ⁻¹(Y) that the GP predictive conditions on."""
         latents, _ = self.head.inverse(self.train_targets, self.train_x)
         self.train_latents.copy_(latents)
         self.gp.clear_cache()
+
+    def _end_of_training(self) -> None:
+        """The latents of the trained flow; a flow trained with a fixed-step solver is checked
+        against dopri5 (see ``FlowHead``)."""
+        self._cache_latents()
         self.fixed_step_validation = self.head.validate_fixed_step(self.train_targets, self.train_x)
 
     def latent(self, x: torch.Tensor) -> MultivariateNormal:

@@ -153,15 +153,19 @@ def test_rnode_regularisation_enters_the_objective(data):
     assert b == pytest.approx(a - reg.num_data * penalty, rel=1e-6)
 
 
-def test_fixed_step_training_is_validated_against_dopri5(data):
-    model = cg.CGPFlow(*data, num_modes=2, method="rk4", step_size=0.25, rnode=0.1, **SMALL)
+@pytest.mark.parametrize("kind", ["NGGP", "CGPFlow"])
+def test_fixed_step_training_is_validated_against_dopri5(data, kind):
+    cls = getattr(cg, kind)
+    extra, short = ({"num_modes": 2}, {"rounds": 1, "m_steps": 5}) if kind == "CGPFlow" else ({}, {"steps": 5})
+    model = cls(*data, method="rk4", step_size=0.25, rnode=0.1, **extra, **SMALL)
     assert model.head.flow.regularization is not None
-    cg.fit(model, rounds=1, m_steps=5, progress=False)
+    assert model.fixed_step_validation is None  # a record of training: none before it
+    cg.fit(model, progress=False, **short)
     report = model.fixed_step_validation
     assert set(report) == {"state_error", "logdet_error"}
     assert report["logdet_error"] >= 0
-    adaptive = cg.CGPFlow(*data, num_modes=2, **SMALL)
-    cg.fit(adaptive, rounds=1, m_steps=2, progress=False)
+    adaptive = cls(*data, **extra, **SMALL)
+    cg.fit(adaptive, progress=False, **short)
     assert adaptive.fixed_step_validation is None
 
 
