@@ -62,6 +62,8 @@ def _reproduce(args) -> int:
         raise ValueError("`--gate-fit-iterations`: ball-shooting and grasping only, not object-swiping.")
     if args.temperature is not None and args.task != "grasping":
         raise ValueError("`--temperature`: grasping only.")
+    if args.threads is not None and args.task != "grasping":
+        raise ValueError("`--threads`: grasping only.")
     if args.task == "object-swiping":
         from tasks.object_swiping.study import run_from_args
 
@@ -86,7 +88,7 @@ def _reproduce(args) -> int:
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
                            flow_modes=args.modes, flow_noise_std=args.flow_noise_std,
                            trace=args.trace, temperature=args.temperature,
-                           progress=not args.quiet,
+                           threads=args.threads or 1, progress=not args.quiet,
                            figures=not args.no_figures, resume=args.resume)
         return 0
     if args.resume:
@@ -171,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="grasping: execute every policy at this sampling temperature (each "
                              "base component's standard deviation times it; default 1), or "
                              "'validation' to choose it per training on validation executions")
+    shared.add_argument("--threads", type=int, default=None,
+                        help="grasping: torch threads of each training (default 1; CPU seconds "
+                             "then count every thread)")
     shared.add_argument("--scaling", default=None, choices=["task", "standardize"],
                         help="grasping: the units the models learn in (default: the preset's, task)")
     shared.add_argument("--estimate", action="store_true",

@@ -437,8 +437,17 @@ def pick_temperature(rates: dict[str, float], executions: int) -> float:
 
 def _job(job: dict) -> dict:
     """Train one model on one seed's demonstrations and evaluate it (a module-level function,
-    so :func:`tasks.evaluation.parallel.run_jobs` can run it in a worker process)."""
+    so :func:`tasks.evaluation.parallel.run_jobs` can run it in a worker process), on
+    ``job["threads"]`` torch threads; the process's own count is put back afterwards."""
+    before = torch.get_num_threads()
     torch.set_num_threads(job.get("threads", 1))
+    try:
+        return _train_and_evaluate(job)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _train_and_evaluate(job: dict) -> dict:
     spec, seed = job["spec"], job["seed"]
     data = make_dataset(job["demonstrations"], seed=seed)
     parts = training_provenance(job.get("checkpoint"), job.get("resume", False))
@@ -487,7 +496,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               rounds: int | None = None, m_steps: int | None = None,
               lr_decay: float | None = None, minibatch_bound: str | None = None, full_batch_rounds: int | None = None,
               flow_modes=None, flow_noise_std: float | None = None, trace: str | None = None,
-              temperature: float | str | None = None, workers: int = 0,
+              temperature: float | str | None = None, workers: int = 0, threads: int = 1,
               progress: bool = True,
               figures: bool = True, resume: bool = False) -> dict:
     """Run the study; write ``results.json``, ``results.csv``, ``executions.csv``, the
@@ -542,6 +551,11 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
     :param workers: train the (model, seed) jobs in this many processes
         (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
+    :param threads: torch threads of each training (and evaluation). One suits the mini-batched
+        models here; the paper-preset NGGP's full-batch steps (2000 points, the exact trace) ran
+        1.7× faster in wall time on the two threads of an otherwise idle 2-core machine. The
+        training's CPU seconds then count every thread, so they no longer equal the time on one
+        core; the threads are recorded in each run's ``provenance_parts``.
     :param resume: continue the trainings checkpointed under ``out`` by an earlier call with the
         same options (``cg.fit(resume=True)``; a checkpoint of other options is refused).
     :returns: the report written to ``results.json``.
@@ -563,6 +577,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
             raise ValueError(f"`scaling` must be one of {SCALINGS}, got {scaling!r}.")
         config["scaling"] = scaling
     workers = _check_count("workers", workers, minimum=0)
+    threads = _check_count("threads", threads)
     if not isinstance(out, (str, os.PathLike)):
         raise ValueError(f"`out` must be a folder path, got {out!r}.")
     os.makedirs(os.path.join(out, "checkpoints"), exist_ok=True)
@@ -574,7 +589,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
              "executions": config["executions"], "paper_executions": config["paper_executions"],
              "scaling": config["scaling"], "progress": progress and workers == 0,
              "minibatch_bound": minibatch_bound, "resume": bool(resume),
-             "temperature": temperature,
+             "temperature": temperature, "threads": threads,
              "validation_executions": config.get("validation_executions", VALIDATION_EXECUTIONS),
              "checkpoint": os.path.join(out, "checkpoints", f"{_file_name(spec.name)}_seed{seed}.pt")}
             for seed in range(seeds) for spec in specs]
@@ -600,7 +615,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
               "minibatch_bound": minibatch_bound, "full_batch_rounds": full_batch_rounds,
               "flow_modes": None if flow_modes is None else [int(m) for m in flow_modes],
               "flow_noise_std": flow_noise_std, "trace": trace, "temperature": temperature,
-              "scaling": config["scaling"],
+              "threads": threads, "scaling": config["scaling"],
               "executions": config["executions"], "paper_executions": config["paper_executions"],
               "demonstrations": config["demonstrations"], "figure_state": list(FIGURE_STATE),
               "wall_seconds": time.perf_counter() - start, "runs": rows, "summary": summary,

@@ -585,3 +585,29 @@ def test_temperature_reaches_the_evaluation_and_is_chosen_on_validation_states(t
     with pytest.raises(SystemExit) as exit_:
         main(["reproduce", "ball-shooting", "--temperature", "0.5", "--out", str(tmp_path)])
     assert exit_.value.code == 2
+
+
+def test_threads_reach_the_training_and_are_refused_when_bad(tmp_path, monkeypatch):
+    """``threads``: each training runs on that many torch threads (recorded in its provenance),
+    the caller's count is put back, and a bad count is refused before any training."""
+    import tasks.grasping.reproduce as rep
+    from tasks.cli import main
+
+    before = torch.get_num_threads()
+    report = rep.reproduce("tiny", out=str(tmp_path), models=["OMGP (M=3)"], threads=2,
+                           progress=False, figures=False)
+    assert report["threads"] == 2
+    assert [p["torch_threads"] for p in report["runs"][0]["provenance_parts"]] == [2]
+    assert torch.get_num_threads() == before
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="threads"):
+            rep.reproduce("tiny", out=str(tmp_path / "bad"), threads=bad, progress=False)
+    seen = {}
+    monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
+    assert main(["reproduce", "grasping", "--preset", "tiny", "--threads", "2",
+                 "--out", str(tmp_path)]) == 0 and seen["threads"] == 2
+    assert main(["reproduce", "grasping", "--preset", "tiny", "--out", str(tmp_path)]) == 0
+    assert seen["threads"] == 1
+    with pytest.raises(SystemExit) as exit_:
+        main(["reproduce", "ball-shooting", "--threads", "2", "--out", str(tmp_path)])
+    assert exit_.value.code == 2
