@@ -88,7 +88,8 @@ def _reproduce(args) -> int:
                            full_batch_rounds=args.full_batch_rounds, workers=args.workers or 0,
                            flow_modes=args.modes, flow_noise_std=args.flow_noise_std,
                            trace=args.trace, temperature=args.temperature,
-                           threads=args.threads or 1, progress=not args.quiet,
+                           threads=1 if args.threads is None else args.threads,
+                           progress=not args.quiet,
                            figures=not args.no_figures, resume=args.resume)
         return 0
     if args.resume:
