@@ -80,6 +80,7 @@ FINISHED_CASES = {
     # the end of training on re-reading would change the model
     "CGPFlow": (cg.CGPFlow, {"num_modes": 2, "num_inducing": 8, "trace": "hutchinson",
                              "mixing": "state", **SMALL_FLOW}, {"rounds": 2, "m_steps": 2}),
+    "NGGP": (cg.NGGP, SMALL_FLOW, {"steps": 4, "decay_every": 2}),
 }
 
 
@@ -90,13 +91,15 @@ def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(name, tmp_
     path = tmp_path / "run.pt"
     model = cls(x, y, **kwargs)
     first = cg.fit(model, progress=False, checkpoint=path, resume=True, **schedule)
-    assert len(first.objective) == schedule["rounds"] * schedule["m_steps"]
+    steps = schedule.get("steps") or schedule["rounds"] * schedule["m_steps"]
+    assert len(first.objective) == steps
     stored = cg.load(path)  # after the run, the file holds the model fit returned
     for key, value in model.state_dict().items():
         assert torch.equal(stored.state_dict()[key], value), key
     again = cls(x, y, **kwargs)
     _kill_at(monkeypatch, cls, 1)  # a finished run must not evaluate its objective
-    monkeypatch.setattr(cls, "e_step", _fails)  # nor repeat its final E-step
+    monkeypatch.setattr(cls, "e_step", _fails, raising=False)  # nor repeat its final E-step
+    monkeypatch.setattr(cls, "_end_of_training", _fails)  # nor anything else of the end
     stored_bytes = path.read_bytes()
     second = cg.fit(again, progress=False, checkpoint=path, resume=True, **schedule)
     monkeypatch.undo()
@@ -110,7 +113,7 @@ def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(name, tmp_
 
 
 def _fails(*args, **kwargs):
-    raise AssertionError("re-reading a finished run ran an E-step")
+    raise AssertionError("re-reading a finished run repeated the end of its training")
 
 
 def test_resume_refuses_another_run(tmp_path):
