@@ -92,12 +92,40 @@ n = 20 if SMOKE else 200
 ev = evaluate_policy(policy, n, seed=0)
 print(f"success {ev['rate']:.1%} over {n} executions, 95% Wilson [{ev['wilson_low']:.1%}, "
       f"{ev['wilson_high']:.1%}]; by number of modes:",
-      {k: round(v["rate"], 2) for k, v in ev["by_num_modes"].items()}, "; failures:", ev["reasons"])
+      {k: round(v["rate"], 2) for k, v in ev["by_num_modes"].items()}, "; failures:",
+      {str(k): v for k, v in ev["reasons"].items() if k != "success"})
 grasps, ok = figure_grasps(policy, seed=0)
 fig, axes = plt.subplots(1, 2, figsize=(9, 4.5), layout="constrained")
 plot_grasps(FIGURE_STATE, expert.sample(np.repeat(np.array([FIGURE_STATE]), 20, axis=0), rng=rng),
             ax=axes[0], title="expert: 20 grasps")
 plot_grasps(FIGURE_STATE, grasps, ok, ax=axes[1], title=f"{spec.name}: 20 sampled grasps");"""),
+    ("md", """\
+## Tempered sampling
+
+Many of a trained flow's failed grasps land a few millimetres off an offered leg.
+`predict(x, temperature=τ)` scales the standard deviation of every base component by τ: the same
+modes and mixing weights, each sampled closer to its centre (τ = 1 is the model's own
+predictive). `choose_temperature` picks τ on executions at *validation* states, drawn from
+another random stream than the test states, so the test success below has not been used to
+choose it (the study's `--temperature validation`; see `docs/results/grasping.md`, "Tempered
+sampling"). Where a policy's failures are wrong modes rather than imprecise grasps, the choice
+may well be τ = 1; the paper preset's gated flow chose τ = 0.3–0.5 and went from 96.0 to 97.5 %
+over 1200 executions."""),
+    ("code", """\
+from tasks.evaluation import TemperedPolicy
+from tasks.grasping.reproduce import choose_temperature
+
+tau, rates = choose_temperature(policy, seed=0, executions=12 if SMOKE else 200,
+                                draws=1 if SMOKE else 3)
+print("validation success by τ:", {t: f"{r:.1%}" for t, r in rates.items()}, "→ τ =", tau)
+tempered = evaluate_policy(TemperedPolicy(policy, tau), n, seed=0)  # the same test states as above
+print(f"test success at τ = {tau}: {tempered['rate']:.1%} (τ = 1: {ev['rate']:.1%}); failures:",
+      {str(k): v for k, v in tempered["reasons"].items() if k != "success"})
+x = torch.tensor([FIGURE_STATE], dtype=policy.dtype)
+for t in (1.0, 0.5, 0.3):  # still a density at every τ, with narrower modes: less entropy
+    pred = policy.predict(x, temperature=t)
+    entropy = -float(pred.log_prob(pred.sample(torch.Size([500]))).mean())
+    print(f"τ = {t}: entropy of the grasp distribution at the Fig. 14 state ≈ {entropy:.2f} nats")"""),
     ("md", """\
 The whole comparison (OMGP M = 3 and 4, NGGP, CGP-Flow M = 2 and 3; 40 and 400 executions each,
 Wilson intervals, χ² tests against CGP-Flow M = 3, training and per-action times, the Fig. 14
