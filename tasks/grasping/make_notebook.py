@@ -88,12 +88,15 @@ with cg.settings.minibatch_bound(PRESETS["quick"]["minibatch_bound"]):
 print(f"trained {spec.name} in {seconds:.1f} s; forward NFE per round:", history.extras["nfe_forward"])"""),
     ("md", "## Executions with sampled actions, and 20 sampled grasps at a three-mode state (Fig. 14)"),
     ("code", """\
+def failures(evaluation):  # the executions' outcomes other than success, by reason
+    return {str(k): v for k, v in evaluation["reasons"].items() if k != "success"}
+
+
 n = 20 if SMOKE else 200
 ev = evaluate_policy(policy, n, seed=0)
 print(f"success {ev['rate']:.1%} over {n} executions, 95% Wilson [{ev['wilson_low']:.1%}, "
       f"{ev['wilson_high']:.1%}]; by number of modes:",
-      {k: round(v["rate"], 2) for k, v in ev["by_num_modes"].items()}, "; failures:",
-      {str(k): v for k, v in ev["reasons"].items() if k != "success"})
+      {k: round(v["rate"], 2) for k, v in ev["by_num_modes"].items()}, "; failures:", failures(ev))
 grasps, ok = figure_grasps(policy, seed=0)
 fig, axes = plt.subplots(1, 2, figsize=(9, 4.5), layout="constrained")
 plot_grasps(FIGURE_STATE, expert.sample(np.repeat(np.array([FIGURE_STATE]), 20, axis=0), rng=rng),
@@ -110,7 +113,7 @@ another random stream than the test states, so the test success below has not be
 choose it (the study's `--temperature validation`; see `docs/results/grasping.md`, "Tempered
 sampling"). Where a policy's failures are wrong modes rather than imprecise grasps, the choice
 may well be τ = 1; the paper preset's gated flow chose τ = 0.3–0.5 and went from 96.0 to 97.5 %
-over 1200 executions."""),
+over 1200 executions; NGGP, tempered the same way (τ = 0.5), went from 94.0 to 97.5 % too."""),
     ("code", """\
 from tasks.evaluation import TemperedPolicy
 from tasks.grasping.reproduce import choose_temperature
@@ -120,7 +123,7 @@ tau, rates = choose_temperature(policy, seed=0, executions=12 if SMOKE else 200,
 print("validation success by τ:", {t: f"{r:.1%}" for t, r in rates.items()}, "→ τ =", tau)
 tempered = evaluate_policy(TemperedPolicy(policy, tau), n, seed=0)  # the same test states as above
 print(f"test success at τ = {tau}: {tempered['rate']:.1%} (τ = 1: {ev['rate']:.1%}); failures:",
-      {str(k): v for k, v in tempered["reasons"].items() if k != "success"})
+      failures(tempered))
 x = torch.tensor([FIGURE_STATE], dtype=policy.dtype)
 for t in (1.0, 0.5, 0.3):  # still a density at every τ, with narrower modes: less entropy
     pred = policy.predict(x, temperature=t)
