@@ -32,9 +32,28 @@ import cgp_gpytorch as cg
 from .dataset import load_dataset
 from .expert import num_modes
 
-__all__ = ["weights_by_num_modes", "held_out_fit", "main"]
+__all__ = ["run_checkpoints", "weights_by_num_modes", "held_out_split", "held_out_fit", "main"]
 
 HELD_OUT_FRACTION = 0.2
+
+
+def held_out_split(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """A seeded split of ``n`` demonstration rows: ``(held_out, fitted)`` index tensors, the
+    first :data:`HELD_OUT_FRACTION` of a random permutation held out."""
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    held = int(round(HELD_OUT_FRACTION * n))
+    return order[:held], order[held:]
+
+
+def run_checkpoints(parser: argparse.ArgumentParser, run: str,
+                    prefix: str = "") -> list[tuple[int, str]]:
+    """``(seed, path)`` of every ``checkpoints/<prefix>*_seed<k>.pt`` of grasping run ``run``,
+    sorted by path; a run without any is the command line's error (``parser.error``)."""
+    folder = os.path.join(run, "checkpoints")
+    paths = sorted(glob.glob(os.path.join(folder, f"{prefix}*_seed*.pt")))
+    if not paths:
+        parser.error(f"no {prefix}{' ' if prefix else ''}checkpoints under {folder!r}")
+    return [(int(re.search(r"_seed(\d+)\.pt$", p).group(1)), p) for p in paths]
 
 
 def weights_by_num_modes(model, states) -> dict[int, dict[str, list[float]]]:
@@ -55,10 +74,7 @@ def held_out_fit(model, iterations, *, seed: int = 0) -> list[dict[str, float]]:
     """F on the fitted rows and on the held-out ones after ``fit_gate`` with each number of
     iterations (each from the trained gate, which is left as it was)."""
     strategy = model.base.strategy
-    n = model.num_data
-    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
-    held = int(round(HELD_OUT_FRACTION * n))
-    test, train = order[:held], order[held:]
+    test, train = held_out_split(model.num_data, seed)
     x = model.train_inputs
     trained = copy.deepcopy(strategy.gating.state_dict())
     out = []
@@ -82,11 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="L-BFGS iterations of the held-out fits")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    paths = sorted(glob.glob(os.path.join(args.run, "checkpoints", "*_seed*.pt")))
-    if not paths:
-        parser.error(f"no checkpoints under {os.path.join(args.run, 'checkpoints')!r}")
-    for path in paths:
-        seed = int(re.search(r"_seed(\d+)\.pt$", path).group(1))
+    for seed, path in run_checkpoints(parser, args.run):
         model = cg.load(path)
         if getattr(model.base.strategy, "gating", None) is None:
             print(f"{os.path.basename(path)}: constant mixing weights, no gate")

@@ -29,10 +29,8 @@ file holds the model its evaluation used), in the task units of
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import os
-import re
 
 import numpy as np
 import torch
@@ -43,11 +41,13 @@ import cgp_gpytorch as cg
 from .dataset import load_dataset
 from .env import ACTION_HIGH, ACTION_LOW
 from .expert import nearest_candidates, num_modes
+from .gate_diagnostics import run_checkpoints
 from .policy import ScaledPolicy, TaskScaling
 from .reproduce import draw_test_states
 from .simulate import evaluate_grasps
 
-__all__ = ["component_actions", "mode_legs", "invalid_modes", "gated_success", "main"]
+__all__ = ["component_actions", "mode_legs", "invalid_modes", "gated_success", "switch_off",
+           "load_policy", "add_sampling_arguments", "check_sampling_arguments", "main"]
 
 
 def component_actions(policy, states, samples: int) -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +120,7 @@ def gated_success(states, actions, weights, seed: int, repeats: int = 1) -> floa
     return float(np.mean(rates))
 
 
-def _switch_off(weights: np.ndarray, off: np.ndarray) -> np.ndarray:
+def switch_off(weights: np.ndarray, off: np.ndarray) -> np.ndarray:
     """``weights`` with the ``off`` modes at zero, rows renormalised (a row with every mode off
     keeps its weights)."""
     kept = np.where(off, 0.0, weights)
@@ -129,7 +129,9 @@ def _switch_off(weights: np.ndarray, off: np.ndarray) -> np.ndarray:
     return kept / kept.sum(-1, keepdims=True)
 
 
-def _policy(path: str, run: str, seed: int):
+def load_policy(path: str, run: str, seed: int):
+    """The checkpoint at ``path`` of seed ``seed`` of grasping run ``run``: ``(model, policy,
+    demonstrations)``, the policy in task units as in training (unless the run standardised)."""
     demos = load_dataset(os.path.join(run, f"demonstrations_seed{seed}.npz"))
     scaling = "task"
     results = os.path.join(run, "results.json")
@@ -142,27 +144,33 @@ def _policy(path: str, run: str, seed: int):
     return model, policy, demos
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tasks.grasping.mode_diagnostics",
-                                     description=__doc__.split("\n")[0])
-    parser.add_argument("run", help="the --out folder of a grasping run")
+def add_sampling_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--samples``, ``--repeats`` and ``--executions``: how a diagnostic draws the modes and
+    simulates the policy (check them with :func:`check_sampling_arguments`)."""
     parser.add_argument("--samples", type=int, default=100, help="samples per test state and mode")
     parser.add_argument("--repeats", type=int, default=3,
                         help="simulated draws per test state for each success rate")
     parser.add_argument("--executions", type=int, default=400, help="test states per seed")
+
+
+def check_sampling_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if args.samples < 1 or not 1 <= args.repeats <= args.samples or args.executions < 1:
+        parser.error("need --samples >= 1, 1 <= --repeats <= --samples and --executions >= 1")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tasks.grasping.mode_diagnostics",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("run", help="the --out folder of a grasping run")
+    add_sampling_arguments(parser)
     parser.add_argument("--invalid-fraction", type=float, default=0.5,
                         help="a mode whose samples land at invalid legs more often than this is "
                              "switched off by the oracle gate")
     args = parser.parse_args(argv)
-    if args.samples < 1 or not 1 <= args.repeats <= args.samples:
-        parser.error("need --samples >= 1 and 1 <= --repeats <= --samples")
+    check_sampling_arguments(parser, args)
     torch.set_num_threads(1)
-    paths = sorted(glob.glob(os.path.join(args.run, "checkpoints", "*_seed*.pt")))
-    if not paths:
-        parser.error(f"no checkpoints under {os.path.join(args.run, 'checkpoints')!r}")
-    for path in paths:
-        seed = int(re.search(r"_seed(\d+)\.pt$", path).group(1))
-        model, policy, demos = _policy(path, args.run, seed)
+    for seed, path in run_checkpoints(parser, args.run):
+        model, policy, demos = load_policy(path, args.run, seed)
         name = os.path.basename(path)
         if not hasattr(model, "responsibilities"):
             print(f"{name}: not a mixture model, skipped")
@@ -183,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{np.mean((weights * invalid).sum(-1)[sel]):.3f}, expected grasps at invalid "
                   f"legs {np.mean((weights * share).sum(-1)[sel]):.3f}")
         trained = gated_success(states, actions, weights, 50_000 + seed, args.repeats)
-        oracle = gated_success(states, actions, _switch_off(weights, invalid), 50_000 + seed,
+        oracle = gated_success(states, actions, switch_off(weights, invalid), 50_000 + seed,
                                args.repeats)
         print(f"  simulated success ({args.repeats} x {args.executions}): trained weights "
               f"{trained:.2%}, oracle gate {oracle:.2%}")

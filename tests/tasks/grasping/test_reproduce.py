@@ -523,12 +523,12 @@ def test_mode_diagnostics_flag_modes_at_removed_legs_and_bound_the_gate(tmp_path
     share, invalid = md.invalid_modes(states, actions)
     np.testing.assert_array_equal(share, [[0.0, 1.0]] * 4)
     weights = np.full((4, 2), 0.5)
-    off = md._switch_off(weights, invalid)
+    off = md.switch_off(weights, invalid)
     np.testing.assert_array_equal(off, [[1.0, 0.0]] * 4)
     assert md.gated_success(states, actions, off, seed=0, repeats=2) == 1.0
     _, none = md.invalid_modes(states, actions, invalid_fraction=1.0)
     assert not none.any()
-    assert (md.gated_success(states, actions, md._switch_off(weights, none), seed=3)
+    assert (md.gated_success(states, actions, md.switch_off(weights, none), seed=3)
             == md.gated_success(states, actions, weights, seed=3))
     with pytest.raises(ValueError, match="invalid_fraction"):
         md.invalid_modes(states, actions, invalid_fraction=1.5)
@@ -545,6 +545,51 @@ def test_mode_diagnostics_flag_modes_at_removed_legs_and_bound_the_gate(tmp_path
     model = cg.load(str(tmp_path / "checkpoints" / "CGP-Flow_M_2_seed0.pt"))
     table = md.mode_legs(model, demos["states"], demos["actions"])
     assert table.shape == (4, 2) and table.sum() == model.num_data
+
+
+def test_action_gate_starts_as_the_trained_gate_and_its_fit_lowers_the_cross_entropy(tmp_path, capsys):
+    """``python -m tasks.grasping.action_gate``: the landing points are the base means pushed
+    through the flow (the draws of a nearly zero-temperature policy), the zero correction is
+    the trained gate, fitting it lowers the cross-entropy on its rows, bad settings are
+    refused, and the command runs on a tiny trained run."""
+    from tasks.grasping import action_gate as ag
+    from tasks.grasping.mode_diagnostics import load_policy
+
+    reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=2)"], mixing="state",
+              progress=False, figures=False)
+    path = str(tmp_path / "checkpoints" / "CGP-Flow_M_2_seed0.pt")
+    model, _, _ = load_policy(path, str(tmp_path), 0)
+    x = model.train_x
+    log_weights, context, landing = ag.gate_features(model, x)
+    n = x.shape[0]
+    assert log_weights.shape == (n, 2) and context.shape[0] == n and landing.shape == (n, 2, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(log_weights.exp(), model.base.mixing_matrix(model.train_inputs))
+        cold = model.predict(x[:7], temperature=1e-9)
+        drawn = cold.component_sample(torch.Size([1]))[0]
+    torch.testing.assert_close(drawn, landing[:7] * cold.scale + cold.shift, rtol=1e-4, atol=1e-4)
+
+    r = model.responsibilities.double()
+    rows = torch.arange(n)
+    start = ag.fit_correction((log_weights, context, landing), r, rows, 0)
+    with torch.no_grad():
+        torch.testing.assert_close(torch.softmax(start(log_weights, context, landing), -1),
+                                   log_weights.exp())
+        fitted = ag.fit_correction((log_weights, context, landing), r, rows, 20)
+        before = ag.cross_entropy(start, (log_weights, context, landing), r, rows)
+        assert ag.cross_entropy(fitted, (log_weights, context, landing), r, rows) < before
+    with pytest.raises(ValueError, match="iterations"):
+        ag.fit_correction((log_weights, context, landing), r, rows, -1)
+    with pytest.raises(ValueError, match="l2"):
+        ag.fit_correction((log_weights, context, landing), r, rows, 5, l2=-1.0)
+
+    assert ag.main([str(tmp_path), "--iterations", "0", "5", "--l2", "0", "--samples", "3",
+                    "--repeats", "2", "--executions", "12"]) == 0
+    printed = capsys.readouterr().out
+    assert "chosen:" in printed and "action gate" in printed and "oracle gate" in printed
+    with pytest.raises(SystemExit):  # no CGP-Flow checkpoints there
+        ag.main([str(tmp_path / "checkpoints")])
+    assert "no CGP-Flow checkpoints under" in capsys.readouterr().err
 
 
 def test_temperature_reaches_the_evaluation_and_is_chosen_on_validation_states(tmp_path, monkeypatch):
