@@ -55,11 +55,16 @@ class FlowMixture(Distribution):
     @torch.no_grad()
     def sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:  # noqa: B008 (torch style)
         """``[*sample_shape, n, D]`` actions in user units."""
-        latent = self.base.sample(sample_shape)
-        lead = latent.shape[:-2]
-        y, _ = self.flow(latent.to(self._flow_dtype()), self._context_like(lead),
+        return self.push(self.base.sample(sample_shape)) * self.scale + self.shift
+
+    @torch.no_grad()
+    def push(self, latent: torch.Tensor) -> torch.Tensor:
+        """Base latents ``[..., n, D]`` through the flow at this distribution's states:
+        standardised actions ``[..., n, D]`` in the latents' dtype (user units are
+        ``push(l) * scale + shift``). One batched solve over the leading dimensions."""
+        y, _ = self.flow(latent.to(self._flow_dtype()), self._context_like(latent.shape[:-2]),
                          rtol=self.rtol, atol=self.atol, logdet=False)
-        return y.to(latent.dtype) * self.scale + self.shift
+        return y.to(latent.dtype)
 
     @torch.no_grad()
     def component_sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:  # noqa: B008
@@ -68,9 +73,7 @@ class FlowMixture(Distribution):
         component m (the flow bends each component on its own, so this shows where each base
         mode goes). One batched solve for all of them."""
         latent = self.base.component_sample(sample_shape).movedim(-2, -3)  # [*S, M, n, D]
-        y, _ = self.flow(latent.to(self._flow_dtype()), self._context_like(latent.shape[:-2]),
-                         rtol=self.rtol, atol=self.atol, logdet=False)
-        return (y.to(latent.dtype) * self.scale + self.shift).movedim(-3, -2)
+        return (self.push(latent) * self.scale + self.shift).movedim(-3, -2)
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
         """Log-density of actions ``[..., n, D]`` (user units) → ``[..., n]``."""

@@ -61,14 +61,12 @@ def gate_features(model, x) -> GateFeatures:
     the landing points ``[n, M, D]`` of a flow model with a mixture base at states ``x``
     ``[n, Dx]`` in the model's input units (float64)."""
     dist = model.predict(torch.as_tensor(x, dtype=torch.float64))
-    if not hasattr(dist, "flow") or not hasattr(dist.base, "component_means"):
+    if not hasattr(dist, "push") or not hasattr(dist.base, "component_means"):
         raise TypeError(f"`model` must predict a mixture pushed through a flow (a CGP-Flow), got "
                         f"{type(dist).__name__}")
-    means = dist.base.component_means.movedim(-2, -3)  # [M, n, D]: one batched solve
-    y, _ = dist.flow(means.to(dist._flow_dtype()), dist._context_like(means.shape[:-2]),
-                     rtol=dist.rtol, atol=dist.atol, logdet=False)
+    landing = dist.push(dist.base.component_means.movedim(-2, -3)).movedim(-3, -2)  # [n, M, D]
     return (dist.base.weights.clamp_min(1e-300).log().double(), dist.context.double(),
-            y.movedim(-3, -2).double())
+            landing.double())
 
 
 class ActionCorrection(nn.Module):

@@ -154,6 +154,7 @@ def add_sampling_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def check_sampling_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """The command line's error (``parser.error``) for sampling arguments out of range."""
     if args.samples < 1 or not 1 <= args.repeats <= args.samples or args.executions < 1:
         parser.error("need --samples >= 1, 1 <= --repeats <= --samples and --executions >= 1")
 

@@ -234,6 +234,9 @@ def test_component_samples_are_the_base_components_pushed_through_the_flow(data)
     back, _ = head.flow.inverse(y_std.to(head.flow_dtype), context.to(head.flow_dtype))
     torch.testing.assert_close(back.to(latents.dtype), latents, atol=1e-4, rtol=0)
     assert not torch.allclose(y_std, latents, atol=1e-3)  # the trained flow is not the identity
+    # push: the same map for latents of any leading shape, in standardised units
+    torch.testing.assert_close(policy.push(latents.movedim(-2, -3)).movedim(-3, -2), y_std,
+                               atol=1e-10, rtol=1e-8)
     omgp = cg.SparseOMGP(*data, num_modes=2, num_inducing=12)
     mixture = omgp.predict(x)
     draws = mixture.component_sample(torch.Size([4000]))
