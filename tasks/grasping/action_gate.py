@@ -19,8 +19,10 @@ trained gate) corrects the logits:
     \\ell_m(\\mathbf x) = \\log \\Pi_m(\\mathbf x) + c([\\tilde h(\\mathbf x), \\tilde{\\mathbf y}_m(\\mathbf x)]).
 
 c is fitted like the gate's final fit: a cross-entropy fit to the responsibilities q(Z), by
-L-BFGS, with an L2 penalty λ‖θ‖². The iterations and λ are chosen on the held-out fifth of
-:func:`~tasks.grasping.gate_diagnostics.held_out_split`, then c is refitted on all rows. For
+L-BFGS, with an L2 penalty λ‖θ‖², optionally to responsibilities averaged over each state's
+nearest demonstrations (``--neighbours``). The iterations and λ are chosen on the held-out fifth
+of :func:`~tasks.grasping.gate_diagnostics.held_out_split` (scored against its own
+responsibilities), then c is refitted on all rows. For
 every CGP-Flow checkpoint of a run it prints the held-out cross-entropies, the weight that the
 trained and the corrected gates put on modes landing at invalid legs, and simulated success
 on common random numbers with the trained weights, the corrected ones and the oracle gate of
@@ -50,7 +52,7 @@ from .mode_diagnostics import (
 from .reproduce import draw_test_states
 
 __all__ = ["GateFeatures", "gate_features", "ActionCorrection", "cross_entropy", "fit_correction",
-           "choose_correction", "main"]
+           "smoothed_responsibilities", "choose_correction", "main"]
 
 GateFeatures = tuple[Tensor, Tensor, Tensor]  # log Π [n, M], h̃(x) [n, H], ỹ_m(x) [n, M, D]
 
@@ -122,21 +124,40 @@ def fit_correction(features: GateFeatures, responsibilities: Tensor, rows: Tenso
     return correction
 
 
+def smoothed_responsibilities(context: Tensor, responsibilities: Tensor, rows: Tensor,
+                              neighbours: int) -> Tensor:
+    """Every row's responsibilities ``[N, M]`` averaged over its ``neighbours`` nearest rows
+    among ``rows`` in the flow's condition (0: as they are). Averaging removes the
+    demonstrator's random choice among valid legs, which no gate can predict, and keeps which
+    modes are used near a state at all."""
+    if isinstance(neighbours, bool) or not isinstance(neighbours, int) or not 0 <= neighbours <= len(rows):
+        raise ValueError(f"`neighbours` must be an int in 0..{len(rows)} (the fitted rows), "
+                         f"got {neighbours!r}")
+    if not neighbours:
+        return responsibilities
+    nearest = torch.cdist(context, context[rows]).topk(neighbours, largest=False).indices
+    return responsibilities[rows][nearest].mean(1)
+
+
 def choose_correction(features: GateFeatures, responsibilities: Tensor, iterations, l2s, *,
-                      width: int = 32, seed: int = 0):
-    """Fit on four fifths for every (iterations, λ), score the held-out fifth, refit the best
-    on all rows. :returns: the refitted correction, the chosen (iterations, λ) and
-    ``{(iterations, λ): held-out cross-entropy}`` (λ is only varied for iterations > 0)."""
+                      neighbours: int = 0, width: int = 32, seed: int = 0):
+    """Fit on four fifths for every (iterations, λ), score the held-out fifth against its own
+    responsibilities, refit the best on all rows. With ``neighbours`` the fits' targets are
+    :func:`smoothed_responsibilities` of the fitted rows. :returns: the refitted correction,
+    the chosen (iterations, λ) and ``{(iterations, λ): held-out cross-entropy}`` (λ is only
+    varied for iterations > 0)."""
     held, fitted = held_out_split(responsibilities.shape[0], seed)
+    every = torch.arange(responsibilities.shape[0])
+    target = smoothed_responsibilities(features[1], responsibilities, fitted, neighbours)
     scores = {}
     for k in iterations:
         for lam in ((0.0,) if k == 0 else l2s):
-            c = fit_correction(features, responsibilities, fitted, k, lam, width=width, seed=seed)
+            c = fit_correction(features, target, fitted, k, lam, width=width, seed=seed)
             with torch.no_grad():
                 scores[(k, lam)] = float(cross_entropy(c, features, responsibilities, held))
     best = min(scores, key=scores.get)
-    every = torch.arange(responsibilities.shape[0])
-    return fit_correction(features, responsibilities, every, *best, width=width, seed=seed), best, scores
+    target = smoothed_responsibilities(features[1], responsibilities, every, neighbours)
+    return fit_correction(features, target, every, *best, width=width, seed=seed), best, scores
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,18 +169,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--l2", type=float, nargs="+", default=[0.0, 1e-3, 1e-2],
                         help="L2 weights to choose from (with iterations > 0)")
     parser.add_argument("--width", type=int, default=32, help="the correction's hidden width")
+    parser.add_argument("--neighbours", type=int, default=0,
+                        help="fit to responsibilities averaged over this many nearest "
+                             "demonstrations (default 0: as they are)")
     add_sampling_arguments(parser)
     args = parser.parse_args(argv)
-    if min(args.iterations) < 0 or min(args.l2) < 0 or args.width < 1:
-        parser.error("need --iterations >= 0, --l2 >= 0 and --width >= 1")
+    if min(args.iterations) < 0 or min(args.l2) < 0 or args.width < 1 or args.neighbours < 0:
+        parser.error("need --iterations >= 0, --l2 >= 0, --width >= 1 and --neighbours >= 0")
     check_sampling_arguments(parser, args)
     torch.set_num_threads(1)
     for seed, path in run_checkpoints(parser, args.run, "CGP-Flow"):
         model, policy, _ = load_policy(path, args.run, seed)
         train = gate_features(model, model.train_x)
         correction, best, scores = choose_correction(
-            train, model.responsibilities.double(), args.iterations, args.l2, width=args.width,
-            seed=seed)
+            train, model.responsibilities.double(), args.iterations, args.l2,
+            neighbours=args.neighbours, width=args.width, seed=seed)
         print(os.path.basename(path))
         for (k, lam), ce in scores.items():
             print(f"  {k:4d} iterations, l2 {lam:g}: held-out cross-entropy {ce:.4f}")

@@ -578,13 +578,19 @@ def test_action_gate_starts_as_the_trained_gate_and_its_fit_lowers_the_cross_ent
         fitted = ag.fit_correction((log_weights, context, landing), r, rows, 20)
         before = ag.cross_entropy(start, (log_weights, context, landing), r, rows)
         assert ag.cross_entropy(fitted, (log_weights, context, landing), r, rows) < before
+    # smoothing: rows of probabilities; with one neighbour each fitted row keeps its own
+    smooth = ag.smoothed_responsibilities(context, r, rows[::2], 3)
+    torch.testing.assert_close(smooth.sum(-1), torch.ones(n, dtype=r.dtype))
+    torch.testing.assert_close(ag.smoothed_responsibilities(context, r, rows[::2], 1)[::2], r[::2])
+    with pytest.raises(ValueError, match="neighbours"):
+        ag.smoothed_responsibilities(context, r, rows[::2], n)
     with pytest.raises(ValueError, match="iterations"):
         ag.fit_correction((log_weights, context, landing), r, rows, -1)
     with pytest.raises(ValueError, match="l2"):
         ag.fit_correction((log_weights, context, landing), r, rows, 5, l2=-1.0)
 
     assert ag.main([str(tmp_path), "--iterations", "0", "5", "--l2", "0", "--samples", "3",
-                    "--repeats", "2", "--executions", "12"]) == 0
+                    "--repeats", "2", "--executions", "12", "--neighbours", "4"]) == 0
     printed = capsys.readouterr().out
     assert "chosen:" in printed and "action gate" in printed and "oracle gate" in printed
     with pytest.raises(SystemExit):  # no CGP-Flow checkpoints there
