@@ -26,7 +26,8 @@ responsibilities), then c is refitted on all rows. For
 every CGP-Flow checkpoint of a run it prints the held-out cross-entropies, the weight that the
 trained and the corrected gates put on modes landing at invalid legs, and simulated success
 on common random numbers with the trained weights, the corrected ones and the oracle gate of
-:mod:`~tasks.grasping.mode_diagnostics` (the same draws as that script's).
+:mod:`~tasks.grasping.mode_diagnostics` (the same draws as that script's); ``--every-fit``
+simulates every candidate fit too (what choosing by simulated success could find).
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ from .mode_diagnostics import (
 from .reproduce import draw_test_states
 
 __all__ = ["GateFeatures", "gate_features", "ActionCorrection", "cross_entropy", "fit_correction",
-           "smoothed_responsibilities", "choose_correction", "main"]
+           "corrected_weights", "smoothed_responsibilities", "choose_correction", "main"]
 
 GateFeatures = tuple[Tensor, Tensor, Tensor]  # log Π [n, M], h̃(x) [n, H], ỹ_m(x) [n, M, D]
 
@@ -86,6 +87,12 @@ class ActionCorrection(nn.Module):
         m = landing.shape[-2]
         z = torch.cat([context[:, None, :].expand(-1, m, -1), landing], -1)
         return log_weights + self.net(z).squeeze(-1)
+
+
+@torch.no_grad()
+def corrected_weights(correction: ActionCorrection, features: GateFeatures) -> np.ndarray:
+    """The corrected mixing weights ``[n, M]``: softmax of the corrected logits."""
+    return torch.softmax(correction(*features), -1).numpy()
 
 
 def cross_entropy(correction: ActionCorrection, features: GateFeatures, responsibilities: Tensor,
@@ -172,6 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--neighbours", type=int, default=0,
                         help="fit to responsibilities averaged over this many nearest "
                              "demonstrations (default 0: as they are)")
+    parser.add_argument("--every-fit", action="store_true",
+                        help="also simulate every candidate fit (refitted on all rows), not only "
+                             "the chosen one")
     add_sampling_arguments(parser)
     args = parser.parse_args(argv)
     if min(args.iterations) < 0 or min(args.l2) < 0 or args.width < 1 or args.neighbours < 0:
@@ -193,9 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         actions, weights = component_actions(policy, states, args.samples)
         _, invalid = invalid_modes(states, actions)
         scaling = getattr(policy, "scaling", None)  # None: a run with --scaling standardize
-        x = states if scaling is None else scaling.states(states)
-        with torch.no_grad():
-            corrected = torch.softmax(correction(*gate_features(model, x)), -1).numpy()
+        test = gate_features(model, states if scaling is None else scaling.states(states))
+        corrected = corrected_weights(correction, test)
         modes = num_modes(states)
         for k in np.unique(modes):
             sel = modes == k
@@ -207,6 +216,17 @@ def main(argv: list[str] | None = None) -> int:
                                  ("oracle gate", switch_off(weights, invalid)))}
         print(f"  simulated success ({args.repeats} x {args.executions}): "
               + ", ".join(f"{name} {rate:.2%}" for name, rate in rates.items()))
+        if args.every_fit:  # what choosing by simulated success could have found
+            one = modes == 1
+            every = torch.arange(model.num_data)
+            target = smoothed_responsibilities(train[1], model.responsibilities.double(), every,
+                                               args.neighbours)
+            for k, lam in scores:
+                w = corrected_weights(fit_correction(train, target, every, k, lam,
+                                                     width=args.width, seed=seed), test)
+                print(f"  fit with {k:4d} iterations, l2 {lam:g}: weight on modes at invalid legs "
+                      f"{np.mean((w * invalid).sum(-1)[one]):.3f} at one-leg test states, "
+                      f"success {gated_success(states, actions, w, 50_000 + seed, args.repeats):.2%}")
     return 0
 
 

@@ -590,9 +590,10 @@ def test_action_gate_starts_as_the_trained_gate_and_its_fit_lowers_the_cross_ent
         ag.fit_correction((log_weights, context, landing), r, rows, 5, l2=-1.0)
 
     assert ag.main([str(tmp_path), "--iterations", "0", "5", "--l2", "0", "--samples", "3",
-                    "--repeats", "2", "--executions", "12", "--neighbours", "4"]) == 0
+                    "--repeats", "2", "--executions", "12", "--neighbours", "4", "--every-fit"]) == 0
     printed = capsys.readouterr().out
     assert "chosen:" in printed and "action gate" in printed and "oracle gate" in printed
+    assert printed.count("fit with") == 2  # 0 and 5 iterations
     with pytest.raises(SystemExit):  # no CGP-Flow checkpoints there
         ag.main([str(tmp_path / "checkpoints")])
     assert "no CGP-Flow checkpoints under" in capsys.readouterr().err
