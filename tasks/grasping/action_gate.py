@@ -111,8 +111,9 @@ def fit_correction(features: GateFeatures, responsibilities: Tensor, rows: Tenso
         raise ValueError(f"`iterations` must be an int >= 0, got {iterations!r}")
     if not (isinstance(l2, (int, float)) and 0.0 <= l2 < float("inf")):
         raise ValueError(f"`l2` must be a finite float >= 0, got {l2!r}")
-    torch.manual_seed(seed)
-    correction = ActionCorrection(features[1].shape[-1], features[2].shape[-1], width)
+    with torch.random.fork_rng(devices=[]):  # seeded hidden layers, the caller's stream untouched
+        torch.manual_seed(seed)
+        correction = ActionCorrection(features[1].shape[-1], features[2].shape[-1], width)
     if not iterations:
         return correction
     params = list(correction.parameters())

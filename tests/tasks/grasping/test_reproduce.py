@@ -571,7 +571,11 @@ def test_action_gate_starts_as_the_trained_gate_and_its_fit_lowers_the_cross_ent
 
     r = model.responsibilities.double()
     rows = torch.arange(n)
+    torch.manual_seed(11)
+    expected = torch.rand(3)
+    torch.manual_seed(11)
     start = ag.fit_correction((log_weights, context, landing), r, rows, 0)
+    torch.testing.assert_close(torch.rand(3), expected)  # the caller's random stream is kept
     with torch.no_grad():
         torch.testing.assert_close(torch.softmax(start(log_weights, context, landing), -1),
                                    log_weights.exp())
