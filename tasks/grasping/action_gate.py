@@ -192,8 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     for seed, path in run_checkpoints(parser, args.run, "CGP-Flow"):
         model, policy, _ = load_policy(path, args.run, seed)
         train = gate_features(model, model.train_x)
+        r = model.responsibilities.double()
         correction, best, scores = choose_correction(
-            train, model.responsibilities.double(), args.iterations, args.l2,
+            train, r, args.iterations, args.l2,
             neighbours=args.neighbours, width=args.width, seed=seed)
         print(os.path.basename(path))
         for (k, lam), ce in scores.items():
@@ -220,14 +221,19 @@ def main(argv: list[str] | None = None) -> int:
         if args.every_fit:  # what choosing by simulated success could have found
             one = modes == 1
             every = torch.arange(model.num_data)
-            target = smoothed_responsibilities(train[1], model.responsibilities.double(), every,
-                                               args.neighbours)
+            target = smoothed_responsibilities(train[1], r, every, args.neighbours)
             for k, lam in scores:
-                w = corrected_weights(fit_correction(train, target, every, k, lam,
-                                                     width=args.width, seed=seed), test)
+                if (k, lam) == best:  # simulated above
+                    w, rate = corrected, rates["action gate"]
+                elif k == 0:  # the zero correction: the trained weights, simulated above
+                    w, rate = weights, rates["trained weights"]
+                else:
+                    w = corrected_weights(fit_correction(train, target, every, k, lam,
+                                                         width=args.width, seed=seed), test)
+                    rate = gated_success(states, actions, w, 50_000 + seed, args.repeats)
                 print(f"  fit with {k:4d} iterations, l2 {lam:g}: weight on modes at invalid legs "
                       f"{np.mean((w * invalid).sum(-1)[one]):.3f} at one-leg test states, "
-                      f"success {gated_success(states, actions, w, 50_000 + seed, args.repeats):.2%}")
+                      f"success {rate:.2%}")
     return 0
 
 
