@@ -15,6 +15,7 @@ import nbformat
 import pytest
 
 from tasks.cli import main
+from tasks.notebook_builder import build_notebook
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
@@ -60,4 +61,16 @@ def test_committed_notebook_is_what_its_script_writes(module):
     cells = lambda nb: [(c.cell_type, c.source) for c in nb.cells]  # noqa: E731
     assert cells(committed) == cells(built), (
         f"{script.DEFAULT_PATH.name} differs from {module}: run `python -m {module}`")
+    assert [c.id for c in committed.cells] == [c.id for c in built.cells]
     assert script.DEFAULT_PATH.parent == ROOT / "notebooks"
+
+
+def test_notebook_cell_ids_are_stable_and_unique():
+    cells = [("md", "# Title"), ("code", "x = 1"), ("code", "x = 1"), ("md", "x = 1")]
+    ids = [c.id for c in build_notebook(cells).cells]
+    assert ids == [c.id for c in build_notebook(cells).cells]  # nbformat's own ids are random
+    assert len(set(ids)) == len(ids)
+    # inserting a cell leaves the other cells' ids as they were
+    inserted = [c.id for c in build_notebook([cells[0], ("md", "new"), *cells[1:]]).cells]
+    assert [inserted[0], *inserted[2:]] == ids
+    nbformat.validate(build_notebook(cells))
