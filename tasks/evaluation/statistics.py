@@ -1,4 +1,5 @@
-"""Statistics for success rates: Wilson intervals, chi-square tests, multi-seed summaries.
+"""Statistics for success rates and scores: Wilson intervals, chi-square tests, Welch's t-test
+of two means over trainings, multi-seed summaries.
 
 The paper (section 5.1) compares success frequencies of two policies with a chi-square test on the
 2 x 2 contingency table (successes / failures x policy A / policy B).  Which convention it used
@@ -16,7 +17,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import stats
 
-__all__ = ["wilson_interval", "chi2_test", "mean_and_spread", "Spread"]
+__all__ = ["wilson_interval", "chi2_test", "welch_test", "mean_and_spread", "Spread"]
 
 
 def _count(name: str, value) -> int:
@@ -89,6 +90,37 @@ def chi2_test(
     if np.any(table.sum(axis=0) == 0):
         return 0.0, 1.0
     res = stats.chi2_contingency(table, correction=bool(correction))
+    return float(res.statistic), float(res.pvalue)
+
+
+def welch_test(mean_a: float, std_a: float, n_a: int, mean_b: float, std_b: float,
+               n_b: int) -> tuple[float, float]:
+    r"""Welch's two-sided t-test of equal means from two groups' summaries (unequal variances).
+
+    .. math::
+        t = \frac{\bar a - \bar b}{\sqrt{s_a^2/n_a + s_b^2/n_b}},\qquad
+        \nu = \frac{(s_a^2/n_a + s_b^2/n_b)^2}{\frac{(s_a^2/n_a)^2}{n_a - 1} + \frac{(s_b^2/n_b)^2}{n_b - 1}}
+
+    (the same as :func:`scipy.stats.ttest_ind` with ``equal_var=False`` on the raw values).  Used
+    for mean scores over independent trainings, e.g. a swiping cell's CGP-Flow against NGGP.
+
+    :param std_a: sample standard deviation of group A (ddof = 1), likewise ``std_b``.
+    :param n_a: group sizes; with fewer than two values in either group, or no spread in both,
+        the test is undefined and ``(nan, nan)`` is returned.
+    :returns: ``(t, p)``; t > 0 when A's mean is the higher.
+    """
+    n_a, n_b = _count("n_a", n_a), _count("n_b", n_b)
+    if n_a < 2 or n_b < 2:  # a single training's spread is undefined (NaN in a Spread)
+        return float("nan"), float("nan")
+    for name, v in {"mean_a": mean_a, "std_a": std_a, "mean_b": mean_b, "std_b": std_b}.items():
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(float(v)):
+            raise ValueError(f"{name} must be a finite number, got {v!r}")
+        if name.startswith("std") and v < 0:
+            raise ValueError(f"{name} must be >= 0, got {v!r}")
+    if std_a == 0 and std_b == 0:
+        return float("nan"), float("nan")
+    res = stats.ttest_ind_from_stats(float(mean_a), float(std_a), n_a, float(mean_b), float(std_b),
+                                     n_b, equal_var=False)
     return float(res.statistic), float(res.pvalue)
 
 

@@ -95,6 +95,7 @@ from ..evaluation import (
     provenance,
     train_policy,
     training_provenance,
+    welch_test,
 )
 from ..evaluation.parallel import CONTEXTS, ray_handle, run_jobs
 from ..evaluation.sampling import sample_actions_or_nan, samples_at_state
@@ -471,7 +472,8 @@ def check_targets(summary: list[dict]) -> list[dict]:
     fewer training NFE (forward + backward), and trains in at most half the paper's Table 2
     seconds at that tolerance (``twice_under``; judged on the mean CPU seconds, NaN-safe: False
     where either is missing). Each entry carries both sides' training counts, so a comparison of
-    a complete cell with an incomplete one can be told apart."""
+    a complete cell with an incomplete one can be told apart, and ``score_p``, the two-sided p of
+    Welch's t-test of the two mean scores over trainings (NaN with fewer than two a side)."""
     out = []
     for s in summary:
         if s["model"] != "CGP-Flow" or s["num_modes"] < 3:
@@ -482,11 +484,12 @@ def check_targets(summary: list[dict]) -> list[dict]:
         nfe = s["nfe_forward"] + s["nfe_backward"]
         nfe_ng = ng["nfe_forward"] + ng["nfe_backward"]
         paper = paper_seconds("CGP-Flow", s["num_modes"], s["tol"])
+        n, n_ng = s["trainings"] - s["failed"], ng["trainings"] - ng["failed"]
+        _, p = welch_test(s["score_mean"], s["score_std"], n, ng["score_mean"], ng["score_std"], n_ng)
         out.append({"num_modes": s["num_modes"], "depth": s["depth"], "tol": s["tol"],
-                    "trainings": s["trainings"] - s["failed"],
-                    "trainings_nggp": ng["trainings"] - ng["failed"],
+                    "trainings": n, "trainings_nggp": n_ng,
                     "score": s["score_mean"], "score_sem": s["score_sem"],
-                    "score_nggp": ng["score_mean"],
+                    "score_nggp": ng["score_mean"], "score_p": p,
                     "higher_score": bool(s["score_mean"] > ng["score_mean"]),
                     "nfe": nfe, "nfe_nggp": nfe_ng, "fewer_nfe": bool(nfe < nfe_ng),
                     "cpu_seconds": s["train_cpu_seconds"], "paper_seconds": paper,
@@ -494,15 +497,17 @@ def check_targets(summary: list[dict]) -> list[dict]:
     return out
 
 
-def format_targets(targets: list[dict]) -> str:
-    """One line per :func:`check_targets` entry and a count of each target met."""
+def format_targets(targets: list[dict], alpha: float = 0.05) -> str:
+    """One line per :func:`check_targets` entry and a count of each target met; the score
+    comparisons whose Welch p is below ``alpha`` are counted in each direction."""
     lines = []
     for t in targets:
         sem = "" if not math.isfinite(t["score_sem"]) else f" ± {t['score_sem']:.2f}"
+        p = "" if not math.isfinite(t["score_p"]) else f", Welch p = {t['score_p']:.2g}"
         lines.append(
             f"target M={t['num_modes']} depth {t['depth']} tol {t['tol']:g}: score "
             f"{t['score']:.2f}{sem} (n={t['trainings']}) vs NGGP {t['score_nggp']:.2f} "
-            f"(n={t['trainings_nggp']}) ({'higher' if t['higher_score'] else 'not higher'}); "
+            f"(n={t['trainings_nggp']}) ({'higher' if t['higher_score'] else 'not higher'}{p}); "
             f"NFE {t['nfe']:.0f} vs {t['nfe_nggp']:.0f} "
             f"({'fewer' if t['fewer_nfe'] else 'not fewer'}); CPU s {_fmt(t['cpu_seconds'], '.0f')} "
             f"vs Table 2 {_fmt(t['paper_seconds'], '.0f')} "
@@ -512,7 +517,10 @@ def format_targets(targets: list[dict]) -> str:
         count = lambda key: sum(t[key] for t in targets)  # noqa: E731
         complete = max(max(t["trainings"], t["trainings_nggp"]) for t in targets)
         full = [t for t in targets if min(t["trainings"], t["trainings_nggp"]) == complete]
-        lines.append(f"targets met: higher score {count('higher_score')} of {n}, fewer NFE "
+        significant = [t for t in targets if t["score_p"] < alpha]  # NaN compares False
+        above = sum(t["higher_score"] for t in significant)
+        lines.append(f"targets met: higher score {count('higher_score')} of {n} (Welch p < "
+                     f"{alpha:g}: {above} higher, {len(significant) - above} lower), fewer NFE "
                      f"{count('fewer_nfe')} of {n}, >= 2x under Table 2 {count('twice_under')} of "
                      f"{n}; {len(full)} of the {n} comparisons have {complete} trainings on both sides")
     return "\n".join(lines)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from tasks.evaluation import chi2_test, mean_and_spread, wilson_interval
+from tasks.evaluation import chi2_test, mean_and_spread, welch_test, wilson_interval
 
 
 @pytest.mark.parametrize("k, n", [(0, 10), (10, 10), (162, 200), (76, 200), (1, 3), (57, 1000)])
@@ -52,6 +52,29 @@ def test_chi2_default_is_yates_and_uncorrected_is_pearson():
 def test_chi2_degenerate_tables():
     assert chi2_test(50, 50, 30, 30) == (0.0, 1.0)
     assert chi2_test(0, 50, 0, 30) == (0.0, 1.0)
+
+
+@pytest.mark.parametrize("a, b", [([4.1, 4.3, 3.9, 4.4], [4.6, 4.2, 4.9]),
+                                  ([3.0, 3.2], [3.1, 3.3, 2.9, 3.6, 3.4]), ([1.0, 2.0], [1.0, 2.0])])
+def test_welch_matches_scipy_on_the_raw_values(a, b):
+    ref = stats.ttest_ind(a, b, equal_var=False)
+    sa, sb = mean_and_spread(a), mean_and_spread(b)
+    t, p = welch_test(sa.mean, sa.std, sa.n, sb.mean, sb.std, sb.n)
+    assert t == pytest.approx(ref.statistic, rel=1e-10, abs=1e-12)
+    assert p == pytest.approx(ref.pvalue, rel=1e-10)
+    assert (t > 0) == (sa.mean > sb.mean) or t == 0
+
+
+def test_welch_undefined_cases_and_bad_input():
+    one = mean_and_spread([4.0])  # its std is NaN: one training has no spread
+    assert all(math.isnan(v) for v in welch_test(one.mean, one.std, one.n, 4.0, 0.1, 5))
+    assert all(math.isnan(v) for v in welch_test(4.0, 0.0, 3, 3.0, 0.0, 3))  # no spread at all
+    with pytest.raises(ValueError, match="std_b"):
+        welch_test(4.0, 0.1, 3, 3.0, -0.1, 3)
+    with pytest.raises(ValueError, match="mean_a"):
+        welch_test(float("nan"), 0.1, 3, 3.0, 0.1, 3)
+    with pytest.raises(ValueError, match="n_b"):
+        welch_test(4.0, 0.1, 3, 3.0, 0.1, 2.5)
 
 
 def test_mean_and_spread():

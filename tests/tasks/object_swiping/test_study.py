@@ -7,6 +7,7 @@ import os
 
 import numpy as np
 import pytest
+import scipy.stats
 import torch
 
 import cgp_gpytorch as cg
@@ -161,9 +162,21 @@ def test_targets_compare_with_nggp_and_the_paper_table():
     assert not (m4["higher_score"] or m4["fewer_nfe"] or m4["twice_under"])  # 150 > 207 / 2
     assert paper_seconds("NGGP", None, 1e-2) == 236 and math.isnan(paper_seconds("NGGP", None, 0.5))
     text = format_targets(targets).splitlines()
-    assert text[-1] == ("targets met: higher score 1 of 2, fewer NFE 1 of 2, >= 2x under Table 2 "
-                        "1 of 2; 0 of the 2 comparisons have 2 trainings on both sides")
-    assert "score 4.60 ± 0.10 (n=2) vs NGGP 4.00 (n=1)" in text[0]
+    assert text[-1] == ("targets met: higher score 1 of 2 (Welch p < 0.05: 0 higher, 0 lower), "
+                        "fewer NFE 1 of 2, >= 2x under Table 2 1 of 2; 0 of the 2 comparisons "
+                        "have 2 trainings on both sides")
+    assert "score 4.60 ± 0.10 (n=2) vs NGGP 4.00 (n=1) (higher); " in text[0]
+    assert math.isnan(m3["score_p"])  # one NGGP training: no test
+    # two NGGP trainings: Welch's test of the trainings' scores, as scipy computes it on them
+    rows.append(row("NGGP", None, 4.2, 100.0, 300.0))
+    m3, m4 = check_targets(summarise(rows))
+    assert m3["score_p"] == pytest.approx(
+        scipy.stats.ttest_ind([4.5, 4.7], [4.0, 4.2], equal_var=False).pvalue)
+    assert m4["score_p"] != m4["score_p"]  # one M = 4 training
+    text = format_targets([m3, m4], alpha=0.1).splitlines()
+    assert f"(higher, Welch p = {m3['score_p']:.2g})" in text[0] and m3["score_p"] < 0.1
+    assert "(Welch p < 0.1: 1 higher, 0 lower)" in text[-1]
+    assert "(Welch p < 0.01: 0 higher, 0 lower)" in format_targets([m3, m4], alpha=0.01)
     # a tolerance the paper has no row for: the time target cannot be met
     (odd,) = check_targets(summarise([dict(r, tol=0.5) for r in rows[:2]]))
     assert math.isnan(odd["paper_seconds"]) and not odd["twice_under"]
