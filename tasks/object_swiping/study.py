@@ -585,6 +585,7 @@ def plot_study(summary: list[dict], rows: list[dict], out: str) -> dict[str, str
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib import ticker
 
     from .plots import plot_actions
 
@@ -596,11 +597,12 @@ def plot_study(summary: list[dict], rows: list[dict], out: str) -> dict[str, str
     for name, ylabel, value, err, log in (
         ("fig8_score", "score (objects swiped, 0-5)", lambda s: s["score_mean"],
          lambda s: s["score_std"], False),
-        ("fig9_nfe", "training NFE (forward + backward)",
+        ("fig9_nfe", "training NFE, millions (forward + backward)",
          lambda s: s["nfe_forward"] + s["nfe_backward"], lambda s: float("nan"), True),
     ):
+        # one y-axis for both depths, so that the panels compare at a glance
         fig, axes = plt.subplots(1, len(depths), figsize=(4.6 * len(depths), 3.8),
-                                 layout="constrained", squeeze=False)
+                                 layout="constrained", squeeze=False, sharey=True)
         for ax, depth in zip(axes[0], depths, strict=True):
             for colour, tol in zip(colours, tols, strict=False):
                 ss = [_lookup(summary, "CGP-Flow", m, depth, tol) for m in modes]
@@ -615,9 +617,13 @@ def plot_study(summary: list[dict], rows: list[dict], out: str) -> dict[str, str
                     ax.axhline(value(ng), color=colour, ls="--", lw=1.2, label=f"NGGP, tol {tol:g}")
             ax.set_xticks(modes)
             ax.set_xlabel("M (GP mixtures of the base)")
-            ax.set_ylabel(ylabel)
-            if log:
+            if ax is axes[0, 0]:
+                ax.set_ylabel(ylabel)
+            if log:  # labels at 1, 2 and 5 × 10^k, in millions (one decade or less holds no 10^k)
                 ax.set_yscale("log")
+                ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+                ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v / 1e6:g}"))
+                ax.yaxis.set_minor_formatter(ticker.NullFormatter())
             else:
                 ax.set_ylim(0, 5.2)
             ax.set_title(f"{depth}-layer network ({depth} x 8, SiLU)", fontsize=10)
