@@ -122,6 +122,7 @@ __all__ = [
     "check_targets",
     "format_targets",
     "remaining_estimate",
+    "time_spent",
     "paper_seconds",
     "PAPER_TABLE2",
     "run_from_args",
@@ -541,6 +542,16 @@ def remaining_estimate(todo: list[Cell], finished: list[dict]) -> dict:
     return {"trainings": len(todo), "cpu_seconds": float(total)}
 
 
+def time_spent(rows: list[dict]) -> dict:
+    """What finished trainings (rows of :func:`run_cell`) cost, summed: ``train_cpu_seconds``
+    (each training process's CPU time) and ``eval_seconds`` (each evaluation's wall time); a
+    failed training's NaN counts for nothing."""
+    def total(name):
+        return float(sum(v for r in rows if math.isfinite(v := r.get(name, float("nan")))))
+    return {"trainings": len(rows), "train_cpu_seconds": total("train_cpu_seconds"),
+            "eval_seconds": total("eval_seconds")}
+
+
 def _fmt(v, spec: str) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
@@ -779,8 +790,10 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     :param preset: ``"quick"``, ``"paper"`` or ``"tiny"`` (see :data:`PRESETS`).
     :param out: output folder: ``results.json`` (settings, every training, the summary, Table 2,
         the target checks, ``remaining_before``: the trainings the grid still needed when the
-        call started and their estimated CPU seconds, :func:`remaining_estimate`), ``cells.csv`` (one row per training), ``summary.csv`` (one row per
-        configuration), ``table2.csv``, ``demonstrations.npz`` and ``fig8_score.png``,
+        call started and their estimated CPU seconds, :func:`remaining_estimate`; ``spent``: what
+        the finished trainings cost, :func:`time_spent`), ``cells.csv`` (one row per training),
+        ``summary.csv`` (one row per configuration), ``table2.csv``, ``demonstrations.npz`` and
+        ``fig8_score.png``,
         ``fig9_nfe.png``, ``fig10_actions.png``.
     :param trainings: independent trainings per configuration (default: the preset's).
     :param workers: local worker processes (default one per core; 0 = serial in this process).
@@ -925,7 +938,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         "expert_score": float(np.mean(info["scores"])), "runner": runner,
         "workers": workers, "wall_seconds": wall, "cells": rows, "summary": summary,
         "table2": t2, "targets": targets, "figures": paths, "provenance": provenance(),
-        "remaining_before": remaining,
+        "remaining_before": remaining, "spent": time_spent(rows),
     }
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(_jsonable(report), f, indent=1)
@@ -934,6 +947,11 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     print(format_table2(t2))
     if targets:
         print(format_targets(targets))
+    if not train:
+        spent = report["spent"]
+        print(f"the {spent['trainings']} finished trainings took "
+              f"{spent['train_cpu_seconds'] / 3600:.1f} core-hours of training CPU time and "
+              f"{spent['eval_seconds'] / 3600:.1f} h of evaluation (wall)")
     if not train and remaining["trainings"]:
         print(f"{len(cells)} of the grid's {len(cells) + remaining['trainings']} trainings "
               f"finished; the other {remaining['trainings']} need ≈ "

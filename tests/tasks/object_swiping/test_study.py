@@ -26,6 +26,7 @@ from tasks.object_swiping.study import (
     run_cell,
     summarise,
     table2,
+    time_spent,
 )
 
 
@@ -180,6 +181,14 @@ def test_targets_compare_with_nggp_and_the_paper_table():
     # a tolerance the paper has no row for: the time target cannot be met
     (odd,) = check_targets(summarise([dict(r, tol=0.5) for r in rows[:2]]))
     assert math.isnan(odd["paper_seconds"]) and not odd["twice_under"]
+
+
+def test_time_spent_sums_the_finished_trainings():
+    rows = [{"train_cpu_seconds": 100.0, "eval_seconds": 5.0},
+            {"train_cpu_seconds": 50.0, "eval_seconds": 2.5},
+            {"train_cpu_seconds": float("nan"), "eval_seconds": float("nan")}]  # a failed training
+    assert time_spent(rows) == {"trainings": 3, "train_cpu_seconds": 150.0, "eval_seconds": 7.5}
+    assert time_spent([]) == {"trainings": 0, "train_cpu_seconds": 0.0, "eval_seconds": 0.0}
 
 
 def test_remaining_estimate_counts_each_training_at_its_configurations_mean():
@@ -439,6 +448,9 @@ def test_report_summarises_the_finished_trainings_without_training(tiny_run, tmp
     rest = partial["remaining_before"]
     assert rest["trainings"] == 2 * len(report["cells"]) - 1
     assert rest["cpu_seconds"] > 0
+    (row,) = report["cells"][:1]
+    assert partial["spent"] == {"trainings": 1, "train_cpu_seconds": row["train_cpu_seconds"],
+                                "eval_seconds": row["eval_seconds"]}
     with pytest.raises(ValueError, match="no finished training"):
         reproduce("tiny", out=str(tmp_path / "empty"), workers=0, progress=False, train=False)
     monkeypatch.undo()
