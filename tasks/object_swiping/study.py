@@ -520,8 +520,9 @@ def format_targets(targets: list[dict], alpha: float = 0.05) -> str:
         full = [t for t in targets if min(t["trainings"], t["trainings_nggp"]) == complete]
         significant = [t for t in targets if t["score_p"] < alpha]  # NaN compares False
         above = sum(t["higher_score"] for t in significant)
-        lines.append(f"targets met: higher score {count('higher_score')} of {n} (Welch p < "
-                     f"{alpha:g}: {above} higher, {len(significant) - above} lower), fewer NFE "
+        tested = (f" (Welch p < {alpha:g}: {above} higher, {len(significant) - above} lower)"
+                  if any(math.isfinite(t["score_p"]) for t in targets) else "")
+        lines.append(f"targets met: higher score {count('higher_score')} of {n}{tested}, fewer NFE "
                      f"{count('fewer_nfe')} of {n}, >= 2x under Table 2 {count('twice_under')} of "
                      f"{n}; {len(full)} of the {n} comparisons have {complete} trainings on both sides")
     return "\n".join(lines)

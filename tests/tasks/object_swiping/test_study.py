@@ -163,9 +163,8 @@ def test_targets_compare_with_nggp_and_the_paper_table():
     assert not (m4["higher_score"] or m4["fewer_nfe"] or m4["twice_under"])  # 150 > 207 / 2
     assert paper_seconds("NGGP", None, 1e-2) == 236 and math.isnan(paper_seconds("NGGP", None, 0.5))
     text = format_targets(targets).splitlines()
-    assert text[-1] == ("targets met: higher score 1 of 2 (Welch p < 0.05: 0 higher, 0 lower), "
-                        "fewer NFE 1 of 2, >= 2x under Table 2 1 of 2; 0 of the 2 comparisons "
-                        "have 2 trainings on both sides")
+    assert text[-1] == ("targets met: higher score 1 of 2, fewer NFE 1 of 2, >= 2x under Table 2 "
+                        "1 of 2; 0 of the 2 comparisons have 2 trainings on both sides")  # no test
     assert "score 4.60 ± 0.10 (n=2) vs NGGP 4.00 (n=1) (higher); " in text[0]
     assert math.isnan(m3["score_p"])  # one NGGP training: no test
     # two NGGP trainings: Welch's test of the trainings' scores, as scipy computes it on them
