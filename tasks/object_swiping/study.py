@@ -123,6 +123,7 @@ __all__ = [
     "format_targets",
     "remaining_estimate",
     "time_spent",
+    "training_cost_model",
     "paper_seconds",
     "PAPER_TABLE2",
     "run_from_args",
@@ -553,6 +554,36 @@ def time_spent(rows: list[dict]) -> dict:
             "eval_seconds": total("eval_seconds")}
 
 
+def training_cost_model(rows: list[dict]) -> list[dict]:
+    r"""Each (model, depth)'s training CPU seconds against its training NFE, by least squares
+    over the finished trainings (rows of :func:`run_cell`, every M and tolerance together):
+
+    .. math:: t_{\mathrm{CPU}} \approx t_0 + b\,\frac{\mathrm{NFE}_{\mathrm{fwd}} + \mathrm{NFE}_{\mathrm{bwd}}}{10^6}
+
+    ``fixed_seconds`` t₀ is what a training costs besides its solves (the OMGP bound, the
+    optimiser, the rest of the graph, over the schedule's steps): no tolerance trains faster, so
+    a Table 2 target under t₀ cannot be met by fewer NFE. ``seconds_per_million_nfe`` b is the
+    solves' cost. Entries need three trainings with different NFE; ``r2`` is the fit's R²."""
+    groups: dict[tuple, list[tuple[float, float]]] = {}
+    for r in rows:
+        nfe = r.get("nfe_forward", float("nan")) + r.get("nfe_backward", float("nan"))
+        cpu = r.get("train_cpu_seconds", float("nan"))
+        if r.get("error") is None and math.isfinite(nfe) and math.isfinite(cpu):
+            groups.setdefault((r["model"], r["depth"]), []).append((nfe / 1e6, cpu))
+    out = []
+    for (model, depth), pts in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        nfe, cpu = np.array(pts).T
+        if len(pts) < 3 or np.ptp(nfe) == 0:
+            continue
+        slope, fixed = np.polyfit(nfe, cpu, 1)
+        resid = cpu - (fixed + slope * nfe)
+        spread = float(((cpu - cpu.mean()) ** 2).sum())
+        out.append({"model": model, "depth": depth, "trainings": len(pts),
+                    "fixed_seconds": float(fixed), "seconds_per_million_nfe": float(slope),
+                    "r2": 1.0 - float((resid ** 2).sum()) / spread if spread > 0 else 1.0})
+    return out
+
+
 def _fmt(v, spec: str) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
@@ -792,7 +823,8 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     :param out: output folder: ``results.json`` (settings, every training, the summary, Table 2,
         the target checks, ``remaining_before``: the trainings the grid still needed when the
         call started and their estimated CPU seconds, :func:`remaining_estimate`; ``spent``: what
-        the finished trainings cost, :func:`time_spent`), ``cells.csv`` (one row per training),
+        the finished trainings cost, :func:`time_spent`; ``cost_model``: their CPU seconds
+        against their NFE, :func:`training_cost_model`), ``cells.csv`` (one row per training),
         ``summary.csv`` (one row per configuration), ``table2.csv``, ``demonstrations.npz`` and
         ``fig8_score.png``,
         ``fig9_nfe.png``, ``fig10_actions.png``.
@@ -940,6 +972,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
         "workers": workers, "wall_seconds": wall, "cells": rows, "summary": summary,
         "table2": t2, "targets": targets, "figures": paths, "provenance": provenance(),
         "remaining_before": remaining, "spent": time_spent(rows),
+        "cost_model": training_cost_model(rows),
     }
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(_jsonable(report), f, indent=1)
@@ -948,6 +981,10 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     print(format_table2(t2))
     if targets:
         print(format_targets(targets))
+    for c in report["cost_model"]:
+        print(f"training CPU s of {c['model']}, depth {c['depth']} ≈ {c['fixed_seconds']:.0f} + "
+              f"{c['seconds_per_million_nfe']:.0f} per million NFE ({c['trainings']} trainings, "
+              f"R² {c['r2']:.2f})")
     if not train:
         spent = report["spent"]
         print(f"the {spent['trainings']} finished trainings took "

@@ -27,6 +27,7 @@ from tasks.object_swiping.study import (
     summarise,
     table2,
     time_spent,
+    training_cost_model,
 )
 
 
@@ -188,6 +189,24 @@ def test_time_spent_sums_the_finished_trainings():
             {"train_cpu_seconds": float("nan"), "eval_seconds": float("nan")}]  # a failed training
     assert time_spent(rows) == {"trainings": 3, "train_cpu_seconds": 150.0, "eval_seconds": 7.5}
     assert time_spent([]) == {"trainings": 0, "train_cpu_seconds": 0.0, "eval_seconds": 0.0}
+
+
+def test_training_cost_model_recovers_a_linear_cost_per_model_and_depth():
+    def row(model, depth, nfe, cpu, error=None):
+        return {"model": model, "depth": depth, "nfe_forward": 0.6 * nfe, "nfe_backward": 0.4 * nfe,
+                "train_cpu_seconds": cpu, "error": error}
+
+    # CGP-Flow depth 3: 60 s + 50 s per million NFE, exactly; NGGP: one point too few
+    rows = [row("CGP-Flow", 3, n, 60.0 + 50.0 * n / 1e6) for n in (0.5e6, 1.0e6, 1.6e6)]
+    rows += [row("CGP-Flow", 3, 2e6, float("nan"), error="FittingError: ..."),  # failed: skipped
+             row("NGGP", 3, 1e6, 100.0), row("NGGP", 3, 2e6, 150.0),
+             row("CGP-Flow", 5, 1e6, 80.0), row("CGP-Flow", 5, 1e6, 90.0), row("CGP-Flow", 5, 1e6, 85.0)]
+    (fit,) = training_cost_model(rows)  # depth 5: no spread in NFE, no fit
+    assert (fit["model"], fit["depth"], fit["trainings"]) == ("CGP-Flow", 3, 3)
+    assert fit["fixed_seconds"] == pytest.approx(60.0) and fit["r2"] == pytest.approx(1.0)
+    assert fit["seconds_per_million_nfe"] == pytest.approx(50.0)
+    noisy = training_cost_model(rows[:3] + [row("CGP-Flow", 3, 1.0e6, 140.0)])[0]
+    assert noisy["trainings"] == 4 and 0.0 < noisy["r2"] < 1.0
 
 
 def test_remaining_estimate_counts_each_training_at_its_configurations_mean():
@@ -450,6 +469,7 @@ def test_report_summarises_the_finished_trainings_without_training(tiny_run, tmp
     (row,) = report["cells"][:1]
     assert partial["spent"] == {"trainings": 1, "train_cpu_seconds": row["train_cpu_seconds"],
                                 "eval_seconds": row["eval_seconds"]}
+    assert partial["cost_model"] == []  # one training fits no line
     with pytest.raises(ValueError, match="no finished training"):
         reproduce("tiny", out=str(tmp_path / "empty"), workers=0, progress=False, train=False)
     monkeypatch.undo()
