@@ -15,15 +15,17 @@ from tasks.evaluation.parallel import run_jobs
 from tasks.object_swiping.study import (
     PRESETS,
     build_cells,
-    check_targets,
     evaluate_policy,
+    reproduce,
+    run_cell,
+)
+from tasks.object_swiping.summary import (
+    check_targets,
     format_summary,
     format_table2,
     format_targets,
     paper_seconds,
     remaining_estimate,
-    reproduce,
-    run_cell,
     summarise,
     table2,
     time_spent,
