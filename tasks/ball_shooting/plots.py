@@ -14,15 +14,12 @@ import argparse
 import pathlib
 
 import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib import patches
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import patches  # noqa: E402
-
-from .dataset import Branches, expert_branches  # noqa: E402
-from .simulate import (  # noqa: E402
+from .dataset import Branches, expert_branches
+from .simulate import (
     ARENA_HALF_CM,
     OBSTACLE_CENTER_CM,
     OBSTACLE_RADIUS_CM,
@@ -148,6 +145,7 @@ def plot_paths(
 
 
 def main(argv=None) -> None:
+    matplotlib.use("Agg")  # files only; at import it would switch a notebook's inline backend off
     from .dataset import make_dataset
     from .expert import Expert
 

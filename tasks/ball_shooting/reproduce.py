@@ -193,19 +193,16 @@ def format_table(summary: dict) -> str:
 
 
 def _figures(out: str, name: str, model, states, actions, evaluation) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: a notebook's backend stays as it is
 
     from .plots import plot_paths, plot_policy
 
     slug = "".join(c if c.isalnum() else "_" for c in name).strip("_").lower()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), layout="constrained")
+    fig = Figure(figsize=(10, 4.2), layout="constrained")
+    axes = fig.subplots(1, 2)
     plot_policy(axes[0], branches=expert_branches(), train_states=states, train_actions=actions,
                 sample_states=evaluation["x0"], sample_actions=evaluation["angle"],
                 title=f"{name}: {evaluation['rate']:.0%} success")
     k = min(60, len(evaluation["x0"]))
     plot_paths(evaluation["x0"][:k], evaluation["angle"][:k], ax=axes[1], title="ball paths of sampled actions")
     fig.savefig(os.path.join(out, f"policy_{slug}.png"), dpi=110)
-    plt.close(fig)

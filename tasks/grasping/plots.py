@@ -17,16 +17,12 @@ from __future__ import annotations
 import argparse
 import pathlib
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib import patches
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import patches  # noqa: E402
-
-from .expert import EXCLUSION_RADIUS_CM, candidate_grasps  # noqa: E402
-from .scene import (  # noqa: E402
+from .expert import EXCLUSION_RADIUS_CM, candidate_grasps
+from .scene import (
     FINGER_DEPTH_CM,
     FINGER_THICKNESS_CM,
     LEG_TOP_Z_CM,
@@ -38,7 +34,7 @@ from .scene import (  # noqa: E402
     leg_azimuths,
     obstacle_xy,
 )
-from .simulate import check_action, check_state, evaluate_grasps  # noqa: E402
+from .simulate import check_action, check_state, evaluate_grasps
 
 __all__ = ["draw_scene", "plot_grasps", "grasp_glyph", "SUCCESS_COLOR", "FAILURE_COLOR"]
 
@@ -138,6 +134,9 @@ def plot_grasps(state, actions, success=None, *, ax=None,
 
 
 def main(argv=None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; at import it would switch a notebook's inline backend off
     from .expert import Expert
 
     ap = argparse.ArgumentParser(description="Write a Fig. 14-like figure of expert grasps.")

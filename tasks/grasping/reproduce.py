@@ -813,10 +813,7 @@ def plot_figure14(panels, path: str, state=FIGURE_STATE, *, expert_seed: int = 0
 
     :param panels: ``[(name, (actions [k, 4], success [k])), ...]``.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: a notebook's backend stays as it is
 
     from .plots import plot_grasps
 
@@ -826,8 +823,8 @@ def plot_figure14(panels, path: str, state=FIGURE_STATE, *, expert_seed: int = 0
     panels = [("expert", (expert, None)), *panels]
     cols = min(3, len(panels))
     rows = -(-len(panels) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), layout="constrained",
-                             squeeze=False)
+    fig = Figure(figsize=(4.2 * cols, 4.2 * rows), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax, (name, (actions, success)) in zip(axes.flat, panels, strict=False):
         plot_grasps(state, actions, success, ax=ax, legend=True, show_candidates=True,
                     title=f"{name}: {len(actions)} sampled grasps")
@@ -836,7 +833,6 @@ def plot_figure14(panels, path: str, state=FIGURE_STATE, *, expert_seed: int = 0
         ax.axis("off")
     fig.suptitle(f"grasps at the three-mode state (chair {state[0]:g}°, obstacle {state[1]:g}°)")
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 

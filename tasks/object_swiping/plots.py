@@ -14,17 +14,13 @@ from __future__ import annotations
 import argparse
 import pathlib
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib import patches
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import patches  # noqa: E402
-
-from .env import OBJECT_COLOURS  # noqa: E402
-from .expert import DISTANCE_CM, expert_modes  # noqa: E402
-from .simulate import (  # noqa: E402
+from .env import OBJECT_COLOURS
+from .expert import DISTANCE_CM, expert_modes
+from .simulate import (
     ACTION_RANGE_CM,
     INITIAL_POSITIONS_CM,
     N_OBJECTS,
@@ -118,6 +114,9 @@ def plot_actions(
 
 
 def main(argv=None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; at import it would switch a notebook's inline backend off
     from .expert import Expert
 
     ap = argparse.ArgumentParser(description="Write the Fig. 10-style example of the expert.")

@@ -395,18 +395,17 @@ def plot_study(summary: list[dict], rows: list[dict], out: str) -> dict[str, str
     """Figs. 8 and 9 (score and training NFE against M, one line per tolerance, one panel per
     depth, NGGP as dashed reference lines) and Fig. 10 (sampled actions at the four-objects
     state).  Returns the paths written."""
+    # figures without pyplot: no backend is switched, so a notebook's inline plots keep working
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib import ticker
+    from matplotlib.figure import Figure
 
     from .plots import plot_actions
 
     depths = sorted({s["depth"] for s in summary}, reverse=True)  # the paper: (a) five, (b) three
     tols = sorted({s["tol"] for s in summary}, reverse=True)
     modes = sorted({s["num_modes"] for s in summary if s["model"] == "CGP-Flow"})
-    colours = plt.get_cmap("viridis")(np.linspace(0.0, 0.9, max(1, len(tols))))
+    colours = matplotlib.colormaps["viridis"](np.linspace(0.0, 0.9, max(1, len(tols))))
     paths = {}
     for name, ylabel, value, err, log in (
         ("fig8_score", "score (objects swiped, 0-5)", lambda s: s["score_mean"],
@@ -415,8 +414,8 @@ def plot_study(summary: list[dict], rows: list[dict], out: str) -> dict[str, str
          lambda s: s["nfe_forward"] + s["nfe_backward"], lambda s: float("nan"), True),
     ):
         # one y-axis for both depths, so that the panels compare at a glance
-        fig, axes = plt.subplots(1, len(depths), figsize=(4.6 * len(depths), 3.8),
-                                 layout="constrained", squeeze=False, sharey=True)
+        fig = Figure(figsize=(4.6 * len(depths), 3.8), layout="constrained")
+        axes = fig.subplots(1, len(depths), squeeze=False, sharey=True)
         for ax, depth in zip(axes[0], depths, strict=True):
             for colour, tol in zip(colours, tols, strict=False):
                 ss = [find_config(summary, "CGP-Flow", m, depth, tol) for m in modes]
@@ -445,7 +444,6 @@ def plot_study(summary: list[dict], rows: list[dict], out: str) -> dict[str, str
         axes[0, -1].legend(fontsize=7, loc="best")
         path = os.path.join(out, f"{name}.png")
         fig.savefig(path, dpi=120)
-        plt.close(fig)
         paths[name] = path
 
     # Fig. 10: CGP-Flow (M = 4 where the grid has it, else its largest M) against NGGP, deepest
@@ -462,8 +460,8 @@ def plot_study(summary: list[dict], rows: list[dict], out: str) -> dict[str, str
                     and r["depth"] == depth and r["tol"] == tol]
             if cand:
                 picks.append(min(cand, key=lambda r: r["training"]))
-        fig, axes = plt.subplots(1, len(picks), figsize=(5.8 * len(picks), 4.4),
-                                 layout="constrained", squeeze=False)
+        fig = Figure(figsize=(5.8 * len(picks), 4.4), layout="constrained")
+        axes = fig.subplots(1, len(picks), squeeze=False)
         for ax, r in zip(axes[0], picks, strict=True):
             name = "NGGP" if r["model"] == "NGGP" else f"CGP-Flow (M={r['num_modes']})"
             acts = np.asarray(r["fig_actions"])
@@ -472,7 +470,6 @@ def plot_study(summary: list[dict], rows: list[dict], out: str) -> dict[str, str
                                f"depth {r['depth']}, tol {r['tol']:g}, score {r['score']:.2f}")
         path = os.path.join(out, "fig10_actions.png")
         fig.savefig(path, dpi=120)
-        plt.close(fig)
         paths["fig10_actions"] = path
     return paths
 

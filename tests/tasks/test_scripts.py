@@ -8,7 +8,9 @@ them from rotting while the library changes under them.
 import importlib
 import json
 import math
+import os
 import pathlib
+import subprocess
 import sys
 
 import nbformat
@@ -74,3 +76,16 @@ def test_notebook_cell_ids_are_stable_and_unique():
     inserted = [c.id for c in build_notebook([cells[0], ("md", "new"), *cells[1:]]).cells]
     assert [inserted[0], *inserted[2:]] == ids
     nbformat.validate(build_notebook(cells))
+
+
+def test_the_plotting_helpers_leave_matplotlibs_backend_as_it_is():
+    """Importing the tasks' plotting modules must not switch the backend (it had been set to Agg
+    at import, which turned a notebook's inline figures off); a fresh process, since the switch
+    happened once per process."""
+    code = ("import matplotlib; matplotlib.use('svg'); "
+            "import tasks.ball_shooting.plots, tasks.grasping.plots, tasks.object_swiping.plots; "
+            "import tasks.ball_shooting.reproduce, tasks.grasping.reproduce, tasks.object_swiping.study; "
+            "print(matplotlib.get_backend())")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert out.stdout.strip() == "svg"
