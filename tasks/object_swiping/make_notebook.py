@@ -126,10 +126,44 @@ for name, policy in (("constant Π", model), ("state Π(x)", gated)):
     print(f"{name}: score {run['scores'].mean():.2f} / 5; objects swiped at steps 1-5:",
           run["step_rewards"].mean(axis=0).round(2))"""),
     ("md", """\
+## The paper-preset grid, as committed
+
 The whole study — CGP-Flow with M = 2…5 against NGGP, dopri5 tolerances 1e-2…1e-6, 3- and
 5-layer flows, 10 trainings per cell, in parallel processes or on a Ray cluster — is
 `tasks.object_swiping.study.reproduce("paper")` (``"quick"``: minutes on a laptop CPU); it writes
-Figs. 8–10 and Table 2."""),
+Figs. 8–10 and Table 2. Its record, one row per finished training, is committed under
+`docs/results/runs/object_swiping_paper/cells.jsonl` (it grows across sessions until the grid is
+complete). The summaries read it without training anything: the cells with ten trainings, the
+issue's targets against NGGP (with Welch's test of the scores), and Figs. 8–9 of those cells."""),
+    ("code", """\
+import json
+import pathlib
+import tempfile
+
+from IPython.display import Image, display
+
+from tasks.object_swiping.study import plot_study
+from tasks.object_swiping.summary import check_targets, format_summary, format_targets, summarise
+
+record = (pathlib.Path(osw.__file__).resolve().parents[2]
+          / "docs/results/runs/object_swiping_paper/cells.jsonl")
+rows = []
+for line in record.read_text().splitlines()[1:]:  # the first line is the grid's header
+    try:
+        rows.append(json.loads(line))
+    except json.JSONDecodeError:  # a row cut off mid-write by a running grid
+        pass
+complete = {(s["model"], s["num_modes"], s["depth"], s["tol"])
+            for s in summarise(rows) if s["trainings"] - s["failed"] >= 10}
+rows = [r for r in rows if (r["model"], r["num_modes"], r["depth"], r["tol"]) in complete]
+summary = summarise(rows)
+print(f"{len(rows)} trainings in {len(complete)} complete cells\\n")
+print(format_summary(summary))
+print()
+print(format_targets(check_targets(summary)))
+figures = plot_study(summary, rows, tempfile.mkdtemp())
+for name in ("fig8_score", "fig9_nfe"):
+    display(Image(filename=figures[name]))"""),
 ]
 
 
