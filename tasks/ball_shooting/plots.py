@@ -145,9 +145,10 @@ def plot_paths(
 
 
 def main(argv=None) -> None:
-    matplotlib.use("Agg")  # files only; at import it would switch a notebook's inline backend off
     from .dataset import make_dataset
     from .expert import Expert
+
+    matplotlib.use("Agg")  # files only; at import it would switch a notebook's inline backend off
 
     ap = argparse.ArgumentParser(description="Write example figures of the ball-shooting expert.")
     ap.add_argument("--out", default="/tmp", help="output directory")

@@ -136,8 +136,9 @@ def plot_grasps(state, actions, success=None, *, ax=None,
 def main(argv=None) -> None:
     import matplotlib
 
-    matplotlib.use("Agg")  # files only; at import it would switch a notebook's inline backend off
     from .expert import Expert
+
+    matplotlib.use("Agg")  # files only; at import it would switch a notebook's inline backend off
 
     ap = argparse.ArgumentParser(description="Write a Fig. 14-like figure of expert grasps.")
     ap.add_argument("--out", default="/tmp", help="output directory")

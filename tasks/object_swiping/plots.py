@@ -116,8 +116,9 @@ def plot_actions(
 def main(argv=None) -> None:
     import matplotlib
 
-    matplotlib.use("Agg")  # files only; at import it would switch a notebook's inline backend off
     from .expert import Expert
+
+    matplotlib.use("Agg")  # files only; at import it would switch a notebook's inline backend off
 
     ap = argparse.ArgumentParser(description="Write the Fig. 10-style example of the expert.")
     ap.add_argument("--out", default="/tmp", help="output directory")
