@@ -136,23 +136,17 @@ Figs. 8–10 and Table 2. Its record, one row per finished training, is committe
 complete). The summaries read it without training anything: the cells with ten trainings, the
 issue's targets against NGGP (with Welch's test of the scores), and Figs. 8–9 of those cells."""),
     ("code", """\
-import json
 import pathlib
 import tempfile
 
 from IPython.display import Image, display
 
-from tasks.object_swiping.study import plot_study
+from tasks.object_swiping.study import plot_study, read_cells
 from tasks.object_swiping.summary import check_targets, format_summary, format_targets, summarise
 
 record = (pathlib.Path(osw.__file__).resolve().parents[2]
           / "docs/results/runs/object_swiping_paper/cells.jsonl")
-rows = []
-for line in record.read_text().splitlines()[1:]:  # the first line is the grid's header
-    try:
-        rows.append(json.loads(line))
-    except json.JSONDecodeError:  # a row cut off mid-write by a running grid
-        pass
+_, rows = read_cells(record)  # the grid's settings, and one row per finished training
 complete = {(s["model"], s["num_modes"], s["depth"], s["tol"])
             for s in summarise(rows) if s["trainings"] - s["failed"] >= 10}
 rows = [r for r in rows if (r["model"], r["num_modes"], r["depth"], r["tol"]) in complete]

@@ -124,6 +124,7 @@ __all__ = [
     "cell_spec",
     "build_cells",
     "run_cell",
+    "read_cells",
     "evaluate_policy",
     "four_objects_state",
     "summarise",
@@ -545,13 +546,10 @@ def _checkpoint_name(cell: Cell) -> str:
     return f"{m}_depth{cell.depth}_tol{cell.tol:g}_training{cell.training}_seed{cell.seed}.pt"
 
 
-def _finished_rows(path: str, header: dict) -> dict[str, dict]:
-    """The rows ``cells.jsonl`` at ``path`` holds, by :func:`_cell_id` (none without a file).
-
-    :raises ValueError: the file was written with other settings (naming them).
-    """
-    if not os.path.exists(path):
-        return {}
+def read_cells(path: str) -> tuple[dict, list[dict]]:
+    """``(header, rows)`` of a grid's ``cells.jsonl``: the settings the grid was started with and
+    one row per finished training (:func:`run_cell`'s). A last line cut off mid-write (by a
+    running call, or one that was killed) is left out; a broken line before it raises."""
     with open(path) as f:
         text = [line for line in f if line.strip()]
     lines = []
@@ -561,13 +559,23 @@ def _finished_rows(path: str, header: dict) -> dict[str, dict]:
         except json.JSONDecodeError:
             if i < len(text) - 1:
                 raise
-            # the last row being appended by a running call (or cut off when one was killed)
-    stored = lines[0].get("header", {}) if lines else {}
+    header = lines[0].get("header", {}) if lines else {}
+    return header, lines[1:]
+
+
+def _finished_rows(path: str, header: dict) -> dict[str, dict]:
+    """The rows ``cells.jsonl`` at ``path`` holds, by :func:`_cell_id` (none without a file).
+
+    :raises ValueError: the file was written with other settings (naming them).
+    """
+    if not os.path.exists(path):
+        return {}
+    stored, rows = read_cells(path)
     if stored != header:
         differ = sorted(k for k in header.keys() | stored.keys() if stored.get(k) != header.get(k))
         raise ValueError(f"`resume`: {path} was written with other settings ({', '.join(differ)}); "
                          "use another `out` or drop `resume`.")
-    return {_cell_id(row): row for row in lines[1:]}
+    return {_cell_id(row): row for row in rows}
 
 
 def _write_csv(path: str, rows: list[dict], fields: list[str]) -> None:

@@ -16,6 +16,7 @@ from tasks.object_swiping.study import (
     PRESETS,
     build_cells,
     evaluate_policy,
+    read_cells,
     reproduce,
     run_cell,
 )
@@ -183,6 +184,17 @@ def test_targets_compare_with_nggp_and_the_paper_table():
     # a tolerance the paper has no row for: the time target cannot be met
     (odd,) = check_targets(summarise([dict(r, tol=0.5) for r in rows[:2]]))
     assert math.isnan(odd["paper_seconds"]) and not odd["twice_under"]
+
+
+def test_read_cells_skips_only_a_cut_off_last_row(tmp_path):
+    path = tmp_path / "cells.jsonl"
+    rows = [{"model": "NGGP", "training": 0}, {"model": "NGGP", "training": 1}]
+    lines = [json.dumps({"header": {"preset": "tiny"}}), *map(json.dumps, rows)]
+    path.write_text("\n".join(lines) + "\n" + lines[1][:10])  # a row being appended
+    assert read_cells(path) == ({"preset": "tiny"}, rows)
+    path.write_text("\n".join([lines[0], lines[1][:10], lines[2]]) + "\n")  # broken in the middle
+    with pytest.raises(json.JSONDecodeError):
+        read_cells(path)
 
 
 def test_time_spent_sums_the_finished_trainings():
