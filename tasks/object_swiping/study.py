@@ -125,6 +125,7 @@ __all__ = [
     "build_cells",
     "run_cell",
     "read_cells",
+    "checkpoint_name",
     "evaluate_policy",
     "four_objects_state",
     "summarise",
@@ -533,17 +534,24 @@ def _numpy_item(obj):
 _ID_KEYS = ("model", "num_modes", "depth", "tol", "training", "seed")
 
 
+def _field(cell, key: str):
+    """A field of a :class:`Cell` or of its result row (a dict)."""
+    return cell[key] if isinstance(cell, dict) else getattr(cell, key)
+
+
 def _cell_id(cell) -> str:
     """A training's identity in ``cells.jsonl``: its configuration, training index and seed
     (of a :class:`Cell` or of its result row)."""
-    get = (lambda k: cell[k]) if isinstance(cell, dict) else (lambda k: getattr(cell, k))
-    return "|".join(str(get(k)) for k in _ID_KEYS)
+    return "|".join(str(_field(cell, k)) for k in _ID_KEYS)
 
 
-def _checkpoint_name(cell: Cell) -> str:
-    """``CGP-Flow_M3_depth3_tol0.01_training0_seed0.pt``: a training's checkpoint file name."""
-    m = "NGGP" if cell.model == "NGGP" else f"{cell.model}_M{cell.num_modes}"
-    return f"{m}_depth{cell.depth}_tol{cell.tol:g}_training{cell.training}_seed{cell.seed}.pt"
+def checkpoint_name(cell) -> str:
+    """``CGP-Flow_M3_depth3_tol0.01_training0_seed0.pt``: the checkpoint file name of a training
+    (a :class:`Cell` or its result row), under ``<out>/checkpoints``."""
+    def get(k):
+        return _field(cell, k)
+    m = "NGGP" if get("model") == "NGGP" else f"{get('model')}_M{get('num_modes')}"
+    return f"{m}_depth{get('depth')}_tol{get('tol'):g}_training{get('training')}_seed{get('seed')}.pt"
 
 
 def read_cells(path: str) -> tuple[dict, list[dict]]:
@@ -690,7 +698,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
                      settings=dataset_settings(cfg.demonstrations), episode=info["episode"],
                      step=info["step"], rewards=info["rewards"])
     checkpoints = os.path.join(out, "checkpoints")  # made by run_cell, where the training runs
-    cells = [replace(c, checkpoint=os.path.join(checkpoints, _checkpoint_name(c)), resume=bool(resume))
+    cells = [replace(c, checkpoint=os.path.join(checkpoints, checkpoint_name(c)), resume=bool(resume))
              for c in build_cells(cfg, states, actions, encoding=encoding, seed=int(seed))]
     log = os.path.join(out, "cells.jsonl")
     # what every training shares; the grid itself may grow between resumed calls

@@ -4,6 +4,7 @@ import csv
 import json
 import math
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -355,8 +356,6 @@ def test_resume_runs_only_the_unfinished_trainings(tiny_run, tmp_path, monkeypat
 def test_resume_evaluates_again_a_training_whose_evaluation_failed(tiny_run, tmp_path, monkeypatch):
     """A row whose evaluation failed as a whole is not finished: ``resume=True`` evaluates that
     training again from its finished checkpoint (no optimiser step) and keeps the other rows."""
-    import shutil
-
     import tasks.object_swiping.study as study
 
     full_out, report = tiny_run
@@ -520,8 +519,6 @@ def test_the_committed_paper_grid_record_resumes_under_this_code(tmp_path, monke
     header matches what ``reproduce`` would write (else ``--resume`` would refuse it and the
     grid's finished trainings would have to run again), every row is one of the grid's
     trainings, and ``--report`` summarises them without training."""
-    import shutil
-
     import tasks.object_swiping.study as study
 
     text = [line for line in open(PAPER_GRID_RECORD) if line.strip()]
@@ -545,3 +542,22 @@ def test_the_committed_paper_grid_record_resumes_under_this_code(tmp_path, monke
     # a training either scored or failed with its error recorded (a failure is a result too)
     assert all((r["error"] is None) == math.isfinite(r["score"]) for r in report["cells"])
     assert report["remaining_before"]["trainings"] == 500 - len(report["cells"])
+
+
+def test_solver_gaps_of_the_grid_read_every_trainings_checkpoint(tiny_run, tmp_path, capsys):
+    """At the trainings' own tolerance the gap is exactly zero; a missing checkpoint is named."""
+    from tasks.object_swiping.solver_gap import grid_solver_gaps, main
+
+    out, report = tiny_run
+    same = grid_solver_gaps(str(out), [1e-2], tol=1e-2, progress=False)
+    assert len(same) == len(report["cells"]) and all(r["gap"] == 0.0 for r in same)
+    main(["--out", str(out), "--tolerances", "1e-2"])
+    with open(out / "solver_gap.csv") as f:
+        written = list(csv.DictReader(f))
+    assert [(r["model"], float(r["score"])) for r in written] == [(r["model"], r["score"]) for r in same]
+    assert all(math.isfinite(float(r["accurate"])) for r in written)
+    assert "mean gap" in capsys.readouterr().out
+    for name in ("cells.jsonl", "demonstrations.npz"):
+        shutil.copy(out / name, tmp_path / name)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        grid_solver_gaps(str(tmp_path), [1e-2], progress=False)

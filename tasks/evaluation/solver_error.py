@@ -1,0 +1,55 @@
+"""How much of a flow policy's training likelihood is the ODE solver's error.
+
+A flow trained through an adaptive solver at a loose tolerance is fitted to the *discretised* map
+the solver computes, not to the ODE's exact flow. Nothing in the maximum-likelihood objective
+stops the training from raising it through the integration error (a discretised map need not
+conserve probability mass), and the policy's samples, solved the other way with other step sizes,
+then do not follow the density the training saw. Solving the same learnt dynamics again at a
+tight tolerance separates the two: the mean log-likelihood per pair under the model's own
+tolerances minus the one under an accurate solve is the part the solver's error contributed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+import cgp_gpytorch as cg
+
+__all__ = ["SolverGap", "solver_log_prob_gap"]
+
+
+@dataclass(frozen=True)
+class SolverGap:
+    """Mean log p(a | s) per pair (nats) of one flow policy on a data set, solved two ways."""
+
+    own: float  # under the model's own solver tolerances (those it was trained at)
+    accurate: float  # under rtol = atol = the accurate tolerance
+
+    @property
+    def gap(self) -> float:
+        """``own - accurate``: > 0 where the loose solve's error raised the likelihood."""
+        return self.own - self.accurate
+
+
+def solver_log_prob_gap(model, x, y, *, tol: float = 1e-6) -> SolverGap:
+    """The mean log-likelihood of the pairs ``(x [n, Dx], y [n, D])`` under ``model``'s own
+    solver tolerances and under ``rtol = atol = tol``.
+
+    :param model: a flow policy (its ``likelihood`` a :class:`~cgp_gpytorch.likelihoods.FlowLikelihood`:
+        ``CGPFlow`` or ``NGGP``).
+    :param tol: the accurate solve's tolerance (finite, > 0; well below the model's own).
+    :raises TypeError: ``model`` has no flow.
+    :raises ValueError: ``tol`` is not a finite number > 0.
+    """
+    if not isinstance(getattr(model, "likelihood", None), cg.likelihoods.FlowLikelihood):
+        raise TypeError(f"`model` must be a flow policy (CGPFlow or NGGP), got {type(model).__name__}.")
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < math.inf:
+        raise ValueError(f"`tol` must be a finite number > 0, got {tol!r}.")
+    y = torch.as_tensor(y, dtype=model.dtype, device=model.device)
+    with torch.no_grad():
+        own = model.predict(x).log_prob(y).mean().item()
+        accurate = model.predict(x, rtol=float(tol), atol=float(tol)).log_prob(y).mean().item()
+    return SolverGap(own=own, accurate=accurate)
