@@ -132,9 +132,10 @@ The whole study — CGP-Flow with M = 2…5 against NGGP, dopri5 tolerances 1e-2
 5-layer flows, 10 trainings per cell, in parallel processes or on a Ray cluster — is
 `tasks.object_swiping.study.reproduce("paper")` (``"quick"``: minutes on a laptop CPU); it writes
 Figs. 8–10 and Table 2. Its record, one row per finished training, is committed under
-`docs/results/runs/object_swiping_paper/cells.jsonl` (it grows across sessions until the grid is
-complete). The summaries read it without training anything: the cells with ten trainings, the
-issue's targets against NGGP (with Welch's test of the scores), and Figs. 8–9 of those cells."""),
+`docs/results/runs/object_swiping_paper/cells.jsonl`, all 500 trainings. The summaries read it
+without training anything: the cells with ten trainings, the issue's targets against NGGP (with
+Welch's test of the scores), and Figs. 8–10 of those cells. `docs/results/object_swiping.md`
+discusses them: where the paper's findings reproduce and where they do not."""),
     ("code", """\
 import pathlib
 import tempfile
@@ -156,8 +157,26 @@ print(format_summary(summary))
 print()
 print(format_targets(check_targets(summary)))
 figures = plot_study(summary, rows, tempfile.mkdtemp())
-for name in ("fig8_score", "fig9_nfe"):
+for name in ("fig8_score", "fig9_nfe", "fig10_actions"):
     display(Image(filename=figures[name]))"""),
+    ("md", """\
+## The solver's error at the loose tolerance
+
+A flow trained through a loose adaptive solve is fitted to the discretised map the solver
+computes, and maximum likelihood can raise its objective through the integration error.
+`tasks.evaluation.solver_log_prob_gap` solves a trained flow's dynamics again at a tight
+tolerance: the mean log-likelihood per pair under the model's own tolerance minus the accurate
+one's. On the notebook's model, and then on the grid's 200 trainings at tol 1e-2 and 1e-3
+(`python -m tasks.object_swiping.solver_gap` computed them from the grid's checkpoints, which
+stay on the machine that trained them; the table is committed):"""),
+    ("code", """\
+from tasks.evaluation import solver_log_prob_gap
+from tasks.object_swiping.solver_gap import format_solver_gaps, read_solver_gaps
+
+gap = solver_log_prob_gap(model, x, y, tol=1e-6)
+print(f"this notebook's CGP-Flow (tol {tol:g}): {gap.own:.3f} nats per pair under its own solve, "
+      f"{gap.accurate:.3f} under tol 1e-6 (gap {gap.gap:.3f})\\n")
+print(format_solver_gaps(read_solver_gaps(record.parent / "solver_gap.csv")))"""),
 ]
 
 

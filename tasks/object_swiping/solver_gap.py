@@ -26,7 +26,7 @@ from ..evaluation.solver_error import solver_log_prob_gap
 from .dataset import load_dataset
 from .study import checkpoint_name, read_cells
 
-__all__ = ["grid_solver_gaps", "main"]
+__all__ = ["grid_solver_gaps", "format_solver_gaps", "write_solver_gaps", "read_solver_gaps", "main"]
 
 FIELDS = ("model", "num_modes", "depth", "tol", "training", "seed", "score", "own", "accurate", "gap")
 
@@ -55,19 +55,41 @@ def grid_solver_gaps(out: str, tolerances, *, tol: float = 1e-6, progress: bool 
     return results
 
 
-def _print_configurations(results: list[dict]) -> None:
+def format_solver_gaps(results: list[dict]) -> str:
+    """One line per configuration of :func:`grid_solver_gaps`'s (or :func:`read_solver_gaps`'s)
+    rows: the number of trainings, the mean and largest gap, how many exceed 1 nat, the mean
+    score."""
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         groups.setdefault((r["depth"], -r["tol"], r["model"] != "NGGP", r["num_modes"] or 0), []).append(r)
-    print(f"{'model':<10}{'M':>3}{'depth':>6}{'tol':>7}{'n':>4}{'mean gap':>10}{'max gap':>9}"
-          f"{'> 1 nat':>8}{'score':>7}")
+    lines = [f"{'model':<10}{'M':>3}{'depth':>6}{'tol':>7}{'n':>4}{'mean gap':>10}{'max gap':>9}"
+             f"{'> 1 nat':>8}{'score':>7}"]
     for key in sorted(groups):
         rs = groups[key]
         gaps = np.array([r["gap"] for r in rs])
         r0 = rs[0]
-        print(f"{r0['model']:<10}{r0['num_modes'] or '-':>3}{r0['depth']:>6}{r0['tol']:>7.0e}{len(rs):>4}"
-              f"{gaps.mean():>10.2f}{gaps.max():>9.2f}{int((gaps > 1).sum()):>8}"
-              f"{np.mean([r['score'] for r in rs]):>7.2f}")
+        lines.append(f"{r0['model']:<10}{r0['num_modes'] or '-':>3}{r0['depth']:>6}{r0['tol']:>7.0e}"
+                     f"{len(rs):>4}{gaps.mean():>10.2f}{gaps.max():>9.2f}{int((gaps > 1).sum()):>8}"
+                     f"{np.mean([r['score'] for r in rs]):>7.2f}")
+    return "\n".join(lines)
+
+
+def write_solver_gaps(path: str, results: list[dict]) -> None:
+    """Write :func:`grid_solver_gaps`'s rows to the CSV file ``path``."""
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(results)
+
+
+def read_solver_gaps(path: str) -> list[dict]:
+    """The rows of a ``solver_gap.csv`` written by :func:`write_solver_gaps`, typed again."""
+    types = {"depth": int, "tol": float, "training": int, "seed": int, "score": float,
+             "own": float, "accurate": float, "gap": float}
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [{**{k: types.get(k, str)(v) for k, v in r.items() if k != "num_modes"},
+             "num_modes": int(r["num_modes"]) if r["num_modes"] else None} for r in rows]
 
 
 def main(argv=None) -> None:
@@ -78,12 +100,9 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     results = grid_solver_gaps(args.out, args.tolerances, tol=args.tol)
-    _print_configurations(results)
+    print(format_solver_gaps(results))
     path = os.path.join(args.out, "solver_gap.csv")
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=FIELDS)
-        writer.writeheader()
-        writer.writerows(results)
+    write_solver_gaps(path, results)
     print(f"{len(results)} trainings; {path}")
 
 

@@ -546,16 +546,16 @@ def test_the_committed_paper_grid_record_resumes_under_this_code(tmp_path, monke
 
 def test_solver_gaps_of_the_grid_read_every_trainings_checkpoint(tiny_run, tmp_path, capsys):
     """At the trainings' own tolerance the gap is exactly zero; a missing checkpoint is named."""
-    from tasks.object_swiping.solver_gap import grid_solver_gaps, main
+    from tasks.object_swiping.solver_gap import grid_solver_gaps, main, read_solver_gaps
 
     out, report = tiny_run
     same = grid_solver_gaps(str(out), [1e-2], tol=1e-2, progress=False)
     assert len(same) == len(report["cells"]) and all(r["gap"] == 0.0 for r in same)
     main(["--out", str(out), "--tolerances", "1e-2"])
-    with open(out / "solver_gap.csv") as f:
-        written = list(csv.DictReader(f))
-    assert [(r["model"], float(r["score"])) for r in written] == [(r["model"], r["score"]) for r in same]
-    assert all(math.isfinite(float(r["accurate"])) for r in written)
+    written = read_solver_gaps(str(out / "solver_gap.csv"))
+    assert [{k: r[k] for k in ("model", "num_modes", "tol", "training", "score")} for r in written] == \
+        [{k: r[k] for k in ("model", "num_modes", "tol", "training", "score")} for r in same]
+    assert all(math.isfinite(r["accurate"]) for r in written)
     assert "mean gap" in capsys.readouterr().out
     for name in ("cells.jsonl", "demonstrations.npz"):
         shutil.copy(out / name, tmp_path / name)
