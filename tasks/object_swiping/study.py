@@ -548,10 +548,9 @@ def _cell_id(cell) -> str:
 def checkpoint_name(cell) -> str:
     """``CGP-Flow_M3_depth3_tol0.01_training0_seed0.pt``: the checkpoint file name of a training
     (a :class:`Cell` or its result row), under ``<out>/checkpoints``."""
-    def get(k):
-        return _field(cell, k)
-    m = "NGGP" if get("model") == "NGGP" else f"{get('model')}_M{get('num_modes')}"
-    return f"{m}_depth{get('depth')}_tol{get('tol'):g}_training{get('training')}_seed{get('seed')}.pt"
+    f = {k: _field(cell, k) for k in _ID_KEYS}
+    m = "NGGP" if f["model"] == "NGGP" else f"{f['model']}_M{f['num_modes']}"
+    return f"{m}_depth{f['depth']}_tol{f['tol']:g}_training{f['training']}_seed{f['seed']}.pt"
 
 
 def read_cells(path: str) -> tuple[dict, list[dict]]:

@@ -1,4 +1,5 @@
-"""The solver-error gap of a flow policy's likelihood: its identity, its sign, its bad inputs."""
+"""The solver-error gap of a flow policy's likelihood: zero against its own solve, small
+after a tight training, and its bad inputs."""
 
 import math
 
