@@ -12,6 +12,7 @@ Every model keeps one contract::
 from . import (
     conditions,
     datasets,
+    diagnostics,
     distributions,
     dp,
     errors,
@@ -39,6 +40,6 @@ __all__ = [
     "choose_num_modes", "dp",
     "CGPError", "CheckpointError", "ExactGPPolicy", "FittingError", "GaussianMixture", "History",
     "MixtureOfGPs", "NumericalError", "OMGPVariationalStrategy", "PolicyModel", "SolverError",
-    "SparseOMGP", "datasets", "distributions", "errors", "fit", "likelihoods", "load", "mlls", "settings",
+    "SparseOMGP", "datasets", "diagnostics", "distributions", "errors", "fit", "likelihoods", "load", "mlls", "settings",
     "variational",
 ]

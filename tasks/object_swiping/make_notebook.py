@@ -164,16 +164,15 @@ for name in ("fig8_score", "fig9_nfe", "fig10_actions"):
 
 A flow trained through a loose adaptive solve is fitted to the discretised map the solver
 computes, and maximum likelihood can raise its objective through the integration error.
-`tasks.evaluation.solver_log_prob_gap` solves a trained flow's dynamics again at a tight
+`cg.diagnostics.solver_log_prob_gap` solves a trained flow's dynamics again at a tight
 tolerance: the mean log-likelihood per pair under the model's own tolerance minus the accurate
 one's. On the notebook's model, and then on the grid's 200 trainings at tol 1e-2 and 1e-3
 (`python -m tasks.object_swiping.solver_gap` computed them from the grid's checkpoints, which
 stay on the machine that trained them; the table is committed):"""),
     ("code", """\
-from tasks.evaluation import solver_log_prob_gap
 from tasks.object_swiping.solver_gap import format_solver_gaps, read_solver_gaps
 
-gap = solver_log_prob_gap(model, x, y, tol=1e-6)
+gap = cg.diagnostics.solver_log_prob_gap(model, x, y, tol=1e-6)
 print(f"this notebook's CGP-Flow (tol {tol:g}): {gap.own:.3f} nats per pair under its own solve, "
       f"{gap.accurate:.3f} under tol 1e-6 (gap {gap.gap:.3f})\\n")
 print(format_solver_gaps(read_solver_gaps(record.parent / "solver_gap.csv")))"""),

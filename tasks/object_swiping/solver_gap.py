@@ -5,7 +5,7 @@ grid's ``cells.jsonl``, ``demonstrations.npz`` and the trainings' checkpoints un
 checkpoints stay on the machine that ran the grid; they are not committed), and for every
 finished training at those tolerances computes the mean log-likelihood per demonstration pair
 under the training's own tolerance and under an accurate solve
-(:func:`tasks.evaluation.solver_error.solver_log_prob_gap`). It prints one line per
+(:func:`cgp_gpytorch.diagnostics.solver_log_prob_gap`). It prints one line per
 configuration (the mean and largest gap over its trainings, how many exceed 1 nat, the mean
 score) and writes ``solver_gap.csv`` (one row per training) into ``DIR``.
 """
@@ -22,7 +22,6 @@ from tqdm.auto import tqdm
 
 import cgp_gpytorch as cg
 
-from ..evaluation.solver_error import solver_log_prob_gap
 from .dataset import load_dataset
 from .study import checkpoint_name, read_cells
 
@@ -33,7 +32,7 @@ FIELDS = ("model", "num_modes", "depth", "tol", "training", "seed", "score", "ow
 
 def grid_solver_gaps(out: str, tolerances, *, tol: float = 1e-6, progress: bool = True) -> list[dict]:
     """One dict per finished training of the grid in ``out`` at ``tolerances`` (its identity, its
-    score, and ``own``, ``accurate``, ``gap`` in nats per pair, see :class:`SolverGap`).
+    score, and ``own``, ``accurate``, ``gap`` in nats per pair, see :class:`cgp_gpytorch.diagnostics.SolverGap`).
 
     :raises FileNotFoundError: ``out`` lacks ``cells.jsonl``, ``demonstrations.npz`` or a
         training's checkpoint (naming it).
@@ -49,7 +48,7 @@ def grid_solver_gaps(out: str, tolerances, *, tol: float = 1e-6, progress: bool 
         path = os.path.join(out, "checkpoints", checkpoint_name(r))
         if not os.path.exists(path):
             raise FileNotFoundError(f"`out`: no checkpoint {path} for a finished training.")
-        gap = solver_log_prob_gap(cg.load(path), x, y, tol=tol)
+        gap = cg.diagnostics.solver_log_prob_gap(cg.load(path), x, y, tol=tol)
         results.append({**{k: r[k] for k in FIELDS[:7]}, "own": gap.own, "accurate": gap.accurate,
                         "gap": gap.gap})
     return results

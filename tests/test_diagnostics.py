@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import cgp_gpytorch as cg
-from tasks.evaluation.solver_error import SolverGap, solver_log_prob_gap
+from cgp_gpytorch.diagnostics import SolverGap, solver_log_prob_gap
 
 
 @pytest.fixture(scope="module")
@@ -52,3 +52,7 @@ def test_bad_inputs_raise_naming_the_argument(data):
     for tol in (0.0, -1e-6, float("nan"), float("inf"), True, "1e-6"):
         with pytest.raises(ValueError, match="`tol`"):
             solver_log_prob_gap(model, x, y, tol=tol)
+    with pytest.raises(ValueError, match="`y`"):
+        solver_log_prob_gap(model, x, y[:-1])
+    with pytest.raises(ValueError, match="`y`"):
+        solver_log_prob_gap(model, x, y[:, :1])

@@ -1,4 +1,4 @@
-"""How much of a flow policy's training likelihood is the ODE solver's error.
+"""Diagnostics of trained policies: how much of a flow policy's likelihood is the ODE solver's error.
 
 A flow trained through an adaptive solver at a loose tolerance is fitted to the *discretised* map
 the solver computes, not to the ODE's exact flow. Nothing in the maximum-likelihood objective
@@ -7,6 +7,10 @@ conserve probability mass), and the policy's samples, solved the other way with 
 then do not follow the density the training saw. Solving the same learnt dynamics again at a
 tight tolerance separates the two: the mean log-likelihood per pair under the model's own
 tolerances minus the one under an accurate solve is the part the solver's error contributed.
+
+On the object-swiping grid (``docs/results/object_swiping.md``) the gap stayed ≤ 0.15 nats per
+pair in all 100 trainings at tol 1e-3 and exceeded 1 nat in 22 of 100 at tol 1e-2, where the
+scores fell with it.
 """
 
 from __future__ import annotations
@@ -16,7 +20,8 @@ from dataclasses import dataclass
 
 import torch
 
-import cgp_gpytorch as cg
+from ._validation import as_matrix
+from .likelihoods import FlowLikelihood
 
 __all__ = ["SolverGap", "solver_log_prob_gap"]
 
@@ -38,17 +43,20 @@ def solver_log_prob_gap(model, x, y, *, tol: float = 1e-6) -> SolverGap:
     """The mean log-likelihood of the pairs ``(x [n, Dx], y [n, D])`` under ``model``'s own
     solver tolerances and under ``rtol = atol = tol``.
 
-    :param model: a flow policy (its ``likelihood`` a :class:`~cgp_gpytorch.likelihoods.FlowLikelihood`:
-        ``CGPFlow`` or ``NGGP``).
+    :param model: a flow policy (its ``likelihood`` a
+        :class:`~cgp_gpytorch.likelihoods.FlowLikelihood`: ``CGPFlow`` or ``NGGP``).
     :param tol: the accurate solve's tolerance (finite, > 0; well below the model's own).
     :raises TypeError: ``model`` has no flow.
-    :raises ValueError: ``tol`` is not a finite number > 0.
+    :raises ValueError: ``tol`` is not a finite number > 0, or ``x``/``y`` are not matching
+        finite matrices with the model's widths.
     """
-    if not isinstance(getattr(model, "likelihood", None), cg.likelihoods.FlowLikelihood):
+    if not isinstance(getattr(model, "likelihood", None), FlowLikelihood):
         raise TypeError(f"`model` must be a flow policy (CGPFlow or NGGP), got {type(model).__name__}.")
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < math.inf:
         raise ValueError(f"`tol` must be a finite number > 0, got {tol!r}.")
-    y = torch.as_tensor(y, dtype=model.dtype, device=model.device)
+    y = as_matrix("y", y, dtype=model.dtype, device=model.device, columns=model.num_outputs)
+    if len(y) != len(x):
+        raise ValueError(f"`y` must have one row per row of `x` ({len(x)}), got {len(y)}.")
     with torch.no_grad():
         own = model.predict(x).log_prob(y).mean().item()
         accurate = model.predict(x, rtol=float(tol), atol=float(tol)).log_prob(y).mean().item()
