@@ -507,41 +507,34 @@ def test_cli_carries_resume(tmp_path, monkeypatch):
               "--out", str(tmp_path)])
 
 
-#: The paper grid's record, committed as it grows across sessions (docs/results/object_swiping.md).
+#: The paper grid's record, complete (docs/results/object_swiping.md reports it).
 PAPER_GRID_RECORD = os.path.join(os.path.dirname(__file__), "..", "..", "..", "docs", "results",
                                  "runs", "object_swiping_paper", "cells.jsonl")
 PAPER_GRID = {"trainings": 10, "tolerances": (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)}
 
 
-@pytest.mark.skipif(not os.path.exists(PAPER_GRID_RECORD), reason="no committed paper-grid record")
-def test_the_committed_paper_grid_record_resumes_under_this_code(tmp_path, monkeypatch):
-    """The committed ``cells.jsonl`` of the paper grid is still this code's paper grid: its
-    header matches what ``reproduce`` would write (else ``--resume`` would refuse it and the
-    grid's finished trainings would have to run again), every row is one of the grid's
-    trainings, and ``--report`` summarises them without training."""
+def test_the_committed_paper_grid_is_complete_and_reports_the_documented_targets(tmp_path, monkeypatch):
+    """The committed ``cells.jsonl`` is still this code's paper grid (its header is what
+    ``reproduce`` writes, else ``--resume`` would refuse it), holds all 500 trainings once each,
+    and ``--report`` gives, without training, the target counts the docs and README quote."""
     import tasks.object_swiping.study as study
 
-    text = [line for line in open(PAPER_GRID_RECORD) if line.strip()]
-    lines = [json.loads(line) for line in text[:-1]]
-    try:  # the last row may be cut off (committed while the grid appended it): reproduce skips it
-        lines.append(json.loads(text[-1]))
-    except json.JSONDecodeError:
-        pass
-    rows = lines[1:]
+    _, rows = read_cells(PAPER_GRID_RECORD)
+    assert len(rows) == 500 and len({study._cell_id(r) for r in rows}) == 500
     shutil.copy(PAPER_GRID_RECORD, tmp_path / "cells.jsonl")
     monkeypatch.setattr(study, "run_cell", lambda cell: pytest.fail("trained"))
-    if not rows:  # a record just started: its header must still be this grid's
-        with pytest.raises(ValueError, match="no finished training"):
-            reproduce("paper", out=str(tmp_path), progress=False, figures=False, train=False,
-                      **PAPER_GRID)
-        return
     report = reproduce("paper", out=str(tmp_path), progress=False, figures=False, train=False,
                        **PAPER_GRID)
-    assert len(report["cells"]) == len({(r["model"], r["num_modes"], r["depth"], r["tol"],
-                                         r["training"]) for r in rows})
-    # a training either scored or failed with its error recorded (a failure is a result too)
-    assert all((r["error"] is None) == math.isfinite(r["score"]) for r in report["cells"])
-    assert report["remaining_before"]["trainings"] == 500 - len(report["cells"])
+    assert len(report["cells"]) == 500 and report["remaining_before"]["trainings"] == 0
+    assert all(r["error"] is None and math.isfinite(r["score"]) for r in report["cells"])
+    targets = report["targets"]
+    assert len(targets) == 30 and all(t["trainings"] == t["trainings_nggp"] == 10 for t in targets)
+    higher = [(t["depth"], t["tol"], t["num_modes"]) for t in targets if t["higher_score"]]
+    assert sorted(higher) == [(d, 1e-2, m) for d in (3, 5) for m in (3, 4, 5)]
+    assert sum(t["fewer_nfe"] for t in targets) == 30
+    assert sum(t["twice_under"] for t in targets) == 8
+    # NGGP is higher at p <= 0.047 in every comparison at tol 1e-3..1e-6
+    assert max(t["score_p"] for t in targets if t["tol"] < 1e-2) < 0.05
 
 
 def test_solver_gaps_of_the_grid_read_every_trainings_checkpoint(tiny_run, tmp_path, capsys):
