@@ -1,5 +1,6 @@
-"""The solver-error gap of a flow policy's likelihood: zero against its own solve, small
-after a tight training, and its bad inputs."""
+"""Diagnostics of flow policies: the solver-error gap of the likelihood (zero against the
+model's own solve, small after a tight training), the flow's displacement (zero for the identity
+flow) and their bad inputs."""
 
 import math
 
@@ -7,7 +8,7 @@ import pytest
 import torch
 
 import cgp_gpytorch as cg
-from cgp_gpytorch.diagnostics import SolverGap, solver_log_prob_gap
+from cgp_gpytorch.diagnostics import SolverGap, flow_displacement, solver_log_prob_gap
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +45,22 @@ def test_a_tight_solve_agrees_with_a_tight_training_and_the_gap_is_own_minus_acc
     assert isinstance(loose, SolverGap) and loose.own == gap.own and loose.accurate != gap.own
 
 
+def test_the_displacement_is_zero_for_the_identity_flow_and_grows_with_training(data):
+    x, y = data
+    model = cg.NGGP(x, y, hidden_dims=(8, 8), rtol=1e-3, atol=1e-3)
+    with torch.no_grad():  # zero dynamics: the flow is the identity map
+        for p in model.head.flow.parameters():
+            p.zero_()
+    assert flow_displacement(model, x, y) < 1e-12
+    trained = _nggp(x, y, 1e-3)
+    moved = flow_displacement(trained, x, y)
+    assert 1e-3 < moved < math.inf
+    # the same latents in the model's own terms: the training targets are its standardised y
+    with torch.no_grad():
+        latents, _ = trained.head.inverse(trained.train_targets, trained.train_x, rtol=1e-6, atol=1e-6)
+    assert moved == pytest.approx(((latents - trained.train_targets) ** 2).sum(-1).mean().item())
+
+
 def test_bad_inputs_raise_naming_the_argument(data):
     x, y = data
     with pytest.raises(TypeError, match="`model`"):
@@ -56,3 +73,9 @@ def test_bad_inputs_raise_naming_the_argument(data):
         solver_log_prob_gap(model, x, y[:-1])
     with pytest.raises(ValueError, match="`y`"):
         solver_log_prob_gap(model, x, y[:, :1])
+    with pytest.raises(TypeError, match="`model`"):
+        flow_displacement(cg.ExactGPPolicy(x, y), x, y)
+    with pytest.raises(ValueError, match="`tol`"):
+        flow_displacement(model, x, y, tol=0.0)
+    with pytest.raises(ValueError, match="`x`"):
+        flow_displacement(model, x[:, :0], y)

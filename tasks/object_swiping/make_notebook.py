@@ -166,7 +166,8 @@ A flow trained through a loose adaptive solve is fitted to the discretised map t
 computes, and maximum likelihood can raise its objective through the integration error.
 `cg.diagnostics.solver_log_prob_gap` solves a trained flow's dynamics again at a tight
 tolerance: the mean log-likelihood per pair under the model's own tolerance minus the accurate
-one's. On the notebook's model, and then on the grid's 200 trainings at tol 1e-2 and 1e-3
+one's; `cg.diagnostics.flow_displacement` is how far the flow carries the standardised actions
+to their latents (NGGP's, with one Gaussian base, carries them farthest). On the notebook's model, and then on the grid's 200 trainings at tol 1e-2 and 1e-3
 (`python -m tasks.object_swiping.solver_gap` computed them from the grid's checkpoints, which
 stay on the machine that trained them; the table is committed):"""),
     ("code", """\
@@ -174,7 +175,8 @@ from tasks.object_swiping.solver_gap import format_solver_gaps, read_solver_gaps
 
 gap = cg.diagnostics.solver_log_prob_gap(model, x, y, tol=1e-6)
 print(f"this notebook's CGP-Flow (tol {tol:g}): {gap.own:.3f} nats per pair under its own solve, "
-      f"{gap.accurate:.3f} under tol 1e-6 (gap {gap.gap:.3f})\\n")
+      f"{gap.accurate:.3f} under tol 1e-6 (gap {gap.gap:.3f}); displacement "
+      f"{cg.diagnostics.flow_displacement(model, x, y):.2f}\\n")
 print(format_solver_gaps(read_solver_gaps(record.parent / "solver_gap.csv")))"""),
 ]
 
