@@ -20,12 +20,11 @@ CGP-Flows' at tol 1e-3.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 
-from ._validation import as_matrix
+from ._validation import as_matrix, check_positive_float
 from .likelihoods import FlowLikelihood
 
 __all__ = ["SolverGap", "solver_log_prob_gap", "flow_displacement"]
@@ -48,13 +47,12 @@ def _check_flow_policy(model, x, y, tol) -> tuple[torch.Tensor, torch.Tensor, fl
     """``(x, y, tol)`` checked against ``model`` (a flow policy), with errors naming each."""
     if not isinstance(getattr(model, "likelihood", None), FlowLikelihood):
         raise TypeError(f"`model` must be a flow policy (CGPFlow or NGGP), got {type(model).__name__}.")
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < math.inf:
-        raise ValueError(f"`tol` must be a finite number > 0, got {tol!r}.")
+    tol = check_positive_float("tol", tol)
     x = model._check_x(x)
     y = as_matrix("y", y, dtype=model.dtype, device=model.device, columns=model.num_outputs)
     if len(y) != len(x):
         raise ValueError(f"`y` must have one row per row of `x` ({len(x)}), got {len(y)}.")
-    return x, y, float(tol)
+    return x, y, tol
 
 
 def solver_log_prob_gap(model, x, y, *, tol: float = 1e-6) -> SolverGap:
@@ -64,9 +62,9 @@ def solver_log_prob_gap(model, x, y, *, tol: float = 1e-6) -> SolverGap:
     :param model: a flow policy (its ``likelihood`` a
         :class:`~cgp_gpytorch.likelihoods.FlowLikelihood`: ``CGPFlow`` or ``NGGP``).
     :param tol: the accurate solve's tolerance (finite, > 0; well below the model's own).
-    :raises TypeError: ``model`` has no flow.
-    :raises ValueError: ``tol`` is not a finite number > 0, or ``x``/``y`` are not matching
-        finite matrices with the model's widths.
+    :raises TypeError: ``model`` has no flow, or ``tol`` is not a number.
+    :raises ValueError: ``tol`` is not finite and > 0, or ``x``/``y`` are not matching finite
+        matrices with the model's widths.
     """
     x, y, tol = _check_flow_policy(model, x, y, tol)
     with torch.no_grad():

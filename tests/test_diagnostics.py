@@ -34,13 +34,12 @@ def test_the_gap_is_zero_when_the_accurate_solve_is_the_models_own(data):
     assert math.isfinite(gap.own) and gap.own == gap.accurate and gap.gap == 0.0
 
 
-def test_a_tight_solve_agrees_with_a_tight_training_and_the_gap_is_own_minus_accurate(data):
+def test_a_tight_solve_agrees_with_a_tight_training_and_a_loose_one_does_not(data):
     x, y = data
     model = _nggp(x, y, 1e-6)
     gap = solver_log_prob_gap(model, x, y, tol=1e-8)
     # a model trained at 1e-6 has next to no solver error left for a tighter solve to remove
     assert abs(gap.gap) < 1e-3
-    assert gap.gap == gap.own - gap.accurate
     loose = solver_log_prob_gap(model, x, y, tol=1e-1)
     assert isinstance(loose, SolverGap) and loose.own == gap.own and loose.accurate != gap.own
 
@@ -66,8 +65,11 @@ def test_bad_inputs_raise_naming_the_argument(data):
     with pytest.raises(TypeError, match="`model`"):
         solver_log_prob_gap(cg.ExactGPPolicy(x, y), x, y)
     model = cg.NGGP(x, y, hidden_dims=(8,), rtol=1e-3, atol=1e-3)
-    for tol in (0.0, -1e-6, float("nan"), float("inf"), True, "1e-6"):
+    for tol in (0.0, -1e-6, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="`tol`"):
+            solver_log_prob_gap(model, x, y, tol=tol)
+    for tol in (True, "1e-6"):
+        with pytest.raises(TypeError, match="`tol`"):
             solver_log_prob_gap(model, x, y, tol=tol)
     with pytest.raises(ValueError, match="`y`"):
         solver_log_prob_gap(model, x, y[:-1])

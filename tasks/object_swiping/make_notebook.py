@@ -167,9 +167,10 @@ computes, and maximum likelihood can raise its objective through the integration
 `cg.diagnostics.solver_log_prob_gap` solves a trained flow's dynamics again at a tight
 tolerance: the mean log-likelihood per pair under the model's own tolerance minus the accurate
 one's; `cg.diagnostics.flow_displacement` is how far the flow carries the standardised actions
-to their latents (NGGP's, with one Gaussian base, carries them farthest). On the notebook's model, and then on the grid's 200 trainings at tol 1e-2 and 1e-3
-(`python -m tasks.object_swiping.solver_gap` computed them from the grid's checkpoints, which
-stay on the machine that trained them; the table is committed):"""),
+to their latents (NGGP's, with one Gaussian base, carries them farthest). On the notebook's
+model, and then on the grid's 200 trainings at tol 1e-2 and 1e-3 (`python -m
+tasks.object_swiping.solver_gap` computed them from the grid's checkpoints, which stay on the
+machine that trained them; the table is committed):"""),
     ("code", """\
 from tasks.object_swiping.solver_gap import format_solver_gaps, read_solver_gaps
 
