@@ -80,7 +80,7 @@ class max_jitter_tries(_Setting):
 class skip_unowned_points(_Setting):
     """Whether the OMGP statistics skip the points a component does not own (zero
     responsibility; default True). The sums are the same without their zero terms; ``False``
-    takes every point, e.g. to time the difference (``tasks.benchmarks.omgp_bench``)."""
+    takes every point, e.g. to time the difference (``cgp_gpytorch_tasks.benchmarks.omgp_bench``)."""
 
     name = "skip_unowned_points"
     default = True

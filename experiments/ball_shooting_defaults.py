@@ -12,9 +12,9 @@ from dataclasses import replace
 
 import torch
 
-from tasks.ball_shooting.dataset import make_dataset
-from tasks.ball_shooting.reproduce import PRESETS, evaluate_policy
-from tasks.evaluation import train_policy
+from cgp_gpytorch_tasks.ball_shooting.dataset import make_dataset
+from cgp_gpytorch_tasks.ball_shooting.reproduce import PRESETS, evaluate_policy
+from cgp_gpytorch_tasks.evaluation import train_policy
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--models", nargs="+", default=["CGP-Flow", "NGGP", "OMGP"])

@@ -10,9 +10,9 @@ from dataclasses import replace
 
 import torch
 
-from tasks.ball_shooting.dataset import make_dataset
-from tasks.ball_shooting.reproduce import PRESETS
-from tasks.evaluation import train_policy
+from cgp_gpytorch_tasks.ball_shooting.dataset import make_dataset
+from cgp_gpytorch_tasks.ball_shooting.reproduce import PRESETS
+from cgp_gpytorch_tasks.evaluation import train_policy
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--m-steps", type=int, default=20, help="M-steps of the first EM round")

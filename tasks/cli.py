@@ -26,7 +26,7 @@ def _demo(args) -> int:
     import torch
 
     import cgp_gpytorch as cg
-    from tasks.checks import begin_work
+    from cgp_gpytorch_tasks.checks import begin_work
 
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
@@ -69,12 +69,12 @@ def _reproduce(args) -> int:
     if args.threads is not None and args.task != "grasping":
         raise ValueError("`--threads`: grasping only.")
     if args.task == "object-swiping":
-        from tasks.object_swiping.study import run_from_args
+        from cgp_gpytorch_tasks.object_swiping.study import run_from_args
 
         return run_from_args(args)
     if args.task == "grasping":
-        from tasks.grasping.reproduce import estimate_training_time
-        from tasks.grasping.reproduce import reproduce as reproduce_grasping
+        from cgp_gpytorch_tasks.grasping.reproduce import estimate_training_time
+        from cgp_gpytorch_tasks.grasping.reproduce import reproduce as reproduce_grasping
 
         if args.estimate:
             est = estimate_training_time(args.preset, models=args.models,
@@ -100,7 +100,7 @@ def _reproduce(args) -> int:
     if args.resume:
         raise ValueError("`--resume`: cgp-flows reproduce ball-shooting has none (grasping and "
                          "object-swiping have).")
-    from tasks.ball_shooting.reproduce import reproduce
+    from cgp_gpytorch_tasks.ball_shooting.reproduce import reproduce
 
     reproduce(args.preset, seeds=args.seeds or 1, out=args.out, models=args.models,
               rnode=args.rnode, mixing=args.mixing, gate_lr_ratio=args.gate_lr_ratio,
@@ -143,7 +143,7 @@ def _num_modes(text: str):
 def _train(args) -> int:
     import torch
 
-    from tasks.cloning import parse_selection, train
+    from cgp_gpytorch_tasks.cloning import parse_selection, train
 
     torch.set_num_threads(args.threads)
     model_options = dict(args.option or [])
@@ -176,7 +176,7 @@ def _train(args) -> int:
 def _evaluate(args) -> int:
     import torch
 
-    from tasks.cloning import evaluate, format_report
+    from cgp_gpytorch_tasks.cloning import evaluate, format_report
 
     torch.set_num_threads(args.threads)
     try:
@@ -202,7 +202,7 @@ def _demonstrations(args) -> int:
         size = "n" if args.task in ("ball-shooting", "grasping") else "n_episodes"
         kwargs[size] = args.episodes
     ds = module.write_minari_dataset(args.out, **kwargs)
-    from tasks.demonstrations import dataset_path
+    from cgp_gpytorch_tasks.demonstrations import dataset_path
 
     print(f"wrote the Minari dataset {ds.id} ({ds.total_episodes} episodes, {ds.total_steps} "
           f"steps) to {dataset_path(ds.id, args.out)}")
@@ -279,10 +279,10 @@ def _add_own_demonstration_commands(sub, common) -> None:
 def _tune(args) -> int:
     import torch
 
-    from tasks.tuning import tune
+    from cgp_gpytorch_tasks.tuning import tune
 
     torch.set_num_threads(args.threads)
-    from tasks.cloning import parse_selection
+    from cgp_gpytorch_tasks.cloning import parse_selection
 
     report = tune(args.dataset, space=args.space, trials=args.trials, model=args.model,
                   out=args.out, ray=None if args.ray == "none" else args.ray, seed=args.seed,
@@ -302,7 +302,7 @@ def _tune(args) -> int:
 
 
 def _add_tune_command(sub, common) -> None:
-    """``tune``: model selection on held-out episodes (:mod:`tasks.tuning`)."""
+    """``tune``: model selection on held-out episodes (:mod:`cgp_gpytorch_tasks.tuning`)."""
     tu = sub.add_parser("tune", parents=[common],
                         help="choose a model's options on held-out episodes of a Minari dataset")
     tu.add_argument("--dataset", required=True, help="a local Minari dataset id or its folder")
@@ -447,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tasks.checks import reset_work, work_begun
+    from cgp_gpytorch_tasks.checks import reset_work, work_begun
 
     parser = build_parser()
     args = parser.parse_args(argv)

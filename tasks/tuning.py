@@ -3,7 +3,7 @@ scored on whole episodes kept out of training (``cgp-flows tune``).
 
 ::
 
-    from tasks.tuning import tune
+    from cgp_gpytorch_tasks.tuning import tune
     report = tune("me/pendulum-v0", space="space.yaml", trials=16, ray="local", out="tune/")
     report["best"]["config"]        # the chosen options; tune/policy.pt is its policy
 
@@ -22,7 +22,7 @@ seed=s, **model_options)`` with its own seed ``s = trial_seed(seed, i)``, trains
 
 of the validation episodes' pairs (``model.predict(states).log_prob(actions)``). The trial's
 score is :math:`\\ell_{\\text{val}}` of the trained model; with ``env`` the policy is also rolled
-out ``episodes`` times (:func:`tasks.cloning.rollouts`) and ``metric="return"`` ranks the trials
+out ``episodes`` times (:func:`cgp_gpytorch_tasks.cloning.rollouts`) and ``metric="return"`` ranks the trials
 by mean return instead.
 
 **Early stopping.** With Ray, Tune's :class:`~ray.tune.schedulers.ASHAScheduler` on the per-round
@@ -456,7 +456,7 @@ def tune(dataset, *, space, trials: int = 16, model: str = "CGPFlow", out: str,
         :class:`cgp_gpytorch.data.Demonstrations`.
     :param space: a YAML/JSON file or a mapping (format: the module docstring).
     :param trials: the number of configurations drawn.
-    :param model: a name of :data:`tasks.cloning.MODELS`.
+    :param model: a name of :data:`cgp_gpytorch_tasks.cloning.MODELS`.
     :param out: output folder (see the module docstring); an existing search there continues.
     :param ray: ``None`` (sequential in this process), ``"local"``, ``"auto"`` or a
         ``"ray://host:port"`` address. Without Ray installed the search runs sequentially.

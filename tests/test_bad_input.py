@@ -329,7 +329,7 @@ CLI_CASES = {
 
 @pytest.mark.parametrize("case", list(CLI_CASES))
 def test_cli_refuses_bad_arguments_with_exit_2(case, tmp_path, capsys):
-    from tasks.cli import main
+    from cgp_gpytorch_tasks.cli import main
 
     argv, match = CLI_CASES[case]
     with pytest.raises(SystemExit) as info:
@@ -343,7 +343,7 @@ def test_cli_refuses_bad_arguments_with_exit_2(case, tmp_path, capsys):
 def test_cli_lets_an_error_after_training_began_propagate(tmp_path, monkeypatch):
     """A ValueError raised inside a training is no refused argument: it keeps its type and
     traceback instead of becoming a one-line exit 2."""
-    from tasks.cli import main
+    from cgp_gpytorch_tasks.cli import main
 
     def broken_fit(model, **kwargs):
         raise ValueError("a failure inside the training")
@@ -356,9 +356,9 @@ def test_cli_lets_an_error_after_training_began_propagate(tmp_path, monkeypatch)
 
 # ------------------------------------------------------------------ the environments
 def _envs():
-    from tasks.ball_shooting.env import BallShootingEnv
-    from tasks.grasping.env import GraspingEnv
-    from tasks.object_swiping.env import ObjectSwipingEnv
+    from cgp_gpytorch_tasks.ball_shooting.env import BallShootingEnv
+    from cgp_gpytorch_tasks.grasping.env import GraspingEnv
+    from cgp_gpytorch_tasks.object_swiping.env import ObjectSwipingEnv
 
     return {"ball_shooting": (BallShootingEnv, "x0"), "grasping": (GraspingEnv, "state"),
             "object_swiping": (ObjectSwipingEnv, "state")}

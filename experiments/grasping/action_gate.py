@@ -39,8 +39,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from tasks.grasping.expert import num_modes
-from tasks.grasping.reproduce import draw_test_states
+from cgp_gpytorch_tasks.grasping.expert import num_modes
+from cgp_gpytorch_tasks.grasping.reproduce import draw_test_states
 
 from .gate_diagnostics import held_out_split, run_checkpoints
 from .mode_diagnostics import (

@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 import cgp_gpytorch as cg
-from tasks.grasping.dataset import load_dataset
-from tasks.grasping.expert import num_modes
+from cgp_gpytorch_tasks.grasping.dataset import load_dataset
+from cgp_gpytorch_tasks.grasping.expert import num_modes
 
 __all__ = ["run_checkpoints", "weights_by_num_modes", "held_out_split", "held_out_fit", "main"]
 

@@ -19,11 +19,11 @@ For every ``checkpoints/<model>_seed<k>.pt`` of a grasping run (``cgp-flows repr
   it knows the expert's legs, so no policy has it; it bounds what a better gate alone could
   gain, with the flow and the base as trained.
 
-The test states are the seed's evaluation states (:func:`~tasks.grasping.reproduce.draw_test_states`)
+The test states are the seed's evaluation states (:func:`~cgp_gpytorch_tasks.grasping.reproduce.draw_test_states`)
 but the random numbers are this script's, so "trained weights" re-estimates the recorded
 success rather than repeating it. The models are the checkpoints as stored (a finished run's
 file holds the model its evaluation used), in the task units of
-:class:`~tasks.grasping.policy.TaskScaling` fitted to the seed's demonstrations, as in training.
+:class:`~cgp_gpytorch_tasks.grasping.policy.TaskScaling` fitted to the seed's demonstrations, as in training.
 """
 
 from __future__ import annotations
@@ -37,12 +37,12 @@ import torch
 from torch.distributions import TransformedDistribution
 
 import cgp_gpytorch as cg
-from tasks.grasping.dataset import load_dataset
-from tasks.grasping.env import ACTION_HIGH, ACTION_LOW
-from tasks.grasping.expert import nearest_candidates, num_modes
-from tasks.grasping.policy import ScaledPolicy, TaskScaling
-from tasks.grasping.reproduce import draw_test_states
-from tasks.grasping.simulate import evaluate_grasps
+from cgp_gpytorch_tasks.grasping.dataset import load_dataset
+from cgp_gpytorch_tasks.grasping.env import ACTION_HIGH, ACTION_LOW
+from cgp_gpytorch_tasks.grasping.expert import nearest_candidates, num_modes
+from cgp_gpytorch_tasks.grasping.policy import ScaledPolicy, TaskScaling
+from cgp_gpytorch_tasks.grasping.reproduce import draw_test_states
+from cgp_gpytorch_tasks.grasping.simulate import evaluate_grasps
 
 from .gate_diagnostics import run_checkpoints
 

@@ -11,36 +11,36 @@ SCHEDULE=${2:-short}
 EPISODES=${EPISODES:-30}
 mkdir -p "$OUT"
 DATA="$OUT/minari/cgp/pendulum-two-way-v0"
-[ -d "$DATA" ] || python -m tasks.cli demonstrations pendulum --out "$OUT/minari" --episodes 10 --seed 0
+[ -d "$DATA" ] || python -m cgp_gpytorch_tasks.cli demonstrations pendulum --out "$OUT/minari" --episodes 10 --seed 0
 FLOW=(--model CGPFlow --num-modes 2 --num-inducing 30 --hidden-dims 16 16 --option rtol=1e-3
       --option atol=1e-3 --lr 1e-2 --validation 0.2 --quiet)
 if [ "$SCHEDULE" = short ]; then
-  python -m tasks.cli train --dataset "$DATA" "${FLOW[@]}" --rounds 4 --m-steps 50 --out "$OUT/cgpflow"
-  python -m tasks.cli train --dataset "$DATA" --model ExactGPPolicy --steps 200 --validation 0.2 \
+  python -m cgp_gpytorch_tasks.cli train --dataset "$DATA" "${FLOW[@]}" --rounds 4 --m-steps 50 --out "$OUT/cgpflow"
+  python -m cgp_gpytorch_tasks.cli train --dataset "$DATA" --model ExactGPPolicy --steps 200 --validation 0.2 \
       --out "$OUT/gp" --quiet
   RUNS=(cgpflow gp)
 elif [ "$SCHEDULE" = state ]; then
-  python -m tasks.cli train --dataset "$DATA" "${FLOW[@]}" --rounds 4 --m-steps 50 --mixing state \
+  python -m cgp_gpytorch_tasks.cli train --dataset "$DATA" "${FLOW[@]}" --rounds 4 --m-steps 50 --mixing state \
       --option gate_fit_iterations=50 --out "$OUT/cgpflow_state"
   RUNS=(cgpflow_state)
 else
-  python -m tasks.cli train --dataset "$DATA" "${FLOW[@]}" --rounds 8 --m-steps 100 --out "$OUT/cgpflow_long"
-  python -m tasks.cli train --dataset "$DATA" --model SparseOMGP --num-modes 2 --num-inducing 30 \
+  python -m cgp_gpytorch_tasks.cli train --dataset "$DATA" "${FLOW[@]}" --rounds 8 --m-steps 100 --out "$OUT/cgpflow_long"
+  python -m cgp_gpytorch_tasks.cli train --dataset "$DATA" --model SparseOMGP --num-modes 2 --num-inducing 30 \
       --rounds 6 --m-steps 200 --lr 1e-2 --validation 0.2 --out "$OUT/omgp_long" --quiet
   RUNS=(cgpflow_long omgp_long)
 fi
 for run in "${RUNS[@]}"; do
-  python -m tasks.cli evaluate --policy "$OUT/$run" --episodes "$EPISODES" --seed 100 \
+  python -m cgp_gpytorch_tasks.cli evaluate --policy "$OUT/$run" --episodes "$EPISODES" --seed 100 \
       --success-return -400 --no-sticky --out "$OUT/$run/evaluation_sample.json"
-  python -m tasks.cli evaluate --policy "$OUT/$run" --episodes "$EPISODES" --seed 100 \
+  python -m cgp_gpytorch_tasks.cli evaluate --policy "$OUT/$run" --episodes "$EPISODES" --seed 100 \
       --success-return -400 --sticky --out "$OUT/$run/evaluation_sticky.json"
-  python -m tasks.cli evaluate --policy "$OUT/$run" --episodes "$EPISODES" --seed 100 \
+  python -m cgp_gpytorch_tasks.cli evaluate --policy "$OUT/$run" --episodes "$EPISODES" --seed 100 \
       --success-return -400 --selection mode --no-sticky --out "$OUT/$run/evaluation_mode.json"
 done
 [ -f "$OUT/expert.json" ] || python - "$OUT" "$EPISODES" <<'PY'
 import json, sys
-from tasks.cloning import summarise
-from tasks.pendulum import expert_returns
+from cgp_gpytorch_tasks.cloning import summarise
+from cgp_gpytorch_tasks.pendulum import expert_returns
 out, n = sys.argv[1], int(sys.argv[2])
 r = expert_returns(n, seed=100)
 report = summarise(r, [None] * n, success_return=-400)

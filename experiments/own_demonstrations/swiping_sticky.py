@@ -27,11 +27,11 @@ import torch
 from scipy import stats
 
 import cgp_gpytorch as cg
-from tasks.cloning import rollouts
-from tasks.evaluation import mean_and_spread, wilson_interval
-from tasks.object_swiping import ObjectSwipingEnv
-from tasks.object_swiping.condition import RemainingObjectsCondition
-from tasks.object_swiping.dataset import MINARI_ID, write_minari_dataset
+from cgp_gpytorch_tasks.cloning import rollouts
+from cgp_gpytorch_tasks.evaluation import mean_and_spread, wilson_interval
+from cgp_gpytorch_tasks.object_swiping import ObjectSwipingEnv
+from cgp_gpytorch_tasks.object_swiping.condition import RemainingObjectsCondition
+from cgp_gpytorch_tasks.object_swiping.dataset import MINARI_ID, write_minari_dataset
 
 SELECTIONS = (("sample", False), ("sample", True), ("mode", False), ("mode", True))
 

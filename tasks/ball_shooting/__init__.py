@@ -17,7 +17,7 @@ from .simulate import BatchResult, ShotResult, load_model, simulate_shot, simula
 ENV_ID = "cgp/BallShooting-v0"
 
 if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="tasks.ball_shooting.env:BallShootingEnv")
+    gym.register(id=ENV_ID, entry_point="cgp_gpytorch_tasks.ball_shooting.env:BallShootingEnv")
 
 __all__ = [
     "ENV_ID",

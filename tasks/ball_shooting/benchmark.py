@@ -1,4 +1,4 @@
-"""Time the ball-shooting simulator: ``python -m tasks.ball_shooting.benchmark``.
+"""Time the ball-shooting simulator: ``python -m cgp_gpytorch_tasks.ball_shooting.benchmark``.
 
 Reports medians over repeats of (a) batches of expert shots and of uniformly random angles
 (``mujoco.rollout``, one thread) per shot, and (b) single calls of :func:`simulate_shot`.

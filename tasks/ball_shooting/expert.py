@@ -1,6 +1,6 @@
 """The ball-shooting expert: a look-up of the successful launch-angle intervals per start x.
 
-The table (``expert_table.json``, written by :mod:`tasks.ball_shooting.make_expert_table`) lists,
+The table (``expert_table.json``, written by :mod:`cgp_gpytorch_tasks.ball_shooting.make_expert_table`) lists,
 for each start x0 of a grid on [-15, 15] cm, the intervals of launch angles (degrees) that reach
 the target, each with its path label (``R``/``L`` right/left-wall bounce, ``D`` direct).
 
@@ -71,7 +71,7 @@ def load_table(table=None) -> dict:
         path = pathlib.Path(table)
         if not path.exists():
             raise ValueError(
-                f"table file {path} does not exist; run python -m tasks.ball_shooting.make_expert_table"
+                f"table file {path} does not exist; run python -m cgp_gpytorch_tasks.ball_shooting.make_expert_table"
             )
         with open(path) as f:
             table = json.load(f)

@@ -1,8 +1,8 @@
 """Sweep the simulator for the expert's successful launch-angle intervals and write the table.
 
-Run ``python -m tasks.ball_shooting.make_expert_table`` (about 2 CPU-minutes with the defaults:
+Run ``python -m cgp_gpytorch_tasks.ball_shooting.make_expert_table`` (about 2 CPU-minutes with the defaults:
 61 start positions x 701 angles, then bisection of every interval edge).  Writes
-``tasks/ball_shooting/expert_table.json`` (or ``--out``), which :class:`tasks.ball_shooting.expert.Expert`
+``tasks/ball_shooting/expert_table.json`` (or ``--out``), which :class:`cgp_gpytorch_tasks.ball_shooting.expert.Expert`
 loads.
 
 For every start x0 on the grid, all angles of the angle grid are shot; consecutive successful

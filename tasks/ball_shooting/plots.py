@@ -5,7 +5,7 @@
 * :func:`plot_paths` -- ball paths in the arena for a list of (x0, angle), coloured by the angle,
   with the walls, the obstacle, the start line and the target.
 
-``python -m tasks.ball_shooting.plots --out DIR`` writes both for the expert as an example.
+``python -m cgp_gpytorch_tasks.ball_shooting.plots --out DIR`` writes both for the expert as an example.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def plot_policy(
 ):
     """Actions (degrees) over start x (cm) with the expert's branches.
 
-    :param branches: from :func:`tasks.ball_shooting.dataset.expert_branches` (default: computed).
+    :param branches: from :func:`cgp_gpytorch_tasks.ball_shooting.dataset.expert_branches` (default: computed).
     :param train_states, train_actions: ``[n]`` or ``[n, 1]`` demonstrations (blue dots).
     :param sample_states, sample_actions: ``[k]`` or ``[k, 1]`` sampled actions (red crosses).
     :param shade: shade the successful intervals of each branch.

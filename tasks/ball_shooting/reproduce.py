@@ -92,7 +92,7 @@ PRESETS: dict[str, dict] = {
 
 def _job(job: dict) -> dict:
     """Train one model on one seed's demonstrations and execute it (a module-level function, so
-    :func:`tasks.evaluation.parallel.run_jobs` can send it to a Ray task)."""
+    :func:`cgp_gpytorch_tasks.evaluation.parallel.run_jobs` can send it to a Ray task)."""
     spec, seed = job["spec"], job["seed"]
     if job.get("dataset") is not None:
         states, actions = read_pairs(job["dataset"])
@@ -135,12 +135,12 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/ball
 
     ``rnode`` (λ), ``mixing`` (``"constant"``/``"state"``) and, with state mixing,
     ``gate_lr_ratio`` and ``gate_fit_iterations`` override the presets' flow and OMGP options
-    (see :func:`tasks.evaluation.with_model_options`).
+    (see :func:`cgp_gpytorch_tasks.evaluation.with_model_options`).
 
     ``ray``: ``None`` trains the (model, seed) jobs one after the other in this process; a Ray
     cluster address (``"local"``, ``"auto"``, ``"ray://host:10001"``) or an initialised ``ray``
     module runs each as a Ray task of one CPU and one torch thread
-    (:func:`tasks.evaluation.parallel.run_jobs`). A job's numbers depend only on its model and
+    (:func:`cgp_gpytorch_tasks.evaluation.parallel.run_jobs`). A job's numbers depend only on its model and
     seed, so both give the same successes.
 
     ``demonstrations``: train every seed on this local Minari dataset (an id or its folder, e.g.

@@ -1,1 +1,1 @@
-"""Timing and quality scripts that print medians (run with ``python -m tasks.benchmarks.NAME``); not tests."""
+"""Timing and quality scripts that print medians (run with ``python -m cgp_gpytorch_tasks.benchmarks.NAME``); not tests."""

@@ -1,6 +1,6 @@
 """Does ``num_modes="auto"`` CGP-Flow match the hand-tuned M in held-out NLL?
 
-    python -m tasks.benchmarks.auto_modes_bench [--seeds 2] [--rounds 4] [--m-steps 100]
+    python -m cgp_gpytorch_tasks.benchmarks.auto_modes_bench [--seeds 2] [--rounds 4] [--m-steps 100]
 
 Synthetic sets with 1, 2 and 4 branches (N = 150 train, 500 test). For each: the M chosen by the
 Dirichlet-process OMGP, and the held-out NLL per point of CGP-Flow with that M and with the true M

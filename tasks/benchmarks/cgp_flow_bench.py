@@ -1,6 +1,6 @@
 """Benchmark of CGP-Flow at the paper's ball-shooting shape.
 
-    python -m tasks.benchmarks.cgp_flow_bench [--repeats 1] [--scale 1.0] [--rnode 0 0.1]
+    python -m cgp_gpytorch_tasks.benchmarks.cgp_flow_bench [--repeats 1] [--scale 1.0] [--rnode 0 0.1]
 
 N = 100 expert demonstrations (1-D state and action), M = 2, cCNF 3 × 256 SiLU, dopri5 at 1e-5,
 10 EM rounds × 500 M-steps. Reports the training time with and without RNODE (λ = 0.1), the mean
@@ -17,8 +17,8 @@ import time
 import torch
 
 import cgp_gpytorch as cg
-from tasks.ball_shooting.dataset import make_dataset
-from tasks.evaluation import action_latency
+from cgp_gpytorch_tasks.ball_shooting.dataset import make_dataset
+from cgp_gpytorch_tasks.evaluation import action_latency
 
 
 def run(rnode, scale, seed):

@@ -1,6 +1,6 @@
 """Benchmark of the library's defaults against the paper's schedule: fit seconds and held-out NLL.
 
-    python -m tasks.benchmarks.defaults_bench [--sets 2:1:1:200 3:2:2:300 ...] [--seeds 2]
+    python -m cgp_gpytorch_tasks.benchmarks.defaults_bench [--sets 2:1:1:200 3:2:2:300 ...] [--seeds 2]
         [--candidates omgp-default omgp-paper flow-default ...] [--max-time S]
 
 A set ``M:D:Dx:N`` is :func:`cgp_gpytorch.datasets.switching_modes` with M modes that appear and
@@ -65,7 +65,7 @@ def build(name: str, x, y, num_modes: int, seed: int, max_time: float):
 
 def data(spec: str, seed: int):
     if spec == "omgp-large":
-        from tasks.benchmarks.omgp_bench import make_data
+        from cgp_gpytorch_tasks.benchmarks.omgp_bench import make_data
 
         x, y = make_data(2000, 4, seed)
         xt, yt = make_data(500, 4, seed + 1000)

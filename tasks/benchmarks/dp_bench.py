@@ -2,7 +2,7 @@
 (``inference="svi"``, TraceEnum_ELBO, the default) against Adam on the closed-form bound
 (``inference="closed_form"``), same data, start, schedule and seeds, in one run.
 
-    python -m tasks.benchmarks.dp_bench [--repeats 3] [--sizes 200 2000] [--steps 300 1000]
+    python -m cgp_gpytorch_tasks.benchmarks.dp_bench [--repeats 3] [--sizes 200 2000] [--steps 300 1000]
 
 For each N and step budget it prints, as medians over ``repeats`` fit seeds: the construction
 time (symmetry-breaking initialisation, shared by both), the time of one training step, the

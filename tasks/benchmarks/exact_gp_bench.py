@@ -1,6 +1,6 @@
 """Time the exact GPs' log marginal likelihood (value and gradients) of ``ExactGPPolicy`` / ``NGGP``.
 
-``python -m tasks.benchmarks.exact_gp_bench [--n 200 1000 2000] [--outputs 1 2] [--repeats 5] [--nggp-steps 0]``
+``python -m cgp_gpytorch_tasks.benchmarks.exact_gp_bench [--n 200 1000 2000] [--outputs 1 2] [--repeats 5] [--nggp-steps 0]``
 
 D independent GPs on N points (float64, one thread), on the model's
 :class:`~cgp_gpytorch.models._exact_core.ExactGPCore` (a ``gpytorch.models.ExactGP``), medians of
@@ -76,9 +76,9 @@ def bench_marginal(n: int, outputs: int, repeats: int) -> dict[str, float]:
 
 
 def bench_nggp(steps: int) -> dict[str, float]:
-    from tasks.grasping.dataset import make_dataset
-    from tasks.grasping.policy import TaskScaling
-    from tasks.grasping.reproduce import PRESETS
+    from cgp_gpytorch_tasks.grasping.dataset import make_dataset
+    from cgp_gpytorch_tasks.grasping.policy import TaskScaling
+    from cgp_gpytorch_tasks.grasping.reproduce import PRESETS
 
     spec = next(s for s in PRESETS["paper"]["models"] if s.kind == "NGGP")
     data = make_dataset(PRESETS["paper"]["demonstrations"], seed=0)

@@ -2,7 +2,7 @@
 
 Run from the repository root (a git checkout)::
 
-    python -m tasks.benchmarks.flows_bench [--before 42b09fa] [--rounds 3] [--repeats 7]
+    python -m cgp_gpytorch_tasks.benchmarks.flows_bench [--before 42b09fa] [--rounds 3] [--repeats 7]
         [--only swiping grasping ball] [--no-native]
 
 ``--before REF`` is extracted with ``git archive`` into a temporary folder (``--before none``:

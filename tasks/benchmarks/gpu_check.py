@@ -3,7 +3,7 @@ across devices. Exits non-zero on any failure; on a machine without CUDA it says
 
 Run from the repository root::
 
-    python -m tasks.benchmarks.gpu_check [--device cuda:0]
+    python -m cgp_gpytorch_tasks.benchmarks.gpu_check [--device cuda:0]
 
 For each of ``ExactGPPolicy``, ``SparseOMGP``, ``NGGP`` and ``CGPFlow`` (small nets, loose
 tolerances, a few training steps, N = 64 two-mode points):

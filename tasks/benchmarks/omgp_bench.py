@@ -1,6 +1,6 @@
 """Benchmark of the sparse OMGP: fit time at the paper's schedule and prediction time.
 
-    python -m tasks.benchmarks.omgp_bench [--repeats 3] [--quick] [--compare-skipping] [--predict-only]
+    python -m cgp_gpytorch_tasks.benchmarks.omgp_bench [--repeats 3] [--quick] [--compare-skipping] [--predict-only]
 
 Prints medians over repeats (the machines are shared and noisy). Shape: N = 2000, M = 3, P = 50,
 D = 4, Dx = 1, float64, one torch thread. Each fit is followed by its full collapsed bound per
@@ -24,7 +24,7 @@ import time
 import torch
 
 import cgp_gpytorch as cg
-from tasks.evaluation.timing import median_and_runs as median_time
+from cgp_gpytorch_tasks.evaluation.timing import median_and_runs as median_time
 
 
 def make_data(n=2000, d=4, seed=0):

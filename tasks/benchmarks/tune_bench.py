@@ -1,7 +1,7 @@
 """Benchmark of ``cgp-flows tune``: one search run sequentially and on a local Ray cluster (same
 search seed, so the same trials), and the chosen configuration against the library's defaults.
 
-    python -m tasks.benchmarks.tune_bench [--trials 16] [--rounds 4] [--m-steps 25] [--out DIR]
+    python -m cgp_gpytorch_tasks.benchmarks.tune_bench [--trials 16] [--rounds 4] [--m-steps 25] [--out DIR]
 
 Data: the object-swiping expert's demonstrations (``write_minari_dataset``, 50 episodes), 20 % of
 the episodes held out. Space: :data:`SPACE` with ``rounds`` EM rounds of ``m_steps`` Adam steps

@@ -9,8 +9,8 @@ Units of the public API: lengths in **cm**, angles in **degrees**.
   chair's centre on the table (z = height above the table), and the wrist yaw (closing axis
   ``(cos yaw, sin yaw)``), limited to [-67.5, 67.5].
 
-Geometry: :mod:`tasks.grasping.scene`; the grasp and its success check:
-:mod:`tasks.grasping.simulate`; the expert and the mode structure: :mod:`tasks.grasping.expert`.
+Geometry: :mod:`cgp_gpytorch_tasks.grasping.scene`; the grasp and its success check:
+:mod:`cgp_gpytorch_tasks.grasping.simulate`; the expert and the mode structure: :mod:`cgp_gpytorch_tasks.grasping.expert`.
 
 Importing this package registers the Gymnasium environment ``"cgp/Grasping-v0"``.
 """
@@ -40,7 +40,7 @@ from .simulate import (
 ENV_ID = "cgp/Grasping-v0"
 
 if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="tasks.grasping.env:GraspingEnv")
+    gym.register(id=ENV_ID, entry_point="cgp_gpytorch_tasks.grasping.env:GraspingEnv")
 
 __all__ = [
     "ENV_ID",

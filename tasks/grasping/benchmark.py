@@ -1,4 +1,4 @@
-"""Measure the grasping task: ``python -m tasks.grasping.benchmark [--n 500] [--physical 300]``.
+"""Measure the grasping task: ``python -m cgp_gpytorch_tasks.grasping.benchmark [--n 500] [--physical 300]``.
 
 Prints (a) the expert's success rate and CPU time per grasp over ``n`` random states,
 (b) the frequencies of 1-4 expert modes (exact and over the states) and, with ``--physical m``,

@@ -48,7 +48,7 @@ def make_dataset(n: int = 2000, seed: int = 0, *, expert: Expert | None = None) 
 
     :param n: number of demonstrations (>= 1).
     :param seed: seed of the generator (>= 0).
-    :param expert: an :class:`~tasks.grasping.expert.Expert` (default settings if None).
+    :param expert: an :class:`~cgp_gpytorch_tasks.grasping.expert.Expert` (default settings if None).
     :returns: dict with ``states [n, 2]``, ``actions [n, 4]`` (float64), ``legs [n]``,
         ``num_modes [n]`` (int64), ``seed`` and ``settings`` (JSON-serialisable dict).
     """
@@ -56,7 +56,7 @@ def make_dataset(n: int = 2000, seed: int = 0, *, expert: Expert | None = None) 
     seed = _check_int("seed", seed, 0)
     expert = Expert() if expert is None else expert
     if not isinstance(expert, Expert):
-        raise ValueError(f"expert must be a tasks.grasping.Expert, got {type(expert).__name__}")
+        raise ValueError(f"expert must be a cgp_gpytorch_tasks.grasping.Expert, got {type(expert).__name__}")
     rng = np.random.default_rng(seed)
     states = sample_states(n, rng)
     actions, legs = expert.sample_with_legs(states, rng=rng)
@@ -76,7 +76,7 @@ def save_dataset(path, data: dict | None = None, *, states=None, actions=None, l
                  num_modes=None, seed: int | None = None, settings: dict | None = None
                  ) -> pathlib.Path:
     """Write a data set to ``path`` (``.npz``, no pickles) with
-    :func:`tasks.demonstrations.save_demonstrations`.
+    :func:`cgp_gpytorch_tasks.demonstrations.save_demonstrations`.
 
     Pass the dict returned by :func:`make_dataset` as ``data``, or the arrays as keywords
     (``states [n, 2]`` and ``actions [n, 4]`` required; ``legs``, ``num_modes`` ``[n]`` optional

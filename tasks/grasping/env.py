@@ -6,7 +6,7 @@
 * action: ``(x, y, z, yaw)``: grasp point in **cm** relative to the chair's centre on the table and
   wrist yaw in **degrees**, ``Box([-20, -20, 0, -67.5], [20, 20, 20, 67.5], (4,), float32)``
   (values outside are clipped; the yaw box is the wrist range);
-* reward 1.0 if the grasp lifts the chair (see :mod:`tasks.grasping.simulate`), else 0.0;
+* reward 1.0 if the grasp lifts the chair (see :mod:`cgp_gpytorch_tasks.grasping.simulate`), else 0.0;
 * every ``step`` ends the episode (``terminated=True``, ``truncated=False``); ``info`` holds
   ``success``, ``reason`` (``"success"``, ``"collision_obstacle"``, ``"collision_chair"``,
   ``"collision_table"``, ``"no_leg_enclosed"``, ``"dropped"``), ``leg`` (index of the leg between

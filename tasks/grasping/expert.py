@@ -53,7 +53,7 @@ The rules are conservative with respect to the simulator:
   beyond the wrist limit can still be lifted with the yaw at the limit.  The expert never does
   this; physically graspable legs are therefore more often 3 or 4 than the expert's modes:
   over 500 random states 1/2/3/4 legs lifted in 2.0/10.4/30.2/57.4 % of the states (noise-free
-  candidates, yaw clipped into the wrist range; ``python -m tasks.grasping.benchmark
+  candidates, yaw clipped into the wrist range; ``python -m cgp_gpytorch_tasks.grasping.benchmark
   --physical 500``).
 """
 

@@ -1,4 +1,4 @@
-"""Write ``notebooks/06_grasping.ipynb`` (``python -m tasks.grasping.make_notebook``).
+"""Write ``notebooks/06_grasping.ipynb`` (``python -m cgp_gpytorch_tasks.grasping.make_notebook``).
 
 The notebook is generated (nbformat) so that its cells stay reviewable here as code; it runs top to
 bottom under ``CGP_SMOKE=1`` in well under a minute (tests/test_notebooks.py).
@@ -32,10 +32,10 @@ import numpy as np
 import torch
 
 import cgp_gpytorch as cg
-import tasks.grasping as gr
-from tasks.grasping.plots import plot_grasps
-from tasks.grasping.policy import train_grasp_policy
-from tasks.grasping.reproduce import FIGURE_STATE, PRESETS, evaluate_policy, figure_grasps
+import cgp_gpytorch_tasks.grasping as gr
+from cgp_gpytorch_tasks.grasping.plots import plot_grasps
+from cgp_gpytorch_tasks.grasping.policy import train_grasp_policy
+from cgp_gpytorch_tasks.grasping.reproduce import FIGURE_STATE, PRESETS, evaluate_policy, figure_grasps
 
 torch.set_num_threads(1)
 SMOKE = os.environ.get("CGP_SMOKE") == "1" or os.environ.get("CI") == "true\""""),
@@ -115,8 +115,8 @@ sampling"). Where a policy's failures are wrong modes rather than imprecise gras
 may well be τ = 1; the paper preset's gated flow chose τ = 0.3–0.5 and went from 96.0 to 97.5 %
 over 1200 executions; NGGP, tempered the same way (τ = 0.5), went from 94.0 to 97.5 % too."""),
     ("code", """\
-from tasks.evaluation import TemperedPolicy
-from tasks.grasping.reproduce import choose_temperature
+from cgp_gpytorch_tasks.evaluation import TemperedPolicy
+from cgp_gpytorch_tasks.grasping.reproduce import choose_temperature
 
 tau, rates = choose_temperature(policy, seed=0, executions=12 if SMOKE else 200,
                                 draws=1 if SMOKE else 3)
@@ -132,7 +132,7 @@ for t in (1.0, 0.5, 0.3):  # still a density at every τ, with narrower modes: l
     ("md", """\
 The whole comparison (OMGP M = 3 and 4, NGGP, CGP-Flow M = 2 and 3; 40 and 400 executions each,
 Wilson intervals, χ² tests against CGP-Flow M = 3, training and per-action times, the Fig. 14
-panels) is `python -m tasks.grasping.reproduce --preset quick` (or `--preset paper`; `--estimate`
+panels) is `python -m cgp_gpytorch_tasks.grasping.reproduce --preset quick` (or `--preset paper`; `--estimate`
 extrapolates a preset's training time from a few timed steps)."""),
 ]
 

@@ -8,7 +8,7 @@
   fingers' span along the closing axis, with the two fingers as ticks), green for success and
   red for failure (simulated unless ``success`` is given).
 
-``python -m tasks.grasping.plots --out DIR`` writes ``grasp_fig14.png``: 20 expert grasps and 20
+``python -m cgp_gpytorch_tasks.grasping.plots --out DIR`` writes ``grasp_fig14.png``: 20 expert grasps and 20
 grasps of a unimodal Gaussian fitted to them, at a three-mode state.
 """
 

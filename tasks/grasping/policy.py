@@ -94,7 +94,7 @@ class ScaledPolicy:
 
 def train_grasp_policy(spec: ModelSpec, states, actions, *, seed: int, scaling: str = "task",
                        progress: bool = True, **checkpointing):
-    """:func:`tasks.evaluation.train_policy` in the units of ``scaling`` (``checkpointing``:
+    """:func:`cgp_gpytorch_tasks.evaluation.train_policy` in the units of ``scaling`` (``checkpointing``:
     its ``checkpoint``, ``checkpoint_every`` and ``resume``).
 
     :returns: ``(policy, history, train_seconds)``; ``policy.predict`` takes and returns task

@@ -2,12 +2,12 @@
 
 ``cgp-flows reproduce grasping --preset quick|paper|tiny --seeds K --out DIR``
 
-For each seed: draw the 2000 expert demonstrations (:func:`tasks.grasping.make_dataset`), train
+For each seed: draw the 2000 expert demonstrations (:func:`cgp_gpytorch_tasks.grasping.make_dataset`), train
 every model of the preset (OMGP M = 3 and 4, NGGP, CGP-Flow M = 2 and 3), execute each learned
 policy at ``executions`` random test states (the same states for every model) with one action
 *sampled* from the policy per state, clipped into the environment's action box
-(:data:`tasks.grasping.env.ACTION_LOW` / ``ACTION_HIGH``, as ``GraspingEnv.step`` does), and
-record the simulator's success (:func:`tasks.grasping.evaluate_grasps`, with the lift).
+(:data:`cgp_gpytorch_tasks.grasping.env.ACTION_LOW` / ``ACTION_HIGH``, as ``GraspingEnv.step`` does), and
+record the simulator's success (:func:`cgp_gpytorch_tasks.grasping.evaluate_grasps`, with the lift).
 
 Reported per model: the success rate over the first ``paper_executions`` (40, the paper's count)
 of those executions and over all of them (400, for a tighter interval), each with its Wilson 95 %
@@ -15,7 +15,7 @@ interval; χ² tests of CGP-Flow (M = 3) against every other model on both count
 wall and CPU time and the median time to sample one action at one state; the success split by the
 expert's number of modes at the test state and the failure reasons; the failures split into
 *mode* errors (the grasp is nearest a leg the expert does not offer) and *precision* errors
-(nearest one it offers; :func:`~tasks.grasping.expert.nearest_candidates`), with each
+(nearest one it offers; :func:`~cgp_gpytorch_tasks.grasping.expert.nearest_candidates`), with each
 execution's nearest leg and miss in ``executions.csv``.  The Fig. 14-like figure
 shows 20 sampled grasps per model at a three-mode state (green: success, red: failure).
 
@@ -32,7 +32,7 @@ choice is marked *:
   learning rate 10 % of the flow's (section 7); 50 inducing inputs*; mini-batches of 256*.
 * every mini-batch M-step estimates the collapsed bound of its batch* (``minibatch_bound``, see
   :class:`cgp_gpytorch.settings.minibatch_bound`).
-* every model learns in the ``"task"`` units of :mod:`tasks.grasping.policy`* (x, y, z share one
+* every model learns in the ``"task"`` units of :mod:`cgp_gpytorch_tasks.grasping.policy`* (x, y, z share one
   length scale; the library's per-dimension standardisation would blow the expert's 2 mm height
   jitter up to the spread of the legs).  The paper's σ values are in the units of its own
   (unstated) scaling; ``flow_noise_std`` starts the CGP-Flow base elsewhere.
@@ -306,7 +306,7 @@ def sample_actions(model, states, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """One action per state sampled from the policy, clipped into the environment's action box.
 
     :returns: ``(actions [n, 4], no_action [n] bool)``: a state where the policy failed to sample
-        (:func:`~tasks.evaluation.sampling.sample_actions_or_nan`) has a row of NaN.
+        (:func:`~cgp_gpytorch_tasks.evaluation.sampling.sample_actions_or_nan`) has a row of NaN.
     """
     torch.manual_seed(20_000 + seed)
     a, no_action = sample_actions_or_nan(model, torch.as_tensor(states, dtype=model.dtype))
@@ -335,7 +335,7 @@ def evaluate_policy(model, executions: int, seed: int, paper_executions: int = 4
 
     :returns: counts, rates and Wilson intervals over all executions and over the first
         ``paper_executions``; success by the expert's number of modes; failure reasons; failures
-        by the kind of leg the grasp was nearest (:func:`~tasks.grasping.expert.nearest_candidates`:
+        by the kind of leg the grasp was nearest (:func:`~cgp_gpytorch_tasks.grasping.expert.nearest_candidates`:
         ``"obstacle"``/``"yaw"`` are mode errors, ``"expert"`` precision errors; ``"no_action"``
         where the policy failed to sample, a failed execution too) and the median
         x-y miss of successes and of precision errors; the states, actions and outcomes.
@@ -378,7 +378,7 @@ def _median_or_nan(values: np.ndarray) -> float:
 
 def figure_grasps(model, seed: int, state=FIGURE_STATE, k: int = FIGURE_SAMPLES):
     """``k`` sampled grasps ``[k, 4]`` at ``state`` and their simulated success ``[k]`` (fewer
-    where the policy failed to sample some: :func:`~tasks.evaluation.sampling.samples_at_state`)."""
+    where the policy failed to sample some: :func:`~cgp_gpytorch_tasks.evaluation.sampling.samples_at_state`)."""
     torch.manual_seed(30_000 + seed)
     a = np.clip(samples_at_state(model, state, k).reshape(-1, 4), ACTION_LOW.astype(np.float64),
                 ACTION_HIGH.astype(np.float64))
@@ -431,7 +431,7 @@ def pick_temperature(rates: dict[str, float], executions: int) -> float:
 
 def _job(job: dict) -> dict:
     """Train one model on one seed's demonstrations and evaluate it (a module-level function,
-    so :func:`tasks.evaluation.parallel.run_jobs` can run it in a worker process), on
+    so :func:`cgp_gpytorch_tasks.evaluation.parallel.run_jobs` can run it in a worker process), on
     ``job["threads"]`` torch threads; the process's own count is put back afterwards."""
     before = torch.get_num_threads()
     torch.set_num_threads(job.get("threads", 1))
@@ -514,7 +514,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         them on full batches (NGGP is always full batch).
     :param executions: override the number of test executions (the paper's 40 stay the first 40).
     :param scaling: override the units the models learn in: ``"task"`` or ``"standardize"``
-        (see :mod:`tasks.grasping.policy`).
+        (see :mod:`cgp_gpytorch_tasks.grasping.policy`).
     :param rnode: RNODE weight for the flow models.
     :param mixing: ``"constant"`` or ``"state"`` mixing weights for the OMGP-based models
         (``None``: the preset's, constant).
@@ -547,7 +547,7 @@ def reproduce(preset: str = "quick", *, seeds: int = 1, out: str = "results/gras
         :data:`VALIDATION_DRAWS` executions at each of :data:`VALIDATION_EXECUTIONS` states other
         than the test ones (:func:`choose_temperature`); ``None``: 1, the model's predictive.
     :param workers: train the (model, seed) jobs in this many processes
-        (:func:`tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
+        (:func:`cgp_gpytorch_tasks.evaluation.parallel.run_jobs`); ``0`` = serially in this process.
         Training times measured in parallel share the CPU.
     :param demonstrations: train every seed on this local Minari dataset (an id or its folder,
         e.g. written by ``cgp-flows demonstrations grasping``; states [2], actions [4] in the
@@ -876,11 +876,11 @@ def estimate_training_time(preset: str = "paper", *, models: list[str] | None = 
 
 # ------------------------------------------------------------------------------ command line
 def main(argv: list[str] | None = None) -> int:
-    """``python -m tasks.grasping.reproduce ARGS`` is ``cgp-flows reproduce grasping ARGS``
-    (:mod:`tasks.cli`: every option, ``--estimate`` for the extrapolated training times)."""
+    """``python -m cgp_gpytorch_tasks.grasping.reproduce ARGS`` is ``cgp-flows reproduce grasping ARGS``
+    (:mod:`cgp_gpytorch_tasks.cli`: every option, ``--estimate`` for the extrapolated training times)."""
     import sys
 
-    from tasks.cli import main as cli_main
+    from cgp_gpytorch_tasks.cli import main as cli_main
 
     return cli_main(["reproduce", "grasping", *(sys.argv[1:] if argv is None else argv)])
 

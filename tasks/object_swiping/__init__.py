@@ -39,7 +39,7 @@ def __getattr__(name):  # lazy: importing the environment does not import torch
 ENV_ID = "cgp/ObjectSwiping-v0"
 
 if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="tasks.object_swiping.env:ObjectSwipingEnv")
+    gym.register(id=ENV_ID, entry_point="cgp_gpytorch_tasks.object_swiping.env:ObjectSwipingEnv")
 
 __all__ = [
     "ENV_ID",

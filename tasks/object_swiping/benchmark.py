@@ -1,4 +1,4 @@
-"""Time the object-swiping simulator: ``python -m tasks.object_swiping.benchmark``.
+"""Time the object-swiping simulator: ``python -m cgp_gpytorch_tasks.object_swiping.benchmark``.
 
 Reports medians over repeats of the CPU and wall time (a) per swipe step of :func:`simulate_swipe`
 from the initial layout, for expert and uniformly random actions, with and without MuJoCo's island

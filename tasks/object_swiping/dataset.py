@@ -4,7 +4,7 @@ The paper runs the expert for 50 episodes of 5 steps: 250 (state, action) pairs.
 observations ``[n, 10]`` (cm, zeros for objects off the table), actions the expert's pusher targets
 ``[n, 2]`` (cm; the environment clips to [-10, 10]^2, the expert's actions are always inside).
 
-``python -m tasks.object_swiping.dataset --out demo.npz`` writes the default data set;
+``python -m cgp_gpytorch_tasks.object_swiping.dataset --out demo.npz`` writes the default data set;
 :func:`write_minari_dataset` (``cgp-flows demonstrations object-swiping --out DIR``) records the
 same episodes as a local Minari dataset.
 """
@@ -148,7 +148,7 @@ def load_dataset(path) -> dict:
 def write_minari_dataset(root=None, n_episodes: int = 50, seed: int = 0, *,
                          dataset_id: str = MINARI_ID, noise_cm: float = NOISE_CM):
     """Record the expert's episodes in the Gymnasium environment as the local Minari dataset
-    ``dataset_id`` under ``root`` (see :func:`tasks.demonstrations.write_minari`).
+    ``dataset_id`` under ``root`` (see :func:`cgp_gpytorch_tasks.demonstrations.write_minari`).
 
     The expert draws from ``numpy.random.default_rng(seed)`` exactly as :func:`make_dataset`
     does, so the dataset's (observation, action) pairs are :func:`make_dataset`'s

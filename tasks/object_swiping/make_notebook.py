@@ -1,4 +1,4 @@
-"""Write ``notebooks/05_object_swiping.ipynb`` (``python -m tasks.object_swiping.make_notebook``).
+"""Write ``notebooks/05_object_swiping.ipynb`` (``python -m cgp_gpytorch_tasks.object_swiping.make_notebook``).
 
 The notebook is generated (nbformat) so that its cells stay reviewable here as code; it runs top to
 bottom under ``CGP_SMOKE=1`` in well under a minute (tests/test_notebooks.py).
@@ -32,9 +32,9 @@ import numpy as np
 import torch
 
 import cgp_gpytorch as cg
-import tasks.object_swiping as osw
-from tasks.object_swiping.plots import plot_actions
-from tasks.object_swiping.study import evaluate_policy, four_objects_state
+import cgp_gpytorch_tasks.object_swiping as osw
+from cgp_gpytorch_tasks.object_swiping.plots import plot_actions
+from cgp_gpytorch_tasks.object_swiping.study import evaluate_policy, four_objects_state
 
 torch.set_num_threads(1)
 SMOKE = os.environ.get("CGP_SMOKE") == "1" or os.environ.get("CI") == "true\""""),
@@ -130,7 +130,7 @@ for name, policy in (("constant Π", model), ("state Π(x)", gated)):
 
 The whole study — CGP-Flow with M = 2…5 against NGGP, dopri5 tolerances 1e-2…1e-6, 3- and
 5-layer flows, 10 trainings per cell, in parallel processes or on a Ray cluster — is
-`tasks.object_swiping.study.reproduce("paper")` (``"quick"``: minutes on a laptop CPU); it writes
+`cgp_gpytorch_tasks.object_swiping.study.reproduce("paper")` (``"quick"``: minutes on a laptop CPU); it writes
 Figs. 8–10 and Table 2. Its record, one row per finished training, is committed under
 `docs/results/runs/object_swiping_paper/cells.jsonl`, all 500 trainings. The summaries read it
 without training anything: the cells with ten trainings, every CGP-Flow compared with NGGP at
@@ -143,8 +143,8 @@ import tempfile
 
 from IPython.display import Image, display
 
-from tasks.object_swiping.study import plot_study, read_cells
-from tasks.object_swiping.summary import (
+from cgp_gpytorch_tasks.object_swiping.study import plot_study, read_cells
+from cgp_gpytorch_tasks.object_swiping.summary import (
     compare_with_nggp,
     format_comparisons,
     format_summary,
@@ -175,10 +175,10 @@ tolerance: the mean log-likelihood per pair under the model's own tolerance minu
 one's; `cg.diagnostics.flow_displacement` is how far the flow carries the standardised actions
 to their latents (NGGP's, with one Gaussian base, carries them farthest). On the notebook's
 model, and then on the grid's 200 trainings at tol 1e-2 and 1e-3 (`python -m
-tasks.object_swiping.solver_gap` computed them from the grid's checkpoints, which stay on the
+cgp_gpytorch_tasks.object_swiping.solver_gap` computed them from the grid's checkpoints, which stay on the
 machine that trained them; the table is committed):"""),
     ("code", """\
-from tasks.object_swiping.solver_gap import format_solver_gaps, read_solver_gaps
+from cgp_gpytorch_tasks.object_swiping.solver_gap import format_solver_gaps, read_solver_gaps
 
 gap = cg.diagnostics.solver_log_prob_gap(model, x, y, tol=1e-6)
 print(f"this notebook's CGP-Flow (tol {tol:g}): {gap.own:.3f} nats per pair under its own solve, "

@@ -5,7 +5,7 @@
   sampled actions as pusher targets (red marks), the expert's modes (black crosses) and the
   pusher's footprint at the modes (dashed circles), which shows what an action must reach.
 
-``python -m tasks.object_swiping.plots --out DIR`` writes the example of Fig. 10: 100 expert
+``python -m cgp_gpytorch_tasks.object_swiping.plots --out DIR`` writes the example of Fig. 10: 100 expert
 actions at a state with four objects left.
 """
 

@@ -1,7 +1,7 @@
 """How much of each grid training's likelihood is its solver's error, and how far its flow moves
 the demonstrations, against its score.
 
-``python -m tasks.object_swiping.solver_gap --out DIR [--tolerances 1e-2 1e-3]`` reads a swiping
+``python -m cgp_gpytorch_tasks.object_swiping.solver_gap --out DIR [--tolerances 1e-2 1e-3]`` reads a swiping
 grid's ``cells.jsonl``, ``demonstrations.npz`` and the trainings' checkpoints under ``DIR`` (the
 checkpoints stay on the machine that ran the grid; they are not committed), and for every
 finished training at those tolerances computes the mean log-likelihood per demonstration pair

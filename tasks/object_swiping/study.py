@@ -5,16 +5,16 @@
 **The grid.**  CGP-Flow with M in ``modes`` and NGGP, each with dopri5 at ``rtol = atol`` in
 ``tolerances`` and a cCNF of ``depth`` hidden layers x 8 units, Swish (SiLU), for every depth in
 ``depths``; ``trainings`` independent trainings per configuration ("cell").  Every training is one
-job of :func:`tasks.evaluation.parallel.run_jobs` (local processes by default, one torch thread
+job of :func:`cgp_gpytorch_tasks.evaluation.parallel.run_jobs` (local processes by default, one torch thread
 each, or an existing Ray cluster); a job's result depends only on its own seed, so the runners
 give the same numbers.
 
-**Data.**  The task's :func:`~tasks.object_swiping.make_dataset`: 50 expert episodes = 250
+**Data.**  The task's :func:`~cgp_gpytorch_tasks.object_swiping.make_dataset`: 50 expert episodes = 250
 (state, action) pairs (seed ``data_seed``), shared by every training; or the pairs of a Minari
 dataset (``demonstrations=``).
 
 **Condition h.**  The paper's task-designed extractor — which objects remain on the table — as
-:class:`~tasks.object_swiping.condition.RemainingObjectsCondition`.  The default encoding is
+:class:`~cgp_gpytorch_tasks.object_swiping.condition.RemainingObjectsCondition`.  The default encoding is
 ``"mask"`` (five 0/1 flags): it carries exactly the information of the paper's integer 1..31 (the
 two are in bijection), but an 8-unit network reads each object's presence directly instead of
 having to decode five bits out of one scalar (``"index"``), and it needs 5 inputs where
@@ -233,7 +233,7 @@ class Cell:
 
 def cell_spec(model: str, num_modes: int | None, tol: float, depth: int,
               preset: StudyPreset) -> ModelSpec:
-    """The :class:`~tasks.evaluation.ModelSpec` of one configuration of the grid: ``model``
+    """The :class:`~cgp_gpytorch_tasks.evaluation.ModelSpec` of one configuration of the grid: ``model``
     ``"CGP-Flow"`` (with ``num_modes``) or ``"NGGP"``, the flow's ``depth`` layers of
     ``preset.width`` units, dopri5 at ``rtol = atol = tol``, ``preset``'s schedule (the
     condition extractor is added per training, see :func:`run_cell`)."""
@@ -277,7 +277,7 @@ def evaluate_policy(model, episodes: int, seed: int, *, details: bool = False):
     ``model.predict(states).sample()``; the samples come from ``torch.manual_seed(seed)`` (the
     caller's global RNG state is restored afterwards).  An action the policy fails to produce
     (its sampling solve fails at the drawn latent, or the sample is not finite: see
-    :func:`~tasks.evaluation.sampling.sample_actions_or_nan`) is a step that swipes nothing: that
+    :func:`~cgp_gpytorch_tasks.evaluation.sampling.sample_actions_or_nan`) is a step that swipes nothing: that
     episode's table stays as it was, the others go on.
 
     :param details: return a dict instead: ``scores [episodes]``, ``step_rewards
@@ -605,7 +605,7 @@ def reproduce(preset: str = "quick", *, out: str = "results/object_swiping",
     :param trainings: independent trainings per configuration (default: the preset's).
     :param workers: local worker processes (default one per core; 0 = serial in this process).
     :param ray: ``None`` (local processes), a Ray cluster address (``"auto"``) or an initialised
-        ``ray`` module (see :func:`tasks.evaluation.parallel.run_jobs`).
+        ``ray`` module (see :func:`cgp_gpytorch_tasks.evaluation.parallel.run_jobs`).
     :param context: start method of the local processes, ``"spawn"`` or ``"forkserver"``.
     :param encoding: encoding of the condition h (``"mask"``, ``"one_hot"``, ``"index"``).
     :param modes, tolerances, depths, episodes, nggp: override the preset's grid (M values,

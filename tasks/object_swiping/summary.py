@@ -1,7 +1,7 @@
 """The object-swiping study's summaries: per-configuration means over trainings, the paper's
 Table 2, every CGP-Flow compared with NGGP at the same depth and tolerance, and what the grid
 costs (spent, still to run, and CPU seconds against NFE). Everything here reads rows of
-:func:`tasks.object_swiping.study.run_cell` (``cells.jsonl``) and trains nothing."""
+:func:`cgp_gpytorch_tasks.object_swiping.study.run_cell` (``cells.jsonl``) and trains nothing."""
 
 from __future__ import annotations
 

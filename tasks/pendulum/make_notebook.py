@@ -1,4 +1,4 @@
-"""Write ``notebooks/07_own_demonstrations.ipynb`` (``python -m tasks.pendulum.make_notebook``).
+"""Write ``notebooks/07_own_demonstrations.ipynb`` (``python -m cgp_gpytorch_tasks.pendulum.make_notebook``).
 
 The notebook is generated (nbformat) so that its cells stay reviewable here as code; it runs top to
 bottom under ``CGP_SMOKE=1`` in about a minute (tests/test_notebooks.py).
@@ -41,8 +41,8 @@ import numpy as np
 import torch
 
 import cgp_gpytorch as cg
-from tasks.cloning import rollouts, summarise
-from tasks.pendulum import expert_returns, write_minari_dataset
+from cgp_gpytorch_tasks.cloning import rollouts, summarise
+from cgp_gpytorch_tasks.pendulum import expert_returns, write_minari_dataset
 
 torch.set_num_threads(1)
 SMOKE = os.environ.get("CGP_SMOKE") == "1" or os.environ.get("CI") == "true"

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import cgp_gpytorch as cg
-from tasks.grasping.reproduce import reproduce
+from cgp_gpytorch_tasks.grasping.reproduce import reproduce
 
 
 def test_gate_diagnostics_report_a_gated_run_and_leave_its_gate_as_trained(tmp_path, capsys):
@@ -14,7 +14,7 @@ def test_gate_diagnostics_report_a_gated_run_and_leave_its_gate_as_trained(tmp_p
     the held-out fits of a tiny gated run with a final gate fit; the fits start from the
     trained gate each time and put it back."""
     from experiments.grasping import gate_diagnostics
-    from tasks.grasping.dataset import load_dataset
+    from cgp_gpytorch_tasks.grasping.dataset import load_dataset
 
     reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=2)"], mixing="state",
               gate_fit_iterations=5, progress=False, figures=False)
@@ -40,8 +40,8 @@ def test_mode_diagnostics_flag_modes_at_removed_legs_and_bound_the_gate(tmp_path
     the latter (and then every grasp is an expert one), and a threshold that flags nothing
     leaves the success as it was, draw for draw; the command runs on a tiny trained run."""
     from experiments.grasping import mode_diagnostics as md
-    from tasks.grasping.expert import candidate_grasps, modes
-    from tasks.grasping.scene import leg_azimuths
+    from cgp_gpytorch_tasks.grasping.expert import candidate_grasps, modes
+    from cgp_gpytorch_tasks.grasping.scene import leg_azimuths
 
     states = np.array([[10.0, leg_azimuths(10.0)[k]] for k in range(4)])  # obstacle at leg k
     actions = np.zeros((2, 4, 2, 4))
@@ -69,7 +69,7 @@ def test_mode_diagnostics_flag_modes_at_removed_legs_and_bound_the_gate(tmp_path
     assert md.main([str(tmp_path), "--samples", "3", "--repeats", "2", "--executions", "12"]) == 0
     printed = capsys.readouterr().out
     assert printed.count("demonstrations at leg") == 4 and "oracle gate" in printed
-    from tasks.grasping.dataset import load_dataset
+    from cgp_gpytorch_tasks.grasping.dataset import load_dataset
     demos = load_dataset(str(tmp_path / "demonstrations_seed0.npz"))
     model = cg.load(str(tmp_path / "checkpoints" / "CGP-Flow_M_2_seed0.pt"))
     table = md.mode_legs(model, demos["states"], demos["actions"])

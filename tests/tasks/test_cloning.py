@@ -8,10 +8,10 @@ import pytest
 import torch
 
 import cgp_gpytorch as cg
-from tasks.cli import main
-from tasks.cloning import parse_selection, rollouts, summarise
-from tasks.demonstrations import run_episode, write_minari
-from tasks.pendulum import SwingUpExpert
+from cgp_gpytorch_tasks.cli import main
+from cgp_gpytorch_tasks.cloning import parse_selection, rollouts, summarise
+from cgp_gpytorch_tasks.demonstrations import run_episode, write_minari
+from cgp_gpytorch_tasks.pendulum import SwingUpExpert
 
 pytest.importorskip("minari")
 
@@ -157,9 +157,9 @@ def test_rollouts_in_lock_step_keep_one_sticky_component_per_episode():
 def test_committed_notebook_07_is_what_its_script_writes():
     import nbformat
 
-    from tasks.pendulum import make_notebook
+    from cgp_gpytorch_tasks.pendulum import make_notebook
 
     committed = nbformat.read(make_notebook.DEFAULT_PATH, as_version=4)
     built = make_notebook.build()
     assert [(c.cell_type, c.source) for c in committed.cells] == \
-        [(c.cell_type, c.source) for c in built.cells], "run `python -m tasks.pendulum.make_notebook`"
+        [(c.cell_type, c.source) for c in built.cells], "run `python -m cgp_gpytorch_tasks.pendulum.make_notebook`"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 import cgp_gpytorch as cg
-from tasks.benchmarks import gpu_check
+from cgp_gpytorch_tasks.benchmarks import gpu_check
 
 
 def test_without_cuda_it_says_so_and_exits_0(monkeypatch, capsys):

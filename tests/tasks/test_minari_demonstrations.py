@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 
 import cgp_gpytorch as cg
-from tasks.cli import main
+from cgp_gpytorch_tasks.cli import main
 
 pytest.importorskip("minari")
 
 
 def test_object_swiping_episodes_are_make_datasets_pairs(tmp_path):
-    from tasks.object_swiping.dataset import MINARI_ID, make_dataset, write_minari_dataset
+    from cgp_gpytorch_tasks.object_swiping.dataset import MINARI_ID, make_dataset, write_minari_dataset
 
     ds = write_minari_dataset(tmp_path, 3, seed=4)
     assert ds.total_episodes == 3 and ds.total_steps == 15
@@ -26,8 +26,8 @@ def test_object_swiping_episodes_are_make_datasets_pairs(tmp_path):
 
 
 def test_ball_shooting_one_step_episodes_replay_the_demonstrations(tmp_path):
-    from tasks.ball_shooting.dataset import MINARI_ID, make_dataset, write_minari_dataset
-    from tasks.ball_shooting.simulate import simulate_shot
+    from cgp_gpytorch_tasks.ball_shooting.dataset import MINARI_ID, make_dataset, write_minari_dataset
+    from cgp_gpytorch_tasks.ball_shooting.simulate import simulate_shot
 
     ds = write_minari_dataset(tmp_path, 6, seed=2)
     states, actions = make_dataset(6, seed=2)
@@ -52,7 +52,7 @@ def test_demonstrations_command_writes_a_readable_dataset(tmp_path, capsys):
 
 
 def test_the_swing_up_expert_is_symmetric():
-    from tasks.pendulum import SwingUpExpert
+    from cgp_gpytorch_tasks.pendulum import SwingUpExpert
 
     expert = SwingUpExpert(0)
     rng = np.random.default_rng(0)
@@ -66,9 +66,9 @@ def test_the_swing_up_expert_is_symmetric():
 
 
 def test_object_swiping_reproduction_trains_on_a_minari_dataset(tmp_path):
-    from tasks.demonstrations import load_demonstrations
-    from tasks.object_swiping.dataset import MINARI_ID, write_minari_dataset
-    from tasks.object_swiping.study import reproduce
+    from cgp_gpytorch_tasks.demonstrations import load_demonstrations
+    from cgp_gpytorch_tasks.object_swiping.dataset import MINARI_ID, write_minari_dataset
+    from cgp_gpytorch_tasks.object_swiping.study import reproduce
 
     write_minari_dataset(tmp_path / "minari", 3, seed=7)
     path = tmp_path / "minari" / MINARI_ID
@@ -88,7 +88,7 @@ def test_one_step_reproductions_train_on_a_minari_dataset(task, tmp_path, monkey
     reproduction whose expert draws exactly those pairs."""
     import importlib
 
-    from tasks.demonstrations import read_pairs
+    from cgp_gpytorch_tasks.demonstrations import read_pairs
 
     dataset = importlib.import_module(f"tasks.{task}.dataset")
     study = importlib.import_module(f"tasks.{task}.reproduce")

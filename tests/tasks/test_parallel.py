@@ -6,7 +6,7 @@ import sys
 import pytest
 import torch
 
-from tasks.evaluation.parallel import resolve_workers, run_jobs
+from cgp_gpytorch_tasks.evaluation.parallel import resolve_workers, run_jobs
 
 
 def _seeded_job(job):

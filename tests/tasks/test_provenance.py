@@ -6,7 +6,7 @@ import subprocess
 import torch
 
 import cgp_gpytorch as cg
-from tasks.evaluation import provenance, training_provenance
+from cgp_gpytorch_tasks.evaluation import provenance, training_provenance
 
 
 def test_provenance_names_the_library_the_checkout_and_the_environment():
@@ -43,7 +43,7 @@ def test_training_provenance_lists_the_parts_of_a_resumed_training(tmp_path, mon
     payload["training"]["schedule"]["rounds"] = 2  # (as if it had been stopped after round 1)
     cg.serialization.write(payload, path)
     # the module (the package's attribute of that name is the function)
-    module = importlib.import_module("tasks.evaluation.provenance")
+    module = importlib.import_module("cgp_gpytorch_tasks.evaluation.provenance")
     monkeypatch.setattr(module, "provenance", lambda: {"git_commit": "abc"})
     parts = training_provenance(path, True)
     assert [p["git_commit"] for p in parts] == [provenance()["git_commit"], "abc"]

@@ -6,8 +6,8 @@ import os
 import pytest
 import torch
 
-from tasks.ball_shooting.reproduce import PRESETS, format_table, reproduce
-from tasks.cli import build_parser, main
+from cgp_gpytorch_tasks.ball_shooting.reproduce import PRESETS, format_table, reproduce
+from cgp_gpytorch_tasks.cli import build_parser, main
 
 
 def test_tiny_pipeline_writes_table_json_csv_and_figures(tmp_path):

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import cgp_gpytorch as cg
-from tasks.evaluation.sampling import sample_actions_or_nan
+from cgp_gpytorch_tasks.evaluation.sampling import sample_actions_or_nan
 
 
 class FlakyPolicy:

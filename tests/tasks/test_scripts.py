@@ -16,25 +16,25 @@ import sys
 import nbformat
 import pytest
 
-from tasks.cli import main
-from tasks.notebook_builder import build_notebook
+from cgp_gpytorch_tasks.cli import main
+from cgp_gpytorch_tasks.notebook_builder import build_notebook
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 # (module, tiny arguments, a line its report must print)
 BENCHMARKS = [
-    ("tasks.benchmarks.auto_modes_bench", ["--seeds", "1", "--rounds", "1", "--m-steps", "2"], "crossing lines"),
-    ("tasks.benchmarks.cgp_flow_bench", ["--scale", "0.002", "--rnode", "0.0"], "NFE/step"),
-    ("tasks.benchmarks.dp_bench", ["--repeats", "1", "--sizes", "50", "--steps", "2"], "SVI step median"),
-    ("tasks.benchmarks.exact_gp_bench", ["--n", "50", "--outputs", "1", "--repeats", "1"], "fused"),
-    ("tasks.benchmarks.flows_bench", ["--before", "none", "--rounds", "1", "--repeats", "1",
+    ("cgp_gpytorch_tasks.benchmarks.auto_modes_bench", ["--seeds", "1", "--rounds", "1", "--m-steps", "2"], "crossing lines"),
+    ("cgp_gpytorch_tasks.benchmarks.cgp_flow_bench", ["--scale", "0.002", "--rnode", "0.0"], "NFE/step"),
+    ("cgp_gpytorch_tasks.benchmarks.dp_bench", ["--repeats", "1", "--sizes", "50", "--steps", "2"], "SVI step median"),
+    ("cgp_gpytorch_tasks.benchmarks.exact_gp_bench", ["--n", "50", "--outputs", "1", "--repeats", "1"], "fused"),
+    ("cgp_gpytorch_tasks.benchmarks.flows_bench", ["--before", "none", "--rounds", "1", "--repeats", "1",
                                       "--only", "swiping", "--no-native"], "after  default"),
-    ("tasks.benchmarks.omgp_bench", ["--repeats", "1", "--predict-only"], "median"),
+    ("cgp_gpytorch_tasks.benchmarks.omgp_bench", ["--repeats", "1", "--predict-only"], "median"),
     ("experiments.quality_check", ["--seeds", "1", "--n", "40", "--steps-scale", "0.01",
                                    "--width", "8", "--only", "SparseOMGP (M=4)"],
      "medians over 1 seeds"),
-    ("tasks.ball_shooting.benchmark", ["--batch", "10", "--single", "2", "--repeats", "1"], "per shot"),
-    ("tasks.object_swiping.benchmark", ["--steps", "2", "--episodes", "2", "--repeats", "1",
+    ("cgp_gpytorch_tasks.ball_shooting.benchmark", ["--batch", "10", "--single", "2", "--repeats", "1"], "per shot"),
+    ("cgp_gpytorch_tasks.object_swiping.benchmark", ["--steps", "2", "--episodes", "2", "--repeats", "1",
                                         "--random-episodes", "5"], "random actions"),
 ]
 
@@ -55,7 +55,7 @@ def test_demo_command_writes_its_figure_and_summary(tmp_path, capsys):
     assert (tmp_path / "omgp_demo.png").stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("module", ["tasks.object_swiping.make_notebook", "tasks.grasping.make_notebook"])
+@pytest.mark.parametrize("module", ["cgp_gpytorch_tasks.object_swiping.make_notebook", "cgp_gpytorch_tasks.grasping.make_notebook"])
 def test_committed_notebook_is_what_its_script_writes(module):
     script = importlib.import_module(module)
     built = script.build()
@@ -83,8 +83,8 @@ def test_the_plotting_helpers_leave_matplotlibs_backend_as_it_is():
     at import, which turned a notebook's inline figures off); a fresh process, since the switch
     happened once per process."""
     code = ("import matplotlib; matplotlib.use('svg'); "
-            "import tasks.ball_shooting.plots, tasks.grasping.plots, tasks.object_swiping.plots; "
-            "import tasks.ball_shooting.reproduce, tasks.grasping.reproduce, tasks.object_swiping.study; "
+            "import cgp_gpytorch_tasks.ball_shooting.plots, cgp_gpytorch_tasks.grasping.plots, cgp_gpytorch_tasks.object_swiping.plots; "
+            "import cgp_gpytorch_tasks.ball_shooting.reproduce, cgp_gpytorch_tasks.grasping.reproduce, cgp_gpytorch_tasks.object_swiping.study; "
             "print(matplotlib.get_backend())")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from tasks.evaluation import chi2_test, mean_and_spread, welch_test, wilson_interval
+from cgp_gpytorch_tasks.evaluation import chi2_test, mean_and_spread, welch_test, wilson_interval
 
 
 @pytest.mark.parametrize("k, n", [(0, 10), (10, 10), (162, 200), (76, 200), (1, 3), (57, 1000)])
@@ -112,7 +112,7 @@ def test_bad_arguments(call, name):
 
 
 def test_with_model_options_sets_the_right_kinds():
-    from tasks.evaluation import ModelSpec, with_model_options
+    from cgp_gpytorch_tasks.evaluation import ModelSpec, with_model_options
 
     specs = [ModelSpec("GP", "GP"), ModelSpec("OMGP", "OMGP", {"num_modes": 3}),
              ModelSpec("NGGP", "NGGP"), ModelSpec("CGP", "CGP-Flow", {"num_modes": 2})]

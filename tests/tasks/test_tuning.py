@@ -1,4 +1,4 @@
-"""``tasks.tuning`` (``cgp-flows tune``): the space, the trials' draws and seeds, the sequential
+"""``cgp_gpytorch_tasks.tuning`` (``cgp-flows tune``): the space, the trials' draws and seeds, the sequential
 search with median stopping and resuming, the no-Ray fallback, the CLI, and the Ray runners of
 the ball-shooting and grasping reproductions."""
 
@@ -12,7 +12,7 @@ import torch
 
 import cgp_gpytorch as cg
 from tasks import tuning
-from tasks.tuning import RAY_HINT, load_space, sample_configs, trial_seed, tune
+from cgp_gpytorch_tasks.tuning import RAY_HINT, load_space, sample_configs, trial_seed, tune
 
 SPACE = {"model": {"num_modes": [1, 2], "num_inducing": 8, "hidden_dims": [[8], [8, 8]],
                    "rtol": {"loguniform": ["1e-3", 1e-2]}},
@@ -160,7 +160,7 @@ def test_tune_refuses_bad_arguments(demos, tmp_path):
 
 
 def test_cli_passes_the_options(tmp_path, monkeypatch, capsys):
-    from tasks.cli import main
+    from cgp_gpytorch_tasks.cli import main
 
     seen = {}
 
@@ -238,8 +238,8 @@ def _grasp_numbers(report):
 
 
 def test_ball_shooting_and_grasping_on_a_ray_handle_give_the_local_numbers(tmp_path):
-    from tasks.ball_shooting.reproduce import reproduce as ball
-    from tasks.grasping.reproduce import reproduce as grasp
+    from cgp_gpytorch_tasks.ball_shooting.reproduce import reproduce as ball
+    from cgp_gpytorch_tasks.grasping.reproduce import reproduce as grasp
 
     local = ball("tiny", seeds=2, models=["GP", "OMGP"], out=str(tmp_path / "b0"),
                  progress=False, figures=False)
@@ -258,9 +258,9 @@ def test_ball_shooting_and_grasping_on_a_ray_handle_give_the_local_numbers(tmp_p
 
 
 def test_cli_passes_ray_to_ball_shooting_and_grasping(tmp_path, monkeypatch):
-    import tasks.ball_shooting.reproduce as ball
-    import tasks.grasping.reproduce as grasp
-    from tasks.cli import main
+    import cgp_gpytorch_tasks.ball_shooting.reproduce as ball
+    import cgp_gpytorch_tasks.grasping.reproduce as grasp
+    from cgp_gpytorch_tasks.cli import main
 
     seen = {}
     monkeypatch.setattr(ball, "reproduce", lambda *a, **k: seen.update(ball=k["ray"]) or {})
@@ -273,8 +273,8 @@ def test_cli_passes_ray_to_ball_shooting_and_grasping(tmp_path, monkeypatch):
 @pytest.mark.slow  # starts a local Ray cluster; Ray is the optional ``ray`` extra
 def test_reproductions_on_a_local_ray_cluster_give_the_local_numbers(tmp_path):
     ray = pytest.importorskip("ray")
-    from tasks.ball_shooting.reproduce import reproduce as ball
-    from tasks.grasping.reproduce import reproduce as grasp
+    from cgp_gpytorch_tasks.ball_shooting.reproduce import reproduce as ball
+    from cgp_gpytorch_tasks.grasping.reproduce import reproduce as grasp
 
     try:
         ball_ray = ball("tiny", seeds=2, out=str(tmp_path / "b1"), ray="local", progress=False,
@@ -290,7 +290,7 @@ def test_reproductions_on_a_local_ray_cluster_give_the_local_numbers(tmp_path):
 
 
 def test_rollout_return_scores_and_ranks_the_trials(tmp_path):
-    from tasks.cloning import make_environment, rollouts
+    from cgp_gpytorch_tasks.cloning import make_environment, rollouts
 
     gen = np.random.default_rng(0)
     states = gen.normal(size=(60, 3))

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from tasks.ball_shooting.dataset import expert_branches, load_dataset, make_dataset, save_dataset
-from tasks.ball_shooting.expert import Expert
-from tasks.ball_shooting.simulate import simulate_shots
+from cgp_gpytorch_tasks.ball_shooting.dataset import expert_branches, load_dataset, make_dataset, save_dataset
+from cgp_gpytorch_tasks.ball_shooting.expert import Expert
+from cgp_gpytorch_tasks.ball_shooting.simulate import simulate_shots
 
 
 def test_shapes_range_and_determinism():

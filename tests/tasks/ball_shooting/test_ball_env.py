@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import tasks.ball_shooting as bs
-from tasks.ball_shooting import BallShootingEnv
+import cgp_gpytorch_tasks.ball_shooting as bs
+from cgp_gpytorch_tasks.ball_shooting import BallShootingEnv
 
 
 def test_registered_and_spaces():

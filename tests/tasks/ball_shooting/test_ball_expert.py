@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from tasks.ball_shooting.expert import Expert, Mode
-from tasks.ball_shooting.simulate import simulate_shots
+from cgp_gpytorch_tasks.ball_shooting.expert import Expert, Mode
+from cgp_gpytorch_tasks.ball_shooting.simulate import simulate_shots
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from tasks.ball_shooting.expert import load_table
-from tasks.ball_shooting.make_expert_table import compute_table, merge_intervals
-from tasks.ball_shooting.simulate import simulate_shots
+from cgp_gpytorch_tasks.ball_shooting.expert import load_table
+from cgp_gpytorch_tasks.ball_shooting.make_expert_table import compute_table, merge_intervals
+from cgp_gpytorch_tasks.ball_shooting.simulate import simulate_shots
 
 TABLE = load_table()
 X0 = np.array(TABLE["x0"])

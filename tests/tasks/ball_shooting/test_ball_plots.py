@@ -8,9 +8,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from tasks.ball_shooting.dataset import expert_branches  # noqa: E402
-from tasks.ball_shooting.plots import plot_paths, plot_policy  # noqa: E402
-from tasks.ball_shooting.simulate import simulate_shots  # noqa: E402
+from cgp_gpytorch_tasks.ball_shooting.dataset import expert_branches  # noqa: E402
+from cgp_gpytorch_tasks.ball_shooting.plots import plot_paths, plot_policy  # noqa: E402
+from cgp_gpytorch_tasks.ball_shooting.simulate import simulate_shots  # noqa: E402
 
 
 def test_plot_policy(tmp_path):

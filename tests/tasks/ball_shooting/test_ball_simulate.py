@@ -4,8 +4,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from tasks.ball_shooting import simulate as sim
-from tasks.ball_shooting.simulate import simulate_shot, simulate_shots
+from cgp_gpytorch_tasks.ball_shooting import simulate as sim
+from cgp_gpytorch_tasks.ball_shooting.simulate import simulate_shot, simulate_shots
 
 
 def _geom(model, name):

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from tasks.grasping.dataset import load_dataset, make_dataset, sample_states, save_dataset
-from tasks.grasping.expert import Expert, modes
+from cgp_gpytorch_tasks.grasping.dataset import load_dataset, make_dataset, sample_states, save_dataset
+from cgp_gpytorch_tasks.grasping.expert import Expert, modes
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import tasks.grasping as tg
-from tasks.grasping import GraspingEnv, modes
+import cgp_gpytorch_tasks.grasping as tg
+from cgp_gpytorch_tasks.grasping import GraspingEnv, modes
 
 
 def test_registered_and_spaces():

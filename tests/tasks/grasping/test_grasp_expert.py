@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from tasks.grasping.dataset import sample_states
-from tasks.grasping.expert import (
+from cgp_gpytorch_tasks.grasping.dataset import sample_states
+from cgp_gpytorch_tasks.grasping.expert import (
     Expert,
     candidate_grasps,
     mode_count_probabilities,
@@ -12,8 +12,8 @@ from tasks.grasping.expert import (
     nearest_candidates,
     num_modes,
 )
-from tasks.grasping.scene import YAW_LIMIT_DEG, leg_azimuths, wrap180
-from tasks.grasping.simulate import evaluate_grasps, simulate_grasp
+from cgp_gpytorch_tasks.grasping.scene import YAW_LIMIT_DEG, leg_azimuths, wrap180
+from cgp_gpytorch_tasks.grasping.simulate import evaluate_grasps, simulate_grasp
 
 # (state, legs that remain): chair_rot in [-22.5, 22.5] -> both leg pairs in the wrist range,
 # chair_rot > 22.5 -> only legs 0/2, chair_rot < -22.5 -> only legs 1/3

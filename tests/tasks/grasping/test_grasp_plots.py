@@ -8,8 +8,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from tasks.grasping.expert import modes  # noqa: E402
-from tasks.grasping.plots import (  # noqa: E402
+from cgp_gpytorch_tasks.grasping.expert import modes  # noqa: E402
+from cgp_gpytorch_tasks.grasping.plots import (  # noqa: E402
     FAILURE_COLOR,
     SUCCESS_COLOR,
     draw_scene,
@@ -71,7 +71,7 @@ def test_bad_arguments():
 
 
 def test_example_figure_and_benchmark_scripts(tmp_path, capsys):
-    from tasks.grasping import benchmark, plots
+    from cgp_gpytorch_tasks.grasping import benchmark, plots
 
     plots.main(["--out", str(tmp_path)])
     assert (tmp_path / "grasp_fig14.png").stat().st_size > 20000

@@ -3,8 +3,8 @@
 import mujoco
 import numpy as np
 
-from tasks.grasping import scene as S
-from tasks.grasping.simulate import _sim
+from cgp_gpytorch_tasks.grasping import scene as S
+from cgp_gpytorch_tasks.grasping.simulate import _sim
 
 
 def _leg_ends_cm(m, d, k):

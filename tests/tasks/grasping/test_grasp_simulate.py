@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from tasks.grasping.expert import candidate_grasps, grasp_radius_cm
-from tasks.grasping.scene import OBSTACLE_DISTANCE_CM, leg_azimuths
-from tasks.grasping.simulate import REASONS, evaluate_grasps, simulate_grasp
+from cgp_gpytorch_tasks.grasping.expert import candidate_grasps, grasp_radius_cm
+from cgp_gpytorch_tasks.grasping.scene import OBSTACLE_DISTANCE_CM, leg_azimuths
+from cgp_gpytorch_tasks.grasping.simulate import REASONS, evaluate_grasps, simulate_grasp
 
 FOUR_MODES = (10.0, -170.0)  # both leg pairs within the wrist range, obstacle between legs 1, 2
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 import cgp_gpytorch as cg
-from tasks.grasping.expert import num_modes
-from tasks.grasping.reproduce import (
+from cgp_gpytorch_tasks.grasping.expert import num_modes
+from cgp_gpytorch_tasks.grasping.reproduce import (
     FIGURE_STATE,
     PRESETS,
     REFERENCE_MODEL,
@@ -75,7 +75,7 @@ class _ExpertFailingAtWideObstacles:
     dtype, device, num_outputs = torch.float64, torch.device("cpu"), 4
 
     def predict(self, x):
-        from tasks.grasping import Expert
+        from cgp_gpytorch_tasks.grasping import Expert
 
         class Dist:
             def sample(self, shape=()):
@@ -88,7 +88,7 @@ class _ExpertFailingAtWideObstacles:
 
 
 def test_evaluation_counts_an_action_the_policy_failed_to_sample_as_a_failure():
-    from tasks.grasping.reproduce import evaluate_policy, figure_grasps
+    from cgp_gpytorch_tasks.grasping.reproduce import evaluate_policy, figure_grasps
 
     ev = evaluate_policy(_ExpertFailingAtWideObstacles(), 60, seed=3)
     wide = ev["states"][:, 1] > 20.0
@@ -147,9 +147,9 @@ def test_estimate_rejects_bad_arguments():
 
 
 def test_task_scaling_and_scaled_policy_predict_in_task_units():
-    from tasks.evaluation import ModelSpec
-    from tasks.grasping.dataset import make_dataset
-    from tasks.grasping.policy import ScaledPolicy, TaskScaling, train_grasp_policy
+    from cgp_gpytorch_tasks.evaluation import ModelSpec
+    from cgp_gpytorch_tasks.grasping.dataset import make_dataset
+    from cgp_gpytorch_tasks.grasping.policy import ScaledPolicy, TaskScaling, train_grasp_policy
 
     data = make_dataset(60, seed=1)
     t = TaskScaling.fit(data["states"], data["actions"])
@@ -186,7 +186,7 @@ def test_parallel_workers_give_the_serial_counts(tmp_path):
 
 
 def test_rounds_and_mixing_overrides():
-    from tasks.grasping.reproduce import _select_specs
+    from cgp_gpytorch_tasks.grasping.reproduce import _select_specs
 
     specs = _select_specs("quick", ["OMGP (M=4)", "NGGP", "CGP-Flow (M=3)"], None, None, "state", 7)
     by_name = {s.name: s for s in specs}
@@ -214,7 +214,7 @@ def test_rounds_and_mixing_overrides():
 def _record_bounds(monkeypatch) -> list:
     """The mini-batch bound each training of :func:`reproduce` runs under, in order."""
     import cgp_gpytorch as cg
-    import tasks.grasping.reproduce as rep
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
 
     seen = []
     train = rep.train_grasp_policy
@@ -238,7 +238,7 @@ def test_minibatch_bound_reaches_the_training(tmp_path, monkeypatch):
 
 
 def test_full_batch_rounds_reach_the_mini_batched_models_only():
-    from tasks.grasping.reproduce import _select_specs
+    from cgp_gpytorch_tasks.grasping.reproduce import _select_specs
 
     specs = {s.name: s for s in _select_specs("quick", None, None, None, full_batch_rounds=2)}
     assert specs["CGP-Flow (M=3)"].fit_kwargs["full_batch_rounds"] == 2
@@ -253,8 +253,8 @@ def test_full_batch_rounds_reach_the_mini_batched_models_only():
 
 
 def test_cli_carries_full_batch_rounds(tmp_path, monkeypatch):
-    import tasks.grasping.reproduce as rep
-    from tasks.cli import main
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
+    from cgp_gpytorch_tasks.cli import main
 
     seen = {}
     monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
@@ -282,7 +282,7 @@ def test_a_killed_study_resumes_to_the_uninterrupted_result(tmp_path, monkeypatc
     """Kill the study inside the flow's training: ``resume=True`` keeps the finished OMGP's run,
     continues the flow's from its checkpoint and reports what the uninterrupted study reports."""
     import cgp_gpytorch as cg
-    import tasks.grasping.reproduce as rep
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
 
     monkeypatch.setattr(rep, "CHECKPOINT_EVERY", 0.0)  # a checkpoint after every step
     kwargs = {"models": ["OMGP (M=3)", "CGP-Flow (M=2)"], "executions": 6, "progress": False,
@@ -316,8 +316,8 @@ def test_a_killed_study_resumes_to_the_uninterrupted_result(tmp_path, monkeypatc
 
 
 def test_cli_carries_resume_and_no_figures(tmp_path, monkeypatch):
-    import tasks.grasping.reproduce as rep
-    from tasks.cli import main
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
+    from cgp_gpytorch_tasks.cli import main
 
     seen = {}
     monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
@@ -332,8 +332,8 @@ def test_gate_rate_reaches_the_gated_models_and_needs_state_mixing(tmp_path, mon
     """``--gate-lr-ratio`` reaches grasping's OMGP-based rows (as a constructor argument, so a
     checkpoint of another rate is refused on resume) and is refused without ``--mixing state``,
     where there is no gate it could set."""
-    import tasks.grasping.reproduce as rep
-    from tasks.cli import main
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
+    from cgp_gpytorch_tasks.cli import main
 
     specs = rep._select_specs("tiny", None, None, None, mixing="state", gate_lr_ratio=10)
     gated = [s for s in specs if s.kind in ("OMGP", "CGP-Flow")]
@@ -353,8 +353,8 @@ def test_gate_rate_reaches_the_gated_models_and_needs_state_mixing(tmp_path, mon
 def test_gate_fit_iterations_reach_the_gated_models_from_the_command_line(tmp_path, monkeypatch):
     """``--gate-fit-iterations``: passed to the OMGP-based models with ``--mixing state``,
     refused without it and for object swiping (whose grid has no such option)."""
-    import tasks.grasping.reproduce as rep
-    from tasks.cli import main
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
+    from cgp_gpytorch_tasks.cli import main
 
     specs = rep._select_specs("tiny", None, None, None, mixing="state", gate_fit_iterations=100)
     assert {s.name: s.model_kwargs.get("gate_fit_iterations") for s in specs} == {
@@ -373,8 +373,8 @@ def test_gate_fit_iterations_reach_the_gated_models_from_the_command_line(tmp_pa
 
 
 def test_flow_modes_replace_the_cgp_flow_rows(tmp_path, monkeypatch):
-    from tasks.cli import main
-    from tasks.grasping.reproduce import _select_specs
+    from cgp_gpytorch_tasks.cli import main
+    from cgp_gpytorch_tasks.grasping.reproduce import _select_specs
 
     specs = _select_specs("paper", None, None, None, flow_modes=[4, 2])
     flows = [s for s in specs if s.kind == "CGP-Flow"]
@@ -389,7 +389,7 @@ def test_flow_modes_replace_the_cgp_flow_rows(tmp_path, monkeypatch):
     for bad in ([], [0], "3", [True]):
         with pytest.raises(ValueError, match="flow_modes"):
             _select_specs("paper", None, None, None, flow_modes=bad)
-    import tasks.grasping.reproduce as rep
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
 
     seen = {}
     monkeypatch.setattr(rep, "reproduce", lambda *a, **k: seen.update(k) or {})
@@ -399,7 +399,7 @@ def test_flow_modes_replace_the_cgp_flow_rows(tmp_path, monkeypatch):
 
 
 def test_flow_noise_std_reaches_the_flows_only():
-    from tasks.grasping.reproduce import _select_specs
+    from cgp_gpytorch_tasks.grasping.reproduce import _select_specs
 
     specs = _select_specs("paper", None, None, None, flow_noise_std=0.05)  # no preset's value
     assert {s.name: s.model_kwargs["noise_std"] for s in specs} == {
@@ -410,8 +410,8 @@ def test_flow_noise_std_reaches_the_flows_only():
 
 
 def test_trace_reaches_the_flow_models_only_and_is_checked():
-    from tasks.cli import build_parser
-    from tasks.grasping.reproduce import _select_specs
+    from cgp_gpytorch_tasks.cli import build_parser
+    from cgp_gpytorch_tasks.grasping.reproduce import _select_specs
 
     specs = _select_specs("paper", None, None, None, trace="hutchinson")
     assert {s.name: s.model_kwargs.get("trace") for s in specs} == {
@@ -424,8 +424,8 @@ def test_trace_reaches_the_flow_models_only_and_is_checked():
 
 
 def test_module_entry_point_is_the_cli_with_scaling_and_estimate(monkeypatch):
-    import tasks.cli as cli
-    import tasks.grasping.reproduce as rep
+    import cgp_gpytorch_tasks.cli as cli
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
 
     seen = {}
     monkeypatch.setattr(cli, "_reproduce", lambda args: seen.update(vars(args)) or 0)
@@ -436,8 +436,8 @@ def test_module_entry_point_is_the_cli_with_scaling_and_estimate(monkeypatch):
 
 
 def test_cli_estimate_prints_the_extrapolated_time(monkeypatch, capsys):
-    import tasks.grasping.reproduce as rep
-    from tasks.cli import main
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
+    from cgp_gpytorch_tasks.cli import main
 
     calls = []
 
@@ -456,8 +456,8 @@ def test_summary_pools_the_seeds_and_compares_every_model_with_the_reference():
     is the contingency test of the two pooled tables (scipy's, with Yates' correction)."""
     import scipy.stats
 
-    from tasks.evaluation import ModelSpec
-    from tasks.grasping.reproduce import FAILURE_KINDS, _summarise
+    from cgp_gpytorch_tasks.evaluation import ModelSpec
+    from cgp_gpytorch_tasks.grasping.reproduce import FAILURE_KINDS, _summarise
 
     def run(model, seed, successes, executions=400):
         return {"model": model, "seed": seed, "successes": successes, "executions": executions,
@@ -488,8 +488,8 @@ def test_temperature_reaches_the_evaluation_and_is_chosen_on_validation_states(t
     """``temperature``: a number executes every policy at it; ``"validation"`` picks, per
     training, the largest τ within one standard error of the best validation success (at states
     other than the test states); bad values are refused before any training."""
-    import tasks.grasping.reproduce as rep
-    from tasks.cli import main
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
+    from cgp_gpytorch_tasks.cli import main
 
     assert rep.pick_temperature({"1.0": 0.90, "0.5": 0.95, "0.3": 0.951}, 400) == 0.5
     assert rep.pick_temperature({"1.0": 0.90, "0.5": 0.80}, 400) == 1.0
@@ -527,8 +527,8 @@ def test_temperature_reaches_the_evaluation_and_is_chosen_on_validation_states(t
 def test_threads_reach_the_training_and_are_refused_when_bad(tmp_path, monkeypatch):
     """``threads``: each training runs on that many torch threads (recorded in its provenance),
     the caller's count is put back, and a bad count is refused before any training."""
-    import tasks.grasping.reproduce as rep
-    from tasks.cli import main
+    import cgp_gpytorch_tasks.grasping.reproduce as rep
+    from cgp_gpytorch_tasks.cli import main
 
     before = torch.get_num_threads()
     report = rep.reproduce("tiny", out=str(tmp_path), models=["OMGP (M=3)"], threads=2,

@@ -12,8 +12,8 @@ import scipy.stats
 import torch
 
 import cgp_gpytorch as cg
-from tasks.evaluation.parallel import run_jobs
-from tasks.object_swiping.study import (
+from cgp_gpytorch_tasks.evaluation.parallel import run_jobs
+from cgp_gpytorch_tasks.object_swiping.study import (
     PRESETS,
     build_cells,
     evaluate_policy,
@@ -21,7 +21,7 @@ from tasks.object_swiping.study import (
     reproduce,
     run_cell,
 )
-from tasks.object_swiping.summary import (
+from cgp_gpytorch_tasks.object_swiping.summary import (
     compare_with_nggp,
     format_comparisons,
     format_summary,
@@ -111,7 +111,7 @@ def test_tiny_study_writes_csv_json_and_figures(tiny_run):
 
 
 def test_parallel_and_ray_runners_give_the_serial_numbers(tiny_run):
-    from tasks.object_swiping import make_dataset
+    from cgp_gpytorch_tasks.object_swiping import make_dataset
 
     _, report = tiny_run
     cfg = PRESETS["tiny"]
@@ -247,7 +247,7 @@ def test_evaluate_policy_scores_a_perfect_policy():
     """A stand-in policy that samples the expert's action: scores near 5, deterministic by seed."""
     import torch
 
-    from tasks.object_swiping import Expert
+    from cgp_gpytorch_tasks.object_swiping import Expert
 
     class ExpertPolicy:
         dtype, device = torch.float64, torch.device("cpu")
@@ -271,7 +271,7 @@ class _FailingExpert:
         self.rate = rate
 
     def predict(self, x):
-        from tasks.object_swiping import Expert
+        from cgp_gpytorch_tasks.object_swiping import Expert
 
         rate = self.rate
 
@@ -327,7 +327,7 @@ def test_bad_arguments_raise_value_error_naming_them(kwargs, name, tmp_path):
 def test_cli_entry_point_passes_the_namespace_on(tmp_path):
     import argparse
 
-    from tasks.object_swiping.study import run_from_args
+    from cgp_gpytorch_tasks.object_swiping.study import run_from_args
 
     args = argparse.Namespace(preset="tiny", out=str(tmp_path), trainings=0, quiet=True)
     with pytest.raises(ValueError, match="trainings"):
@@ -339,7 +339,7 @@ def test_cli_entry_point_passes_the_namespace_on(tmp_path):
 def test_resume_runs_only_the_unfinished_trainings(tiny_run, tmp_path, monkeypatch):
     """A study cut after its first training: ``resume=True`` keeps that row, runs the rest and
     reports the uninterrupted study's numbers; other settings are refused."""
-    import tasks.object_swiping.study as study
+    import cgp_gpytorch_tasks.object_swiping.study as study
 
     full_out, report = tiny_run
     lines = (full_out / "cells.jsonl").read_text().splitlines()
@@ -359,7 +359,7 @@ def test_resume_runs_only_the_unfinished_trainings(tiny_run, tmp_path, monkeypat
 def test_resume_evaluates_again_a_training_whose_evaluation_failed(tiny_run, tmp_path, monkeypatch):
     """A row whose evaluation failed as a whole is not finished: ``resume=True`` evaluates that
     training again from its finished checkpoint (no optimiser step) and keeps the other rows."""
-    import tasks.object_swiping.study as study
+    import cgp_gpytorch_tasks.object_swiping.study as study
 
     full_out, report = tiny_run
     shutil.copytree(full_out / "checkpoints", tmp_path / "checkpoints")
@@ -383,7 +383,7 @@ def test_state_mixing_reaches_the_cgp_flows_only_and_is_a_training_setting(tiny_
     header of the constant (default) grid is the one written before the option existed."""
     from dataclasses import replace
 
-    from tasks.object_swiping.study import cell_spec
+    from cgp_gpytorch_tasks.object_swiping.study import cell_spec
 
     full_out, _ = tiny_run
     cfg = replace(PRESETS["tiny"], mixing="state", gate_lr_ratio=1.0)
@@ -406,7 +406,7 @@ def test_state_mixing_reaches_the_cgp_flows_only_and_is_a_training_setting(tiny_
 def test_resume_grows_the_grid(tiny_run, tmp_path, monkeypatch):
     """Trainings of a smaller grid are kept when the study grows (here: a second training per
     configuration); only the new ones run."""
-    import tasks.object_swiping.study as study
+    import cgp_gpytorch_tasks.object_swiping.study as study
 
     full_out, report = tiny_run
     (tmp_path / "cells.jsonl").write_text((full_out / "cells.jsonl").read_text())
@@ -425,7 +425,7 @@ def test_resume_continues_a_training_killed_mid_round(tiny_run, tmp_path, monkey
     """A kill inside a CGP-Flow's M-step: the resumed study continues that training from its
     checkpoint and reports the uninterrupted study's numbers (NFE counts included)."""
     import cgp_gpytorch as cg
-    import tasks.object_swiping.study as study
+    import cgp_gpytorch_tasks.object_swiping.study as study
 
     _, report = tiny_run
     monkeypatch.setattr(study, "CHECKPOINT_EVERY", 0.0)  # a checkpoint after every step
@@ -465,7 +465,7 @@ def test_report_summarises_the_finished_trainings_without_training(tiny_run, tmp
     """``train=False`` on a grid half done (its last row cut off mid-write, as by a kill or a
     running call): the finished trainings are summarised, nothing trains, cells.jsonl is only
     read; a resumed run drops the cut-off row and finishes the grid."""
-    import tasks.object_swiping.study as study
+    import cgp_gpytorch_tasks.object_swiping.study as study
 
     full_out, report = tiny_run
     lines = (full_out / "cells.jsonl").read_text().splitlines()
@@ -496,8 +496,8 @@ def test_report_summarises_the_finished_trainings_without_training(tiny_run, tmp
 
 
 def test_cli_carries_resume(tmp_path, monkeypatch):
-    import tasks.object_swiping.study as study
-    from tasks.cli import main
+    import cgp_gpytorch_tasks.object_swiping.study as study
+    from cgp_gpytorch_tasks.cli import main
 
     seen = {}
     monkeypatch.setattr(study, "reproduce", lambda *a, **k: seen.update(k) or {})
@@ -522,7 +522,7 @@ def test_the_committed_paper_grid_is_complete_and_its_report_reads_from_its_rows
     (50 configurations of ten), and ``--report`` gives, without training, every CGP-Flow against
     NGGP as computed from those rows: each side's mean score, Welch's test of the two sets of
     scores (scipy's), and the NFE ratio."""
-    import tasks.object_swiping.study as study
+    import cgp_gpytorch_tasks.object_swiping.study as study
 
     _, rows = read_cells(PAPER_GRID_RECORD)
     assert len(rows) == 500 and len({study._cell_id(r) for r in rows}) == 500
@@ -558,7 +558,7 @@ def test_the_committed_paper_grid_is_complete_and_its_report_reads_from_its_rows
 
 def test_solver_gaps_of_the_grid_read_every_trainings_checkpoint(tiny_run, tmp_path, capsys):
     """At the trainings' own tolerance the gap is exactly zero; a missing checkpoint is named."""
-    from tasks.object_swiping.solver_gap import grid_solver_gaps, main, read_solver_gaps
+    from cgp_gpytorch_tasks.object_swiping.solver_gap import grid_solver_gaps, main, read_solver_gaps
 
     out, report = tiny_run
     same = grid_solver_gaps(str(out), [1e-2], tol=1e-2, progress=False)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from tasks.object_swiping import INITIAL_POSITIONS_CM
-from tasks.object_swiping.condition import (
+from cgp_gpytorch_tasks.object_swiping import INITIAL_POSITIONS_CM
+from cgp_gpytorch_tasks.object_swiping.condition import (
     N_SUBSETS,
     RemainingObjectsCondition,
     remaining_mask,

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from tasks.object_swiping import load_dataset, make_dataset, save_dataset
-from tasks.object_swiping.dataset import dataset_settings
-from tasks.object_swiping.expert import expert_modes
+from cgp_gpytorch_tasks.object_swiping import load_dataset, make_dataset, save_dataset
+from cgp_gpytorch_tasks.object_swiping.dataset import dataset_settings
+from cgp_gpytorch_tasks.object_swiping.expert import expert_modes
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import tasks.object_swiping as osw
-from tasks.object_swiping import INITIAL_POSITIONS_CM, ObjectSwipingEnv
+import cgp_gpytorch_tasks.object_swiping as osw
+from cgp_gpytorch_tasks.object_swiping import INITIAL_POSITIONS_CM, ObjectSwipingEnv
 
 P0 = np.array(INITIAL_POSITIONS_CM)
 
@@ -145,7 +145,7 @@ def test_render_rgb_array():
 def test_batched_random_score_equals_the_environment_driven_one():
     """The benchmark's batched random-action score = the Gymnasium environment's episodes fed
     the same actions."""
-    from tasks.object_swiping.benchmark import random_action_score
+    from cgp_gpytorch_tasks.object_swiping.benchmark import random_action_score
 
     episodes = 6
     mean, se = random_action_score(episodes, seed=3)

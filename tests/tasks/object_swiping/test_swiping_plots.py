@@ -9,8 +9,8 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib import patches  # noqa: E402
 
-from tasks.object_swiping import INITIAL_POSITIONS_CM, Expert  # noqa: E402
-from tasks.object_swiping.plots import plot_actions  # noqa: E402
+from cgp_gpytorch_tasks.object_swiping import INITIAL_POSITIONS_CM, Expert  # noqa: E402
+from cgp_gpytorch_tasks.object_swiping.plots import plot_actions  # noqa: E402
 
 
 def _four_left():

@@ -4,8 +4,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from tasks.object_swiping import simulate as S
-from tasks.object_swiping.simulate import (
+from cgp_gpytorch_tasks.object_swiping import simulate as S
+from cgp_gpytorch_tasks.object_swiping.simulate import (
     INITIAL_POSITIONS_CM,
     load_model,
     minimum_jerk,
