@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import cgp_gpytorch as cg
-from tasks import tuning
+from cgp_gpytorch_tasks import tuning
 from cgp_gpytorch_tasks.tuning import RAY_HINT, load_space, sample_configs, trial_seed, tune
 
 SPACE = {"model": {"num_modes": [1, 2], "num_inducing": 8, "hidden_dims": [[8], [8, 8]],
