@@ -8,9 +8,9 @@ Candidate grasps (the paper's "grasping points given the chair's rotation")
 Leg ``k`` (k = 0..3) stands at the azimuth ``alpha_k = chair_rot + 45 + 90 k``.  Its grasp is
 
 * position: on the leg's radial line at ``GRASP_HEIGHT_CM`` = 3 cm above the table, at the radius
-  of the leg axis there (4.61 cm) plus ``GRASP_RADIAL_OFFSET_CM`` = 0.1 cm, the middle of the
-  simulator's radial tolerance around the leg axis (-0.35 cm: the fingers hit the seat; +0.6 cm:
-  the pads hold only the leg's outer edge and the chair twists out of the grasp);
+  of the leg axis there (4.61 cm) plus ``GRASP_RADIAL_OFFSET_CM`` = 0.1 cm, inside the
+  simulator's radial tolerance around the leg axis (too far in, the fingers hit the seat; too far
+  out, the pads hold only the leg's outer edge and the chair twists out of the grasp);
 * yaw: the closing axis tangential, ``alpha_k + 90`` deg, taken modulo 180 into [-90, 90).
 
 A candidate is **removed** when
@@ -48,13 +48,12 @@ The rules are conservative with respect to the simulator:
   meets the obstacle only within +-16.2 deg of a leg's azimuth (asin(3.9 / 14)); the 10 cm rule
   removes the leg within +-26.4 deg, i.e. with 2.3 cm of tangential clearance to spare, so a
   remaining candidate never touches the obstacle (tested);
-* wrist: the simulator accepts yaw errors up to about +-15 deg (the pads land on the square leg's
-  edges and the light chair twists into line), so a leg whose tangential yaw is up to ~15 deg
-  beyond the wrist limit can still be lifted with the yaw at the limit.  The expert never does
-  this; physically graspable legs are therefore more often 3 or 4 than the expert's modes:
-  over 500 random states 1/2/3/4 legs lifted in 2.0/10.4/30.2/57.4 % of the states (noise-free
-  candidates, yaw clipped into the wrist range; ``python -m cgp_gpytorch_tasks.grasping.benchmark
-  --physical 500``).
+* wrist: the simulator accepts a yaw error (the pads land on the square leg's edges and the light
+  chair twists into line), so a leg whose tangential yaw lies a little beyond the wrist limit can
+  still be lifted with the yaw at the limit.  The expert never does this; physically graspable
+  legs are therefore more often 3 or 4 than the expert's modes (``python -m
+  cgp_gpytorch_tasks.grasping.benchmark --physical 500`` counts them; the measured tolerances
+  and counts are in ``docs/results/grasping.md``).
 """
 
 from __future__ import annotations

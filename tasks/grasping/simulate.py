@@ -28,17 +28,17 @@ One grasp, in order (the first failure ends it; ``reason`` says which):
 ``leg`` is the index (0..3, leg ``k`` at azimuth ``chair_rot + 45 + 90 k``) of the leg between
 the pads after closing, or -1.
 
-Tolerances this gives around the expert's grasp (measured, leg 0 at chair_rot = 10): tangential
-+-0.9 cm (then a finger lands on the leg), radial -0.35 / +0.6 cm around the leg axis (inwards the
-fingers hit the seat; outwards the pads hold only the leg's edge and the chair twists out), grasp
-height 1.6-9 cm (lower: fingertips in the table; higher: the pads reach past the leg's outer part
-or above it), yaw about +-15 deg (the light chair twists into the pads; beyond, a finger hits the
-seat or the leg).
+Around the expert's grasp these rules give a tolerance in each coordinate: tangentially a finger
+lands on the leg beyond it; radially the fingers hit the seat (inwards) or the pads hold only the
+leg's edge and the chair twists out (outwards); in height the fingertips meet the table (lower)
+or the pads reach past the leg's outer part or above it (higher); in yaw the light chair twists
+into the pads until a finger hits the seat or the leg (the measured tolerances are in
+``docs/results/grasping.md``).
 
 Everything is deterministic (MuJoCo on one thread; a fresh ``MjData`` state per grasp), so the
 same (state, action) always gives the same result.  :func:`evaluate_grasps` is a plain loop over
-:func:`simulate_grasp`: about 30 ms of CPU per grasp that reaches the lift (850 physics steps),
-1-5 ms for one that fails on the approach.
+:func:`simulate_grasp`; a grasp that reaches the lift takes 850 physics steps, one that fails on
+the approach none.
 """
 
 from __future__ import annotations
