@@ -27,9 +27,9 @@ def negligible(dtype: torch.dtype) -> float:
     """The cube root of the smallest normal number of ``dtype`` (≈ 6e-103 for float64,
     2e-13 for float32): values below it are set to zero where three of them meet in a product.
 
-    x86 CPUs compute with subnormal numbers through a microcode assist that is ~100× slower;
-    after EM, a few per cent of the responsibilities sit at 1e-320, and the M-step's products
-    K_pn r_n K_qn ran 2.3× slower for it."""
+    x86 CPUs compute with subnormal numbers through a slow microcode assist, and after EM some
+    responsibilities sit at subnormal values such as 1e-320, where the M-step's products
+    K_pn r_n K_qn would meet them (measured in ``docs/results/benchmarks.md``)."""
     return math.exp(math.log(torch.finfo(dtype).tiny) / 3.0)
 
 

@@ -12,10 +12,8 @@ error contributed. :func:`flow_displacement` measures how far the accurate solve
 standardised actions to their latents: the more of the actions' structure the base leaves to
 the flow, the farther, and the more steps its solves need.
 
-On the object-swiping grid (``docs/results/object_swiping.md``) the gap stayed ≤ 0.15 nats per
-pair in all 100 trainings at tol 1e-3 and exceeded 1 nat in 22 of 100 at tol 1e-2, where the
-scores fell with it; NGGP's flow (one Gaussian base) moved the actions 1.5–3× as far as the
-CGP-Flows' at tol 1e-3.
+The gaps and displacements measured on the object-swiping grid are in
+``docs/results/object_swiping.md``.
 """
 
 from __future__ import annotations

@@ -99,8 +99,8 @@ class OMGPBase(Module):
         if method == "sequential" and m > 1:
             # Grow the assignment at a higher "temperature" (smoother kernel, noise at least
             # INIT_NOISE_STD): branches then extend by their trend and points near a crossing stay
-            # soft instead of locking in a bounce. Measured on crossing lines (10 seeds): with the
-            # model's own σ = 0.05 half the seeds bounced; with this, all were > 93 % right.
+            # soft instead of locking in a bounce (measured on crossing lines:
+            # docs/results/benchmarks.md).
             kernel = smoothed_kernel(self.gp.covar_module, INIT_LENGTHSCALE_FACTOR)
             noise = self.likelihood.noise.clamp_min(INIT_NOISE_STD**2)
             kt = om.kernel_terms(kernel, strategy.inducing_points, x, strategy.jitter)

@@ -168,7 +168,7 @@ class PolicyModel(GP):
         distribution's solves."""
         x = self._check_x(x)
         was_training = self.training
-        if was_training:  # a module-tree walk costs ~1 ms: skip it when already in eval mode
+        if was_training:  # skip the module-tree walk when already in eval mode
             self.eval()
         try:
             with torch.no_grad():

@@ -50,10 +50,8 @@ class SparseOMGP(OMGPAssignments, PolicyModel, ApproximateGP):
         CGP-Flow the base's rate is itself ``base_lr_ratio`` of the flow's).
     :param gate_fit_iterations: with ``mixing="state"``, L-BFGS iterations that fit the whole
         gate to the final q(Z) after training (:meth:`fit_gate`; default 0, none). The M-step's
-        slow gate stays short of the final responsibilities: on the grasping task 100
-        iterations (≈ 1.5 s at N = 2000) took the gated OMGP M = 4 from 89.2 % to 95.4 % success
-        and cut the gated CGP-Flow M = 3's mode errors from 29 to 20 (1200 executions each;
-        ``docs/results/grasping.md``).
+        slow gate stays short of the final responsibilities; what the fit does on the grasping
+        task is in ``docs/results/grasping.md``.
     :param init: q(Z) initialisation: ``"sequential"`` (deterministic, default), ``"uniform"``,
         ``"random"`` (seeded by ``seed``).
     :param jitter: Cholesky jitter for K_uu (default by dtype).

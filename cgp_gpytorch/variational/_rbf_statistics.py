@@ -45,8 +45,8 @@ Points a component does not own are skipped. After a few EM rounds most responsi
 :math:`\mathbf K` add exact zeros to S and c. So each component's statistics are taken over its
 own points only, gathered to ``[M, N_max, ·]`` (N_max the largest count; the shorter rows are
 padded with zero-weight points); the result is the same sum without its zero terms (up to
-the order of summation), and the M-step's passes over the big block shrink by N / N_max (one
-full-batch M-step of the OMGP benchmark after two EM rounds: 1.75× faster). Not done when the
+the order of summation), and the M-step's passes over the big block shrink by N / N_max. Not
+done when the
 weights need a gradient (∂S/∂w_n is not zero where w_n is), nor inside
 ``cg.settings.skip_unowned_points(False)``.
 """
@@ -93,7 +93,7 @@ def _owned_points(weights: torch.Tensor) -> torch.Tensor | None:
     n_max = int(owned.sum(-1).max())
     if n_max > _COMPACT_BELOW * weights.shape[-1]:
         return None
-    # a stable sort keeps each part in data order (≈ 0.3 ms for [3, 2000] here, every M-step)
+    # a stable sort keeps each part in data order
     return torch.argsort(owned.to(torch.int8), dim=-1, descending=True, stable=True)[:, :max(n_max, 1)]
 
 
@@ -126,8 +126,8 @@ class _RBFWeightedStatistics(torch.autograd.Function):
         # Ã diag(w) [Ã; Yᵀ]ᵀ = [S̃ | c̃], and one product the backward's ∂J/∂Ã
         a_aug = torch.empty(m, p + d, n, dtype=z.dtype, device=z.device)
         a_aug[:, p:].copy_(y.mT)
-        # Ã = L⁻¹ K as a product with the [P, P] inverse: a GEMM is ≈ 2x faster than the
-        # triangular solve on [P, N] here and as accurate for these tests' ill-conditioned K_uu
+        # Ã = L⁻¹ K as a product with the [P, P] inverse: a GEMM is faster than the triangular
+        # solve on [P, N] and as accurate for the tests' ill-conditioned K_uu
         chol_inv = torch.linalg.solve_triangular(
             chol, torch.eye(p, dtype=z.dtype, device=z.device).expand_as(chol), upper=False)
         torch.matmul(chol_inv, k, out=a_aug[:, :p])

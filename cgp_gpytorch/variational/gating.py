@@ -34,18 +34,16 @@ class StateGating(nn.Module):
     :param fit_iterations: L-BFGS iterations with which the model fits the whole gate to the
         final q(Z) once training has ended (default 0: none). The M-step moves the gate only as
         far as its few hundred Adam steps per round take it, and the slow rate that keeps EM
-        mobile (below) leaves it short of what the final responsibilities say: on the grasping
-        task a trained CGP-Flow's gate still gave its least-used mode 6-13 % at the one-leg
-        states, where the responsibilities gave it at most 0.2 %. After training no E-step
-        follows that a sharp gate could lock, so the fit is safe there. Few iterations act as
+        mobile (below) leaves it short of what the final responsibilities say (a trained gate
+        can give a mode a visible weight where the responsibilities give it almost none). After
+        training no E-step follows that a sharp gate could lock, so the fit is safe there. Few iterations act as
         a regulariser: a gate this flexible keeps raising its fit by learning which of several
         valid modes each demonstration took.
 
     The last layer starts at zero, so :math:`\\Pi(\\mathbf x) = 1/M` everywhere until the E-step
     has seen the responsibilities. Why the slower rate: a gate fitted at the base's rate follows
     the current q(Z) so closely that it becomes as sharp as q(Z) and the E-step can no longer move
-    a point to another component (ball-shooting OMGP, M = 3, two seeds: 37 % success at ratio 1
-    against 92–95 % at 0.1 and 82–83 % for the constant Π).
+    a point to another component (measured in ``docs/results/benchmarks.md``).
     """
 
     def __init__(self, num_inputs: int, num_modes: int, hidden_dims: Sequence[int] = (32, 32),

@@ -42,10 +42,9 @@ def kmeans_1d(values: torch.Tensor, k: int) -> torch.Tensor:
         D_c(j) = \min_{i \le j} D_{c-1}(i - 1) + S(i, j), \qquad D_1(j) = S(1, j),
 
     in :math:`O(k n^2)` (n is one window of the initialisation, a few dozen points). Unlike
-    Lloyd's algorithm started at the quantiles, which puts two centres in a large group and one
-    across two small ones (measured on four branches of 10-15 points each: two branches merged
-    in the first window on 4 of 6 seeds), separated groups each get a cluster whatever their
-    sizes. Labels are numbered from the lowest values up; with fewer than ``k`` points the last
+    Lloyd's algorithm started at the quantiles, which can put two centres in a large group and
+    one across two small ones (``docs/results/benchmarks.md``), separated groups each get a
+    cluster whatever their sizes. Labels are numbered from the lowest values up; with fewer than ``k`` points the last
     labels stay unused.
     """
     n = values.shape[0]

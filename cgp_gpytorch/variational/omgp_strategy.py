@@ -325,8 +325,8 @@ class OMGPVariationalStrategy(_VariationalStrategy):
         :math:`b_m \leftarrow b_m + \log\bar r_m - \log\overline{\Pi_m(\mathbf x)}` (a fresh gate
         then reaches the constant update's Π in one step), and the result is kept only if it
         raises :math:`\sum_{nm} r_{nm}\log\Pi_m(\mathbf x_n)`, so the E-step stays monotone.
-        Without this the weights could follow q(Z) only once per M-step, and EM settled where a
-        uniform Π leads it (ball-shooting OMGP: 37 % success against the constant Π's 82 %).
+        Without this the weights could follow q(Z) only once per M-step, and EM would settle
+        where a uniform Π leads it.
         """
         if not self.learn_mixing_weights:
             return

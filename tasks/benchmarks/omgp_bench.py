@@ -7,12 +7,12 @@ D = 4, Dx = 1, float64, one torch thread. Each fit is followed by its full colla
 point and its held-out log density (1000 fresh points), so that full-batch and mini-batch
 M-steps are compared on what they reach as well as on time.
 
-Where the full-batch step's time goes (measured): two ``[M, P, N] x [M, N, P + D]`` float64
-products, one forward and one backward (≈ 0.6 ms each here at ≈ 55 GFLOP/s), a handful of
-elementwise passes over the 2.4 MB kernel block, the ``[P, P]`` algebra and the optimiser. At
-5000 steps the products alone are ≈ 6 s. Points a component does not own (zero
-responsibility) are skipped in those passes (``cg.settings.skip_unowned_points``);
-``--compare-skipping`` also times full-batch fits without that, alternating in one run.
+A full-batch step's time goes to two ``[M, P, N] x [M, N, P + D]`` float64 products (one
+forward and one backward), a handful of elementwise passes over the 2.4 MB kernel block, the
+``[P, P]`` algebra and the optimiser (measured: ``docs/results/benchmarks.md``). Points a
+component does not own (zero responsibility) are skipped in those passes
+(``cg.settings.skip_unowned_points``); ``--compare-skipping`` also times full-batch fits without
+that, alternating in one run.
 """
 
 from __future__ import annotations

@@ -23,8 +23,8 @@ nothing but (x, y) is lost between steps: the observation is the whole state of 
 
 **Sleeping.**  By default (``sleep=True``) MuJoCo's island sleeping is enabled: a body that has
 been at rest for a few steps stops being simulated until an awake body touches it.  The objects
-waiting on the table and the parked ones then cost almost nothing, which makes a step 4-7x
-cheaper; the pusher is actuated and never sleeps, and an object it (or a pushed object) touches
+waiting on the table and the parked ones then cost almost nothing (what a step saves:
+``docs/results/benchmarks.md``); the pusher is actuated and never sleeps, and an object it (or a pushed object) touches
 wakes up.  Against ``sleep=False`` (every body simulated at every step) the outcomes agree (the
 tests compare the fallen masks and the positions on a set of random and expert actions).
 
@@ -389,7 +389,7 @@ def simulate_swipes(
     :param block_size: at most this many swipes are simulated at once (bounds memory: each swipe
         stores 720 states of 70 doubles).
     :param sleep: let bodies at rest sleep (MuJoCo's island sleeping; see the module docstring):
-        4-7x faster, same outcomes; ``False`` simulates every body at every step.
+        the same outcomes at a lower cost; ``False`` simulates every body at every step.
     :returns: :class:`SwipeBatch`.
     """
     p = _as_positions(positions)
