@@ -67,3 +67,96 @@ autodoc_default_options = {"show-inheritance": True}
 html_theme = "furo"
 html_title = f"cgp_gpytorch {release}"
 html_static_path: list[str] = []
+
+# Every cross-reference must resolve (nitpicky), but names outside this project stay plain text:
+# the build reads no other project's inventory (it needs no network), and the private modules and
+# classes that some signatures and base classes show have no page.
+nitpicky = True
+_EXTERNAL = ("torch", "gpytorch", "pyro", "numpy", "np", "scipy", "arviz", "az", "mujoco",
+             "gymnasium", "minari", "ray", "matplotlib", "tqdm", "collections", "typing",
+             "pathlib", "os", "time", "dataclasses", "abc", "enum", "json", "nn")
+nitpick_ignore_regex = [
+    ("py:.*", rf"({'|'.join(_EXTERNAL)})(\..+)?"),
+    ("py:.*", r"(.+\.)?_[A-Za-z]\w*(\..+)?"),  # a private module, class or member
+    ("py:class", r"Tensor|Module|MultivariateNormal|Distribution|Path|Callable|Sequence|Iterator"),
+]
+
+
+def _imported(path: str):
+    """The object a dotted ``path`` names (a module, then attributes), or None."""
+    import importlib
+
+    parts = path.split(".")
+    for split in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:split]))
+        except ImportError:
+            continue
+        try:
+            for attribute in parts[split:]:
+                obj = getattr(obj, attribute)
+        except AttributeError:
+            return None
+        return obj
+    return None
+
+
+def _documented_names(env) -> dict:
+    """``id(object) -> documented name`` over every Python object the site documents."""
+    cache = getattr(env, "_cgp_documented", None)
+    if cache is None:
+        cache = {}
+        for name in env.get_domain("py").objects:
+            obj = _imported(name)
+            if obj is not None:
+                cache.setdefault(id(obj), name)
+        env._cgp_documented = cache
+    return cache
+
+
+def _resolve_alias(app, env, node, contnode):
+    """Resolve a reference to an object by another of its names.
+
+    The docstrings name an object where it is defined (``cgp_gpytorch.training.History``) or
+    where it is exported (``cgp_gpytorch.History``), and the site documents it once; an object
+    or a module without an entry of its own links to its nearest documented parent."""
+    from sphinx.util.nodes import make_refnode
+
+    if node.get("refdomain") != "py":
+        return None
+    domain = env.get_domain("py")
+    target = node["reftarget"].lstrip("~.")
+    candidates = [target]
+    if node.get("py:module"):
+        if node.get("py:class"):
+            candidates.append(f"{node['py:module']}.{node['py:class']}.{target}")
+        candidates.append(f"{node['py:module']}.{target}")
+    documented = [] if node["reftype"] == "mod" else [
+        name for name in (_documented_names(env).get(id(obj)) for obj in map(_imported, candidates)
+                          if obj is not None) if name is not None]
+    if not documented and node["reftype"] != "mod":
+        # a short name (``Standardizer``, ``Likelihood.method``): the one documented object
+        # whose name ends with it, if exactly one does
+        documented = [name for name in domain.objects if name.endswith("." + target)]
+        documented = documented if len(documented) == 1 else []
+    if documented:
+        entry = domain.objects[documented[0]]
+        return make_refnode(app.builder, node["refdoc"], entry.docname, entry.node_id, contnode,
+                            documented[0])
+    # an object or module of this package without an entry of its own: its nearest documented
+    # parent (a constant of a module, a submodule of a package)
+    for candidate in candidates:
+        if not candidate.startswith("cgp_gpytorch") or _imported(candidate) is None:
+            continue
+        parts = candidate.split(".")
+        for end in range(len(parts) - (node["reftype"] != "mod"), 0, -1):
+            parent = ".".join(parts[:end])
+            entry = domain.objects.get(parent) or domain.modules.get(parent)
+            if entry is not None:
+                return make_refnode(app.builder, node["refdoc"], entry.docname, entry.node_id,
+                                    contnode, candidate)
+    return None
+
+
+def setup(app):
+    app.connect("missing-reference", _resolve_alias)

@@ -33,7 +33,8 @@ class FlowMixture(TransformedDistribution):
         :class:`~cgp_gpytorch.distributions.GaussianMixture`.
     :param flow: a :class:`~cgp_gpytorch.flows.ConditionalODEFlow`.
     :param context: the flow's condition :math:`h(\mathbf x)` per state, ``[n, H]``.
-    :param shift: ``[D]``; :param scale: ``[D]`` — the output standardisation.
+    :param shift: ``[D]``, the output standardisation's shift.
+    :param scale: ``[D]``, its scale.
     :param rtol: optional solver tolerance override for this distribution's solves.
     :param atol: optional solver tolerance override.
     """

@@ -195,6 +195,7 @@ class PolicyModel(GP):
         return {k: v.detach().clone() for k, v in self.state_dict().items()}
 
     def restore(self, state: dict[str, torch.Tensor]) -> None:
+        """Load a state taken by :meth:`snapshot` and drop the caches that depend on it."""
         self.load_state_dict(state)
         self._after_state_change()
 

@@ -35,15 +35,19 @@ class NGGP(ExactCoreAccess, PolicyModel):
     ``ExactGP``, ``model(x)`` is the latent GP's prior in training mode and its posterior in
     evaluation mode.
 
-    :param train_x: states ``[N, Dx]``; :param train_y: actions ``[N, D]``.
-    :param lengthscale: initial lengthscale (paper: θ = 0.5); :param outputscale: initial signal variance.
+    :param train_x: states ``[N, Dx]``.
+    :param train_y: actions ``[N, D]``.
+    :param lengthscale: initial lengthscale (paper: θ = 0.5).
+    :param outputscale: initial signal variance.
     :param noise_std: initial noise σ of the latents (standardised units).
     :param condition: the condition extractor h (default identity; see ``FlowHead``).
-    :param hidden_dims, activation: the dynamics net (default 3 × 64, SiLU,
+    :param hidden_dims: the dynamics net's hidden widths (default 3 × 64,
         :data:`cgp_gpytorch.presets.USER_FLOW`; paper: 3 × 256, :meth:`paper`).
-    :param rtol, atol, max_num_steps: the ODE solver's (dopri5; default 1e-4, paper: 1e-5);
-        ``method`` must be ``"dopri5"`` and ``step_size`` None (see
-        :class:`~cgp_gpytorch.flows.ConditionalODEFlow`).
+    :param activation: the dynamics net's activation (default SiLU).
+    :param rtol: the ODE solver's relative tolerance (dopri5; default 1e-4, paper: 1e-5).
+    :param atol: its absolute tolerance (default 1e-4, paper: 1e-5).
+    :param max_num_steps: its step limit (default 10 000). ``method`` must be ``"dopri5"`` and ``step_size`` None
+        (see :class:`~cgp_gpytorch.flows.ConditionalODEFlow`).
     :param trace: ``"auto"`` (exact for D ≤ 4), ``"exact"`` or ``"hutchinson"``.
     :param adjoint: must be False (the flow backpropagates through the solver).
     :param rnode: RNODE regularisation weight λ (float) or an ``RNODE``; ``None`` for none.

@@ -109,7 +109,10 @@ def resumable_state(path, model, opts: dict, *, trusted: bool = False) -> dict |
 
 def is_finished(state: dict, training_procedure: str) -> bool:
     """Whether a checkpoint's ``"training"`` entry is of a run with no steps left (resuming it
-    trains nothing). :param training_procedure: the model class's, ``"em"`` or ``"mle"``."""
+    trains nothing).
+
+    :param training_procedure: the model class's, ``"em"`` or ``"mle"``.
+    """
     schedule = state["schedule"]
     if training_procedure == "em":
         periods = schedule["rounds"]

@@ -358,7 +358,8 @@ class OMGPVariationalStrategy(_VariationalStrategy):
         log-prior of the assignments over the rows R (all N by default): the part of
         :math:`-\mathrm{KL}(q(Z)\,\|\,p(Z))` that Π moves. Differentiable in the gate.
 
-        :param x: the standardised training inputs ``[N, Dx]``. :param rows: indices into them.
+        :param x: the standardised training inputs ``[N, Dx]``.
+        :param rows: indices into them.
         """
         r = self.responsibilities
         if rows is not None:
