@@ -52,6 +52,7 @@ _copy_notebooks()
 
 nb_execution_mode = "off"  # the notebooks as saved; the tests execute them
 nb_merge_streams = True
+nb_output_stderr = "remove"  # the saved warnings and progress bars of the kernel, not content
 myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence", "deflist"]
 myst_heading_anchors = 3
 

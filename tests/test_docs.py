@@ -27,9 +27,9 @@ def site(tmp_path_factory):
 
 
 def test_the_site_builds_with_its_key_pages(site):
-    for page in ["index", "getting_started", "cli", "api/index", "api/models", "api/training",
+    for page in ["index", "getting_started", "guide", "cli", "api/index", "api/models", "api/training",
                  "api/flows", "api/dp", "api/policy", "reliability", "tuning",
-                 "results/grasping", "results/object_swiping", "tutorials/index"]:
+                 "results/ball_shooting", "results/grasping", "results/object_swiping", "tutorials/index"]:
         assert (site / f"{page}.html").is_file(), page
 
 
