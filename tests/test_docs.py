@@ -40,11 +40,18 @@ def test_every_notebook_is_a_tutorial_page(site):
 
 
 def test_the_api_pages_hold_the_docstrings(site):
+    import inspect
+
     import cgp_gpytorch as cg
 
     models = (site / "api" / "models.html").read_text()
-    assert 'id="cgp_gpytorch.CGPFlow"' in models and 'id="cgp_gpytorch.SparseOMGP"' in models
+    for name in ["CGPFlow", "NGGP", "SparseOMGP", "ExactGPPolicy", "PolicyModel"]:
+        assert f'id="cgp_gpytorch.{name}"' in models, name
+    # the contract's methods are listed on every model class
+    assert 'id="cgp_gpytorch.CGPFlow.predict"' in models
+    assert 'id="cgp_gpytorch.CGPFlow.as_policy"' in models
     training = (site / "api" / "training.html").read_text()
     assert 'id="cgp_gpytorch.fit"' in training
-    first_line = cg.fit.__doc__.strip().splitlines()[0].split("``")[0]
-    assert first_line.strip() in training
+    missing = [name for name in inspect.signature(cg.fit).parameters
+               if f'<span class="pre">{name}</span>' not in training]
+    assert not missing, f"cg.fit's signature on the page lacks {missing}"
