@@ -168,7 +168,7 @@ class PolicyModel(GP):
         distribution's solves."""
         x = self._check_x(x)
         was_training = self.training
-        if was_training:  # a module-tree walk costs ~1 ms: skip it when already in eval mode
+        if was_training:  # skip the module-tree walk when already in eval mode
             self.eval()
         try:
             with torch.no_grad():
@@ -195,6 +195,7 @@ class PolicyModel(GP):
         return {k: v.detach().clone() for k, v in self.state_dict().items()}
 
     def restore(self, state: dict[str, torch.Tensor]) -> None:
+        """Load a state taken by :meth:`snapshot` and drop the caches that depend on it."""
         self.load_state_dict(state)
         self._after_state_change()
 
