@@ -9,10 +9,11 @@ The paper's values (arXiv 2502.01913, section 5.1.3) live here and nowhere else:
 * :data:`PAPER_FLOW`: the cCNF of the flow models, 3 × 256 SiLU, dopri5 at rtol = atol = 1e-5.
 
 Each model class's ``fit_defaults`` is its paper schedule; ``cg.fit(model, schedule="paper")``
-runs it exactly (no convergence stopping, no time limit). ``cg.fit(model)`` runs the model's
-entry of :data:`USER_SCHEDULES` instead: a larger maximum budget of shorter rounds (or decay
-periods) at a higher learning rate, which stops once the objective has stopped improving (a
-relative tolerance ``tol`` with ``patience``, see :func:`cgp_gpytorch.fit`). A model class
+runs it exactly (no convergence stopping, no time limit), with Adam. ``cg.fit(model)`` runs the
+model's entry of :data:`USER_SCHEDULES` instead: a larger maximum budget of shorter rounds (or
+decay periods) at a higher learning rate, which stops once the objective has stopped improving (a
+relative tolerance ``tol`` with ``patience``, see :func:`cgp_gpytorch.fit`); the entries of the
+models without a flow (``SparseOMGP``, ``ExactGPPolicy``) name ``optimizer="lbfgs"``. A model class
 without an entry there (the Dirichlet-process OMGP) runs its ``fit_defaults`` under either name.
 
 :data:`PAPER_FLOW` is what ``CGPFlow.paper(...)`` and ``NGGP.paper(...)`` build with; the
@@ -52,16 +53,19 @@ USER_FLOW: dict[str, Any] = {"hidden_dims": (64, 64, 64), "activation": "silu",
 
 #: ``cg.fit``'s default schedule per model class (looked up along the class's MRO).
 #: ``tol``/``patience`` stop a run whose objective improved by less than ``tol`` (relative)
-#: over ``patience`` consecutive rounds (EM) or decay periods (MLE).
+#: over ``patience`` consecutive rounds (EM) or decay periods (MLE). ``optimizer="lbfgs"``
+#: (``SparseOMGP``, ``ExactGPPolicy``): each round (period) is one L-BFGS run of at most
+#: ``m_steps`` (``decay_every``) iterations; ``lr``/``lr_decay`` are then the Adam options of a
+#: fit that takes Adam (see :func:`cgp_gpytorch.fit`'s ``optimizer``).
 USER_SCHEDULES: dict[str, dict[str, Any]] = {
-    "SparseOMGP": {"rounds": 30, "m_steps": 100, "lr": 1e-2, "lr_decay": 0.95,
+    "SparseOMGP": {"optimizer": "lbfgs", "rounds": 30, "m_steps": 100, "lr": 1e-2, "lr_decay": 0.95,
                    "e_step_max_iters": 100, "e_step_tol": 1e-6, "tol": 1e-3, "patience": 2},
     "CGPFlow": {"rounds": 30, "m_steps": 50, "lr": 5e-3, "lr_decay": 0.95,
                 "e_step_max_iters": 100, "e_step_tol": 1e-6, "tol": 1e-3, "patience": 3},
     "NGGP": {"steps": 2000, "lr": 5e-3, "lr_decay": 0.9, "decay_every": 100, "tol": 1e-3,
              "patience": 3},
-    "ExactGPPolicy": {"steps": 500, "lr": 0.05, "lr_decay": 1.0, "decay_every": 25,
-                      "tol": 1e-4, "patience": 2},
+    "ExactGPPolicy": {"optimizer": "lbfgs", "steps": 500, "lr": 0.05, "lr_decay": 1.0,
+                      "decay_every": 25, "tol": 1e-4, "patience": 2},
 }
 
 #: The names ``cg.fit(schedule=...)`` accepts.
@@ -71,7 +75,8 @@ SCHEDULES = ("default", "paper")
 def schedule_for(model, name: str = "default") -> dict[str, Any]:
     """The options of schedule ``name`` (``"default"`` or ``"paper"``) for ``model``: a new dict
     of ``fit``'s schedule options (``rounds``/``m_steps`` or ``steps``/``decay_every``, ``lr``,
-    ``lr_decay``, the E-step's, and ``tol``/``patience``; ``tol`` is ``None`` in the paper's).
+    ``lr_decay``, the E-step's, and ``tol``/``patience``; ``tol`` is ``None`` in the paper's;
+    ``optimizer`` where the schedule names one, else Adam's).
 
     :raises ValueError: for another ``name``.
     """

@@ -120,7 +120,7 @@ def test_not_psd_during_fit_is_retried_with_more_jitter(data, monkeypatch):
 
     monkeypatch.setattr(model, "objective", flaky)
     jitter = model.base.strategy.jitter
-    history = cg.fit(model, rounds=1, m_steps=5, progress=False)
+    history = cg.fit(model, rounds=1, m_steps=5, optimizer="adam", progress=False)
     assert len(history.objective) == 5
     assert model.base.strategy.jitter == pytest.approx(10 * jitter)
 

@@ -11,7 +11,7 @@ __all__ = ["History"]
 class History:
     """Per-step and per-round records of a training run.
 
-    :ivar objective: the training objective after every optimiser step (the M-step bound for EM
+    :ivar objective: the training objective at every optimiser step (the M-step bound for EM
         models, the log marginal likelihood for MLE models), standardised units.
     :ivar e_step_bounds: for EM models, the bound after each E-step sweep, one list per round.
     :ivar round_seconds: wall time of each round (EM) or of each decay period (MLE).
@@ -34,6 +34,9 @@ class History:
         state after the first E-step, before any M-step (``best_round == -1`` when it was kept).
     :ivar validation_rows: with ``validation=fraction``, the held-out rows (indices into the data
         the model held before ``fit`` re-built it on the others).
+    :ivar optimizer: the run's optimiser, ``"adam"`` or ``"lbfgs"`` (see ``fit``'s ``optimizer``;
+        ``None`` for a Pyro SVI run). With ``"lbfgs"``, ``objective`` holds one value per
+        function evaluation and ``learning_rates`` NaN.
 
     ``repr`` is a one-line summary; the fields hold the records (``to_dict()`` all of them).
     """
@@ -52,6 +55,7 @@ class History:
     validation_log_likelihood: list[float] = field(default_factory=list)
     base_validation_log_likelihood: float | None = None
     validation_rows: list[int] | None = None
+    optimizer: str | None = None
 
     def record_extra(self, name: str, value) -> None:
         self.extras.setdefault(name, []).append(value)
@@ -61,6 +65,8 @@ class History:
 
     def __repr__(self) -> str:
         parts = [f"steps={len(self.objective)}", f"rounds={len(self.round_seconds)}"]
+        if self.optimizer is not None:
+            parts.append(f"optimizer={self.optimizer!r}")
         if self.objective:
             parts.append(f"final_objective={self.objective[-1]:.6g}")
         if self.best_round is not None:

@@ -1,6 +1,7 @@
 """The training loops behind :func:`cgp_gpytorch.fit`: the EM-like loop of the paper's
-Algorithm 1 and plain maximum likelihood, both with Adam, learning-rate decay, jitter retries,
-last-good-state recovery, a tqdm progress bar and optional, resumable checkpoints."""
+Algorithm 1 and plain maximum likelihood, both with Adam (learning-rate decay) or L-BFGS,
+jitter retries, last-good-state recovery, a tqdm progress bar and optional, resumable
+checkpoints."""
 
 from __future__ import annotations
 
@@ -23,6 +24,9 @@ from .history import History
 
 __all__ = ["fit"]
 
+#: The optimisers of ``fit(optimizer=...)``: of the M-step (EM) or of the MLE steps.
+OPTIMIZERS = ("adam", "lbfgs")
+
 _RECOVERABLE = (NumericalError, torch.linalg.LinAlgError)
 
 try:  # GPyTorch raises NotPSDError from linear_operator
@@ -41,13 +45,15 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         overwrite: bool = False, trusted: bool = False, keep_best: bool = True, callback=None,
         seed: int = 0, schedule: str = "default",
         tol: float | None = None, patience: int | None = None, max_time: float | None = None,
-        validation=None, base_rounds: int | None = None) -> History:
+        validation=None, base_rounds: int | None = None, optimizer: str | None = None) -> History:
     """Train ``model`` in place with the named ``schedule``, overridden by the options given.
 
     EM models (``SparseOMGP``, ``CGPFlow``) run up to ``rounds`` rounds of: E-step to
-    convergence, then ``m_steps`` Adam steps on the bound at learning rate ``lr · lr_decay**round``.
+    convergence, then ``m_steps`` Adam steps on the bound at learning rate ``lr · lr_decay**round``
+    (or at most ``m_steps`` L-BFGS iterations, see ``optimizer``).
     MLE models (``ExactGPPolicy``, ``NGGP``) run up to ``steps`` Adam steps, multiplying the
-    learning rate by ``lr_decay`` every ``decay_every`` steps (a decay period). The
+    learning rate by ``lr_decay`` every ``decay_every`` steps (a decay period; with L-BFGS, a
+    run of at most ``decay_every`` iterations). The
     Dirichlet-process OMGP runs its schedule as Pyro SVI steps (:mod:`cgp_gpytorch.dp.training`;
     no stopping rules or validation). A step's loss is ``-model.objective() / N``, which is
     ``-model.mll(model(x), y)`` (the model's :mod:`cgp_gpytorch.mlls` object: ``OMGPBound``,
@@ -85,6 +91,25 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         training of the model is discarded, and ``History.validation_rows`` lists the held-out
         row indices of the data the model held.
 
+    :param optimizer: ``"adam"`` or ``"lbfgs"``, the optimiser of the M-step (EM) or of the MLE
+        steps; ``None`` (default): the schedule's (``"lbfgs"`` in the user schedules of
+        ``SparseOMGP`` and ``ExactGPPolicy``, ``"adam"`` in every other schedule and in
+        ``"paper"``), except that a fit given ``batch_size``, ``lr`` or ``lr_decay`` (Adam's
+        options) takes Adam, and so does a model whose M-step sets its parameters' learning
+        rates apart (a state gate, ``mixing="state"``, at ``gate_lr_ratio``: its slow rate is
+        what keeps the gate from locking in each round's q(Z)). ``"lbfgs"`` is
+        :class:`torch.optim.LBFGS` with the strong-Wolfe line search on the full-batch objective
+        (deterministic for a model without a flow, as L-BFGS needs; BoTorch's
+        ``fit_gpytorch_mll`` optimises GP hyperparameters the same way):
+        each EM round, or each MLE decay period, is one L-BFGS run of at most ``m_steps``
+        (``decay_every``) iterations from a fresh curvature memory (the E-step changes the
+        bound between rounds), on all trainable hyperparameters as one group (a gate's
+        ``gate_lr_ratio`` does not apply), ending earlier where L-BFGS's own tolerances say it
+        has converged. ``History.objective`` then holds the objective at every function
+        evaluation (the line searches' trial points included), ``History.learning_rates`` NaN.
+        A run is checkpointed at period boundaries only, and ``max_time`` is checked after every
+        function evaluation (a run stopped there ends on the best point it evaluated); a
+        numerical failure restarts the period's L-BFGS from its best point with more jitter.
     :param batch_size: mini-batch size for the M-step / MLE steps (models with
         ``supports_minibatch``); ``None`` uses all N points (the paper).
     :param full_batch_rounds: with ``batch_size``, the last ``full_batch_rounds`` EM rounds take
@@ -103,7 +128,7 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         ``checkpoint`` is refused unless ``resume=True`` (continue it) or ``overwrite=True``
         (replace it).
     :param checkpoint_every: seconds between checkpoints within a round (at step boundaries; 0:
-        after every step).
+        after every step; Adam only: an L-BFGS period is checkpointed at its end).
     :param resume: continue the run stored in ``checkpoint`` (after a crash, a kill or the end of a
         job's time): the model's and the run's state are loaded from it and training goes on where
         it stopped, repeating the uninterrupted run step for step; the returned history is the
@@ -137,9 +162,10 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         last good state.
     :raises CheckpointError: with ``resume``, if ``checkpoint`` is damaged or holds no run of
         this model class, training data and schedule.
-    :raises ValueError: (before any training) for a bad option, an existing ``checkpoint`` file
-        without ``resume``/``overwrite``, a checkpoint folder that cannot be written, or
-        constructor arguments that cannot be saved.
+    :raises ValueError: (before any training) for a bad option (``optimizer="lbfgs"`` with
+        ``batch_size``, ``lr`` or ``lr_decay``, or for a model with a flow), an existing
+        ``checkpoint`` file without ``resume``/``overwrite``, a checkpoint folder that cannot be
+        written, or constructor arguments that cannot be saved.
     :raises TypeError: for a model that is not a policy model, a non-integer ``seed`` or a
         ``callback`` that is not callable.
     """
@@ -160,6 +186,9 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     elif base_rounds is not None:
         raise ValueError(f"`base_rounds` needs an EM model; {type(model).__name__} is trained by {procedure}.")
     opts.update({k: v for k, v in given.items() if v is not None})
+    opts["optimizer"] = _choose_optimizer(model, optimizer, opts.get("optimizer", "adam"),
+                                          batch_size=batch_size,
+                                          rate_given=lr is not None or lr_decay is not None)
     _check_stopping_options(opts, max_time)
     if opts.get("base_rounds"):
         opts["base_rounds"] = check_positive_int("base_rounds", opts["base_rounds"], minimum=0)
@@ -209,6 +238,7 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
             raise ValueError(f"{type(model).__name__} is trained by Pyro's SVI, which `tol`, "
                              "`max_time` and `validation` do not support.")
         opts.pop("patience", None)
+        opts.pop("optimizer")
         return model.fit_svi(opts, progress=progress, callback=callback, checkpoint=checkpoint,
                              checkpoint_every=checkpoint_every, resume=resume, trusted=trusted)
     held_out = _validation_data(model, validation, seed)
@@ -265,6 +295,37 @@ def _check_stopping_options(opts: dict, max_time) -> None:
         check_positive_float("max_time", max_time)
 
 
+def _choose_optimizer(model, optimizer, scheduled: str, *, batch_size, rate_given: bool) -> str:
+    """The run's optimiser (see ``fit``'s ``optimizer``): the one asked for, checked, or else
+    the schedule's ``scheduled`` where L-BFGS applies (full batch, no Adam learning rate given,
+    a model without a flow whose M-step is one parameter group), Adam otherwise."""
+    if optimizer is None:
+        if scheduled == "lbfgs" and (batch_size is not None or rate_given or not _lbfgs_applies(model)
+                                     or len(model.parameter_groups(1.0)) > 1):
+            return "adam"
+        return scheduled
+    if not isinstance(optimizer, str) or optimizer not in OPTIMIZERS:
+        raise ValueError(f"`optimizer` must be one of {OPTIMIZERS}, got {optimizer!r}.")
+    if optimizer == "lbfgs":
+        if not _lbfgs_applies(model):
+            raise ValueError(f"`optimizer='lbfgs'` needs a deterministic objective (a model without "
+                             f"a flow, trained by EM or MLE); {type(model).__name__} takes 'adam'.")
+        if batch_size is not None:
+            raise ValueError("`optimizer='lbfgs'` optimises the full-batch objective; with "
+                             "`batch_size` use optimizer='adam'.")
+        if rate_given:
+            raise ValueError("`lr` and `lr_decay` are Adam's learning rate; `optimizer='lbfgs'` has "
+                             "none (its steps come from its line search): drop them or use "
+                             "optimizer='adam'.")
+    return optimizer
+
+
+def _lbfgs_applies(model) -> bool:
+    """Whether ``model``'s objective is deterministic on the full batch: trained by EM or MLE,
+    with no flow (whose ODE solves and trace estimates L-BFGS's line search cannot rely on)."""
+    return model.training_procedure in ("em", "mle") and not hasattr(model, "head")
+
+
 def _validation_data(model, validation, seed: int):
     """The held-out set ``(x_val, y_val, rows)`` of ``fit(validation=...)``, or ``None``.
 
@@ -308,7 +369,7 @@ class _Trainer:
         self.model, self.opts = model, opts
         self.progress, self.checkpoint, self.checkpoint_every = progress, checkpoint, checkpoint_every
         self.keep_best, self.callback = opts["keep_best"], callback
-        self.history = History()
+        self.history = History(optimizer=opts["optimizer"])
         self.best: tuple[float, dict] | None = None
         self.generator = torch.Generator().manual_seed(opts["seed"])
         self.full_batch = False  # whether the current period's steps use all points
@@ -407,6 +468,7 @@ class _Trainer:
             return
         self.history = _resume.history_from(state["history"])
         self.history.stopped_early = None
+        self.history.optimizer = self.opts["optimizer"]  # (the schedule check held it equal)
         best = state["best"]
         self.best = None if best is None else (best[0], best[1])
         self.generator.set_state(state["generator"])
@@ -506,7 +568,7 @@ class _Trainer:
         period skips its E-step and continues its optimiser from ``optimizer_state``."""
         model, opts, history = self.model, self.opts, self.history
         t0 = time.perf_counter() - seconds_before
-        lr = opts["lr"] * opts["lr_decay"] ** index
+        lr = opts["lr"] * opts["lr_decay"] ** index if opts["optimizer"] == "adam" else math.nan
         if not first_step:
             history.learning_rates.append(lr)
             if model.training_procedure == "em":
@@ -515,24 +577,10 @@ class _Trainer:
                         max_iters=opts["e_step_max_iters"], tol=opts["e_step_tol"])))
                 if index == 0 and self.held_out is not None:
                     self._base_candidate()
-        optimizer = _adam(self._parameter_groups(index, lr))
-        if optimizer_state is not None:
-            optimizer.load_state_dict(optimizer_state)
-        last_good = model.snapshot()
-        last_save = time.perf_counter()
-        value = float("nan")
-        for step in range(first_step, num_steps):
-            value = self._step(optimizer, last_good, index, step)
-            if step % 10 == 9:
-                last_good = model.snapshot()
-            bar.update(1)
-            bar.set_postfix(objective=f"{value:.4g}", refresh=False)
-            if (self.checkpoint and step + 1 < num_steps
-                    and time.perf_counter() - last_save >= self.checkpoint_every):
-                self._save(index, step + 1, optimizer, time.perf_counter() - t0)
-                last_save = time.perf_counter()
-            if self._out_of_time():
-                break
+        if opts["optimizer"] == "lbfgs":
+            value = self._lbfgs_steps(index, num_steps, bar)
+        else:
+            value = self._adam_steps(index, num_steps, bar, lr, first_step, optimizer_state, t0)
         if self.keep_best or self.opts.get("tol"):
             value = self._state_value(value)
         score = None if self.held_out is None else self._period_score()
@@ -555,6 +603,96 @@ class _Trainer:
             self._save(index + 1, 0, None, 0.0)
         if self.callback is not None:
             self.callback(model, history)
+
+    def _adam_steps(self, index: int, num_steps: int, bar, lr: float, first_step: int,
+                    optimizer_state: dict | None, t0: float) -> float:
+        """Adam steps ``first_step`` to ``num_steps`` of period ``index`` at ``lr`` (continuing
+        ``optimizer_state``, a resumed period's), checkpointed within the period; returns the
+        last step's objective."""
+        model = self.model
+        optimizer = _adam(self._parameter_groups(index, lr))
+        if optimizer_state is not None:
+            optimizer.load_state_dict(optimizer_state)
+        last_good = model.snapshot()
+        last_save = time.perf_counter()
+        value = float("nan")
+        for step in range(first_step, num_steps):
+            value = self._step(optimizer, last_good, index, step)
+            if step % 10 == 9:
+                last_good = model.snapshot()
+            bar.update(1)
+            bar.set_postfix(objective=f"{value:.4g}", refresh=False)
+            if (self.checkpoint and step + 1 < num_steps
+                    and time.perf_counter() - last_save >= self.checkpoint_every):
+                self._save(index, step + 1, optimizer, time.perf_counter() - t0)
+                last_save = time.perf_counter()
+            if self._out_of_time():
+                break
+        return value
+
+    def _lbfgs_steps(self, index: int, num_steps: int, bar) -> float:
+        """Period ``index`` as one L-BFGS run (strong-Wolfe line search, at most ``num_steps``
+        iterations) on the full-batch objective, from a fresh curvature memory; returns the
+        best objective it evaluated. A numerical failure restarts it from its best point with
+        more jitter; ``max_time`` ends it there."""
+        model = self.model
+        params = [p for group in self._parameter_groups(index, 1.0) for p in group["params"]]
+        if not params or not num_steps:
+            return float("nan")
+        best = [-math.inf, [p.detach().clone() for p in params]]
+        tries = settings.max_jitter_tries.value()
+        for attempt in range(tries + 1):
+            best[0] = -math.inf  # (a retry's jitter changes the bound: its own values compare)
+            optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=num_steps,
+                                          line_search_fn="strong_wolfe")
+            closure = self._lbfgs_closure(optimizer, params, best, index)
+            try:
+                optimizer.step(closure)
+            except _OutOfTime:
+                pass
+            except _RECOVERABLE as err:
+                _set_parameters(model, params, best[1])
+                if attempt == tries or not _raise_jitter(model):
+                    raise NumericalError(f"{err} (training stopped; the model holds its last good state)") from err
+                continue
+            except SolverError:
+                _set_parameters(model, params, best[1])
+                raise
+            # the point L-BFGS accepted last is its best; written back in case a line search
+            # ended elsewhere (and after a time limit, which stops it at a trial point)
+            _set_parameters(model, params, best[1])
+            bar.update(min(optimizer.state[params[0]].get("n_iter", 0), num_steps))
+            bar.set_postfix(objective=f"{best[0]:.4g}", refresh=False)
+            return best[0]
+        raise FittingError("unreachable")  # pragma: no cover
+
+    def _lbfgs_closure(self, optimizer, params: list, best: list, index: int):
+        """L-BFGS's closure for round ``index``: the loss ``-objective / N`` and its gradients,
+        guarded as Adam's steps are; records every value in the history and the best point
+        (value and parameters) in ``best``."""
+        model = self.model
+
+        def closure():
+            optimizer.zero_grad(set_to_none=True)
+            objective = model.objective()
+            if not torch.isfinite(objective):
+                raise NumericalError(
+                    f"the objective became {float(objective)} in L-BFGS's line search at round "
+                    f"{index}. Use dtype=torch.float64, raise the initial noise, or use "
+                    "optimizer='adam'.")
+            (-objective / model.num_data).backward()
+            if not _gradients_finite(optimizer):
+                raise NumericalError(f"a gradient became NaN/Inf in L-BFGS at round {index}. "
+                                     "Use dtype=torch.float64 or optimizer='adam'.")
+            value = float(objective.detach())
+            self.history.objective.append(value)
+            if value > best[0]:
+                best[0], best[1] = value, [p.detach().clone() for p in params]
+            if self._out_of_time():
+                raise _OutOfTime
+            return -objective.detach() / model.num_data
+
+        return closure
 
     def _in_base_rounds(self, index: int) -> bool:
         """Whether round ``index`` trains the base alone (``fit(base_rounds=...)``)."""
@@ -654,6 +792,18 @@ class _Trainer:
         if hasattr(model, "_end_of_training"):
             model._end_of_training()
         model.eval()
+
+
+class _OutOfTime(Exception):
+    """Raised from an L-BFGS closure when ``max_time`` has passed (ends the run there)."""
+
+
+@torch.no_grad()
+def _set_parameters(model, params: list, values: list) -> None:
+    """Write ``values`` into ``params`` (an L-BFGS run's best point) and drop the model's caches."""
+    for param, value in zip(params, values, strict=True):
+        param.copy_(value)
+    model._after_state_change()
 
 
 def _gradients_finite(optimizer) -> bool:

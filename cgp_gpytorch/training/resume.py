@@ -28,7 +28,10 @@ __all__ = ["SCHEDULE_KEYS", "training_state", "resumable_state", "is_finished", 
 #: The ``fit`` options a resumed run must share with the run that wrote the checkpoint.
 SCHEDULE_KEYS = ("rounds", "m_steps", "steps", "lr", "lr_decay", "decay_every", "e_step_max_iters",
                  "e_step_tol", "batch_size", "full_batch_rounds", "seed", "keep_best", "tol",
-                 "patience", "base_rounds")
+                 "patience", "base_rounds", "optimizer")
+
+#: What a checkpoint written before a schedule key existed ran with (the behaviour of its absence).
+_ABSENT_SCHEDULE_KEYS = {"optimizer": "adam"}
 
 
 def _cpu(state: dict) -> dict:
@@ -41,7 +44,8 @@ def training_state(*, opts: dict, period: int, step: int, period_seconds: float,
     """The ``"training"`` entry of a checkpoint written before step ``step`` of period
     ``period`` (``step == 0``: the period, and an EM model's E-step, have not started).
 
-    :param optimizer: the period's Adam (``None`` at a period boundary, where a new one starts).
+    :param optimizer: the period's Adam (``None`` at a period boundary, where a new one starts;
+        an L-BFGS period is one run, only checkpointed at its boundaries).
     :param best: ``(objective, snapshot)`` of the best round so far, or ``None``.
     """
     state = {
@@ -94,7 +98,7 @@ def resumable_state(path, model, opts: dict, *, trusted: bool = False) -> dict |
     if kwargs:
         raise CheckpointError(f"{where} was written for a {payload['class']} built with other "
                               f"arguments ({', '.join(kwargs)}).")
-    stored = state["schedule"]
+    stored = {**_ABSENT_SCHEDULE_KEYS, **state["schedule"]}
     differ = {k: (stored.get(k), opts.get(k)) for k in SCHEDULE_KEYS if stored.get(k) != opts.get(k)}
     if differ:
         listed = ", ".join(f"{k}={old!r} there, {new!r} here" for k, (old, new) in differ.items())

@@ -2,6 +2,7 @@
 
     python -m cgp_gpytorch_tasks.benchmarks.defaults_bench [--sets 2:1:1:200 3:2:2:300 ...] [--seeds 2]
         [--candidates omgp-default omgp-paper flow-default ...] [--max-time S]
+    python -m cgp_gpytorch_tasks.benchmarks.defaults_bench --optimizers [--sets ...] [--seeds 3]
 
 A set ``M:D:Dx:N`` is :func:`cgp_gpytorch.datasets.switching_modes` with M modes that appear and
 disappear with the state, D-dimensional actions, Dx-dimensional states and N training points;
@@ -23,6 +24,21 @@ set's M:
 Prints, per set and candidate, the medians over seeds of the fit seconds (construction
 included) and of the held-out NLL, the NLL difference to ``omgp-default`` (the CGP-Flow's OMGP
 base of the same M) and the seconds ratio to the first candidate; one torch thread.
+
+``--optimizers`` runs the optimiser comparison of the models without a flow instead (the
+candidates of :data:`OPTIMIZER_CANDIDATES`, on the sets and ``omgp-large``):
+
+* ``omgp-adam`` / ``omgp-lbfgs``: ``SparseOMGP``, ``fit(optimizer="adam")`` /
+  ``fit(optimizer="lbfgs")`` (the user schedule otherwise); ``omgp-paper`` as above;
+* ``omgp-gated-adam`` / ``omgp-gated-lbfgs``: the same with ``mixing="state"``;
+* ``gp-adam`` / ``gp-lbfgs`` / ``gp-paper``: ``ExactGPPolicy`` with ``fit(optimizer=...)`` /
+  ``fit(schedule="paper")``.
+
+It prints, per set and candidate, the medians over seeds of the wall and CPU seconds (of
+construction and fit; the CPU seconds are what one core would take, whatever else runs on the
+machine), the final training objective per point, the held-out NLL and its difference to the
+paper schedule's, and the stops. The first fit of a process pays the one-time import of
+``torch._dynamo`` (a torch optimiser's first construction); it is done before the timings.
 """
 
 from __future__ import annotations
@@ -63,6 +79,57 @@ def build(name: str, x, y, num_modes: int, seed: int, max_time: float):
     raise ValueError(f"unknown candidate {name!r}")
 
 
+#: The optimiser comparison's candidates (``--optimizers``) and its default sets.
+OPTIMIZER_CANDIDATES = ("omgp-paper", "omgp-adam", "omgp-lbfgs", "omgp-gated-adam",
+                        "omgp-gated-lbfgs", "gp-paper", "gp-adam", "gp-lbfgs")
+OPTIMIZER_SETS = (*DEFAULT_SETS, "4:2:2:1000", "omgp-large")
+
+
+def optimizer_candidate(name: str, x, y, num_modes: int, seed: int):
+    """``(model, fit options)`` of an optimiser-comparison candidate ``name``."""
+    if name == "omgp-paper":
+        return cg.SparseOMGP(x, y, num_modes, seed=seed), {"schedule": "paper"}
+    if name == "gp-paper":
+        return cg.ExactGPPolicy(x, y, seed=seed), {"schedule": "paper"}
+    family, _, optimizer = name.rpartition("-")
+    if family == "gp":
+        return cg.ExactGPPolicy(x, y, seed=seed), {"optimizer": optimizer}
+    mixing = "state" if family == "omgp-gated" else "constant"
+    return cg.SparseOMGP(x, y, num_modes, mixing=mixing, seed=seed), {"optimizer": optimizer}
+
+
+def compare_optimizers(sets, seeds: int, candidates=OPTIMIZER_CANDIDATES) -> None:
+    """The ``--optimizers`` table (see the module docstring)."""
+    unknown = sorted(set(candidates) - set(OPTIMIZER_CANDIDATES))
+    if unknown:
+        raise ValueError(f"unknown optimiser candidates {unknown}; choose from {OPTIMIZER_CANDIDATES}")
+    torch.optim.LBFGS([torch.nn.Parameter(torch.zeros(1))])  # the one-time torch._dynamo import
+    for spec in sets:
+        rows = {c: [] for c in candidates}
+        for seed in range(seeds):
+            num_modes, (x, y), (xt, yt) = data(spec, seed)
+            for name in candidates:
+                wall, cpu = time.perf_counter(), time.process_time()
+                model, options = optimizer_candidate(name, x, y, num_modes, seed)
+                history = cg.fit(model, progress=False, seed=seed, **options)
+                wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+                with torch.no_grad():
+                    nll = -float(model.predict(xt).log_prob(yt).mean())
+                    objective = float(model.objective()) / model.num_data
+                stop = f"{history.stop_reason}@{len(history.round_seconds)}/{len(history.objective)}"
+                rows[name].append((wall, cpu, objective, nll, stop))
+                print(f"  {spec} seed {seed} {name:17s} {wall:7.2f} s wall {cpu:7.2f} s CPU  "
+                      f"objective/N {objective:9.4f}  NLL {nll:8.4f}  {stop}", flush=True)
+        print(f"set {spec}, medians over {seeds} seeds (stops: reason@periods/evaluations):")
+        for name, runs in rows.items():
+            wall, cpu, objective, nll = (statistics.median(r[i] for r in runs) for i in range(4))
+            paper = "gp-paper" if name.startswith("gp-") else "omgp-paper"
+            versus = (f" ({nll - statistics.median(r[3] for r in rows[paper]):+.4f} vs {paper})"
+                      if paper in rows else "")
+            print(f"  {name:17s} {wall:7.2f} s wall {cpu:7.2f} s CPU  objective/N {objective:9.4f}  "
+                  f"held-out NLL {nll:8.4f}{versus}  stops {[r[4] for r in runs]}", flush=True)
+
+
 def data(spec: str, seed: int):
     if spec == "omgp-large":
         from cgp_gpytorch_tasks.benchmarks.omgp_bench import make_data
@@ -84,8 +151,14 @@ def main() -> None:
                         default=["omgp-default", "omgp-paper", "flow-default", "flow-default-val"])
     parser.add_argument("--max-time", type=float, default=600.0,
                         help="seconds after which flow-paper stops")
+    parser.add_argument("--optimizers", nargs="*", metavar="CANDIDATE",
+                        help="compare Adam and L-BFGS on the models without a flow instead "
+                             f"(these candidates; none named: all of {OPTIMIZER_CANDIDATES})")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.optimizers is not None:
+        sets = OPTIMIZER_SETS if args.sets == list(DEFAULT_SETS) else args.sets
+        return compare_optimizers(sets, args.seeds, args.optimizers or OPTIMIZER_CANDIDATES)
     for spec in args.sets:
         rows = {c: ([], [], []) for c in args.candidates}
         for seed in range(args.seeds):

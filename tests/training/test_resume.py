@@ -83,7 +83,12 @@ def test_resumed_run_equals_the_uninterrupted_run(name, kill_at, tmp_path, monke
 
 
 FINISHED_CASES = {
-    "SparseOMGP": (cg.SparseOMGP, {"num_modes": 2, "num_inducing": 8}, {"rounds": 2, "m_steps": 3}),
+    "SparseOMGP": (cg.SparseOMGP, {"num_modes": 2, "num_inducing": 8},
+                   {"rounds": 2, "m_steps": 3, "optimizer": "adam"}),
+    "SparseOMGP-lbfgs": (cg.SparseOMGP, {"num_modes": 2, "num_inducing": 8},
+                         {"rounds": 2, "m_steps": 3, "optimizer": "lbfgs"}),
+    "ExactGPPolicy-lbfgs": (cg.ExactGPPolicy, {}, {"steps": 6, "decay_every": 3,
+                                                   "optimizer": "lbfgs"}),
     # a Hutchinson E-step draws new probes and the gate's fit moves its parameters: re-running
     # the end of training on re-reading would change the model
     "CGPFlow": (cg.CGPFlow, {"num_modes": 2, "num_inducing": 8, "trace": "hutchinson",
@@ -103,7 +108,8 @@ def test_resume_without_a_file_starts_and_a_finished_run_ends_at_once(name, tmp_
     model = cls(x, y, **kwargs)
     first = cg.fit(model, progress=False, checkpoint=path, resume=True, **schedule)
     steps = schedule.get("steps") or schedule["rounds"] * schedule["m_steps"]
-    assert len(first.objective) == steps
+    if schedule.get("optimizer") != "lbfgs":  # (L-BFGS records every function evaluation)
+        assert len(first.objective) == steps
     stored = cg.load(path)  # after the run, the file holds the model fit returned
     for key, value in model.state_dict().items():
         assert torch.equal(stored.state_dict()[key], value), key
@@ -186,11 +192,13 @@ def test_resume_restores_a_raised_jitter(tmp_path, monkeypatch):
     raised = resume.jitters(first)
     _kill_at(monkeypatch, cg.SparseOMGP, 3)
     with pytest.raises(KeyboardInterrupt):
-        cg.fit(first, rounds=1, m_steps=4, progress=False, checkpoint=path, checkpoint_every=0)
+        cg.fit(first, rounds=1, m_steps=4, optimizer="adam", progress=False, checkpoint=path,
+               checkpoint_every=0)
     monkeypatch.undo()
     second = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
     assert resume.jitters(second) != raised
-    cg.fit(second, rounds=1, m_steps=4, progress=False, checkpoint=path, resume=True)
+    cg.fit(second, rounds=1, m_steps=4, optimizer="adam", progress=False, checkpoint=path,
+           resume=True)
     assert resume.jitters(second) == raised
 
 
