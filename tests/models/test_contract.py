@@ -227,7 +227,7 @@ def test_full_batch_rounds_take_the_last_rounds_on_all_points(monkeypatch):
         m = cg.SparseOMGP(x, y, num_modes=2, num_inducing=10)
         return cg.fit(m, rounds=2, m_steps=5, progress=False, **kwargs).objective
 
-    assert fitted(batch_size=16, full_batch_rounds=2) == fitted()
+    assert fitted(batch_size=16, full_batch_rounds=2) == fitted(optimizer="adam")
 
 
 def test_full_batch_rounds_are_checked():
