@@ -255,17 +255,18 @@ class BoundDynamics:
         return gate, pre.split_with_sizes(self.sizes + self.sizes, -1)
 
     @staticmethod
-    def _affine(h: Tensor, w_t: Tensor, bias: Tensor) -> Tensor:
-        """:math:`h W^\\top + b` for ``h`` ``[..., in]``."""
-        return torch.addmm(bias, h, w_t) if h.dim() == 2 else torch.matmul(h, w_t) + bias
+    def _affine(h: Tensor, w_t: Tensor, bias: Tensor, flat: bool) -> Tensor:
+        """:math:`h W^\\top + b` for ``h`` ``[..., in]`` (``flat``: ``h`` is ``[N, in]``)."""
+        return torch.addmm(bias, h, w_t) if flat else torch.matmul(h, w_t) + bias
 
     def __call__(self, t: Tensor | float, l: Tensor) -> Tensor:  # noqa: E741
         _, parts = self.gates_and_shifts(t)
-        h, last = l, len(self.sizes) - 1
+        h, last, flat = l, len(self.sizes) - 1, l.dim() == 2
+        affine, activation = self._affine, self.activation
         for k, (w_t, bias) in enumerate(zip(self._w_t, self.biases, strict=True)):
-            h = torch.addcmul(parts[last + 1 + k], self._affine(h, w_t, bias), parts[k])
+            h = torch.addcmul(parts[last + 1 + k], affine(h, w_t, bias, flat), parts[k])
             if k < last:
-                h = self.activation(h)
+                h = activation(h)
         return h
 
     def with_tangents(self, t: Tensor | float, l: Tensor,  # noqa: E741
@@ -294,11 +295,11 @@ class BoundDynamics:
         gate_all, parts = self.gates_and_shifts(t)
         if saved is not None:
             saved.append(gate_all)
-        h, u, last = l, tangents, len(self.sizes) - 1
+        h, u, last, flat = l, tangents, len(self.sizes) - 1, l.dim() == 2
         for k, (w_t, bias) in enumerate(zip(self._w_t, self.biases, strict=True)):
-            a = self._affine(h, w_t, bias)
+            a = self._affine(h, w_t, bias, flat)
             if u is None:  # identity tangents: u W^T is W^T itself, row k for tangent k
-                v = w_t.reshape(w_t.shape[0], *([1] * (h.dim() - 1)), w_t.shape[1])
+                v = w_t.reshape(w_t.shape[0], *([1] * (l.dim() - 1)), w_t.shape[1])
             else:
                 v = torch.matmul(u, w_t)
             gate = parts[k]

@@ -231,8 +231,8 @@ def _augmented(func: CNFODEFunc, bound: BoundDynamics, t: float, l: Tensor,  # n
     as :meth:`~cgp_gpytorch.flows.BoundDynamics.tangents_first` fills it."""
     h, u = bound.tangents_first(t, l, None if noise is None else noise.unsqueeze(0), saved)
     # u [K, N, D]: the trace from the columns J e_k, or the probe's epsilon^T J epsilon
-    tr = u.diagonal(dim1=0, dim2=2).sum(-1) if noise is None else (u[0] * noise).sum(-1)
-    columns = [h, tr.neg().unsqueeze(-1)]
+    tr = (u.diagonal(dim1=0, dim2=2) if noise is None else u[0] * noise).sum(-1, keepdim=True)
+    columns = [h, tr.neg_()]
     if func.kinetic:
         columns.append(h.pow(2).sum(-1, keepdim=True))
     if func.jacobian:
@@ -340,13 +340,31 @@ _E = (35 / 384 - 1951 / 21600, 0.0, 500 / 1113 - 22642 / 50085, 125 / 192 - 451 
 _SAFETY, _MAX_GROWTH, _MAX_SHRINK, _ORDER = 0.9, 10.0, 0.2, 5
 
 
-def _combine(y: Tensor, h: float, weights, stages) -> Tensor:
-    """:math:`y + h \\sum_j w_j k_j` (zero weights skipped)."""
-    out = y
-    for w, k in zip(weights, stages, strict=False):
-        if w != 0.0:
-            out = out.add(k, alpha=h * w)
-    return out
+_TABLEAUS: dict = {}  # (dtype, device) -> the rows of _A and the error weights _E as tensors
+
+
+def _tableau(like: Tensor) -> list[Tensor]:
+    """The rows of :data:`_A`, then :data:`_E`, as tensors of ``like``'s dtype and device."""
+    key = (like.dtype, like.device)
+    rows = _TABLEAUS.get(key)
+    if rows is None:
+        rows = _TABLEAUS[key] = [torch.tensor(row, dtype=like.dtype, device=like.device)
+                                 for row in (*_A, _E)]
+    return rows
+
+
+def _combine(y: Tensor, h: float, i: int, stages) -> Tensor:
+    """:math:`y + h \\sum_{j < i} A_{ij} k_j`: one scaled addition per nonzero weight, or for
+    more than three of them one stack and one contraction."""
+    weights = _A[i]
+    if i < 4:
+        out = y
+        for w, k in zip(weights, stages, strict=False):
+            if w != 0.0:
+                out = out.add(k, alpha=h * w)
+        return out
+    return torch.add(y, torch.tensordot(_tableau(y)[i], torch.stack(stages[:i]), dims=1),
+                     alpha=h)
 
 
 def _rms(x: Tensor) -> Tensor:
@@ -384,9 +402,11 @@ def dopri5(func, y0: Tensor, t0: float, t1: float, *, rtol: float, atol: float, 
         return y0
     direction = 1.0 if t1 > t0 else -1.0
     y, t = y0, t0
-    weights = torch.tensor(_E, dtype=y0.dtype, device=y0.device)
+    weights = _tableau(y0)[-1]
     k1 = func(t, y)
     h = _initial_step(func, t, y, k1, rtol, atol, norm, direction)
+    with torch.no_grad():
+        y_abs = y.abs()
     steps = 0
     while (t1 - t) * direction > 0.0:
         if steps >= max_num_steps:
@@ -398,12 +418,13 @@ def dopri5(func, y0: Tensor, t0: float, t1: float, *, rtol: float, atol: float, 
             raise RuntimeError(f"underflow in dt {dt}")
         stages = [k1]
         for i in range(1, 6):
-            stages.append(func(t + _C[i] * dt, _combine(y, dt, _A[i], stages)))
-        y_new = _combine(y, dt, _A[6], stages)  # 5th-order solution, also the FSAL stage's input
+            stages.append(func(t + _C[i] * dt, _combine(y, dt, i, stages)))
+        y_new = _combine(y, dt, 6, stages)  # 5th-order solution, also the FSAL stage's input
         stages.append(func(t + dt, y_new))
         with torch.no_grad():  # the error h sum_j e_j k_j, its norm taken before the factor |h|
             error = torch.tensordot(weights, torch.stack(stages), dims=1)
-            scale = torch.maximum(y.abs(), y_new.abs()).mul_(rtol).add_(atol)
+            y_new_abs = y_new.abs()
+            scale = torch.maximum(y_abs, y_new_abs).mul_(rtol).add_(atol)
             ratio = h * float(norm(error.div_(scale)))
         if not math.isfinite(ratio):
             if not all(bool(torch.isfinite(k).all()) for k in stages):
@@ -411,6 +432,7 @@ def dopri5(func, y0: Tensor, t0: float, t1: float, *, rtol: float, atol: float, 
             ratio = math.inf
         if ratio <= 1.0:
             t, y, k1 = (t1 if h == (t1 - t) * direction else t + dt), y_new, stages[6]
+            y_abs = y_new_abs
             shrink = 1.0
         else:
             shrink = _MAX_SHRINK
