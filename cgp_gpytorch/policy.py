@@ -214,8 +214,12 @@ class Policy:
             arr = obs.to(device=self.model.device, dtype=self.model.dtype)
             if not self.observation.is_identity:
                 batch = 0 if arr.dim() <= 1 else 1
-                arr = torch.as_tensor(self.observation.apply(arr.cpu().numpy(), batch_dims=batch),
-                                      dtype=self.model.dtype, device=self.model.device)
+                # the selection of the entries' positions: the values stay on their device
+                shape = tuple(arr.shape[batch:])
+                positions = np.arange(int(np.prod(shape))).reshape(shape)
+                columns = torch.as_tensor(self.observation.apply(positions), dtype=torch.long,
+                                          device=arr.device)
+                arr = arr.reshape(*arr.shape[:batch], -1)[..., columns]
         else:
             try:
                 raw = np.asarray(obs, dtype=np.float64)

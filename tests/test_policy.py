@@ -178,6 +178,10 @@ def test_observation_selection_reads_raw_observations(omgp):
     np.testing.assert_array_equal(policy(batch), plain(np.array([[0.4], [-0.2]])))
     indexed = omgp.as_policy(selection="mode", observation=[2])
     np.testing.assert_array_equal(indexed(np.array([5.0, 5.0, 0.4])), plain(np.array([0.4])))
+    # a tensor is selected on its own device, as the array is
+    rows = torch.tensor([[5.0, 5.0, 0.4], [1.0, 2.0, -0.2]], dtype=torch.float64)
+    np.testing.assert_array_equal(indexed(rows).numpy(), indexed(rows.numpy()))
+    np.testing.assert_array_equal(indexed(rows[0]).numpy(), plain(np.array([0.4])))
 
 
 def test_bad_options_name_the_argument(omgp):

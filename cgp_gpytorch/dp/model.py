@@ -419,7 +419,7 @@ class DirichletProcessOMGP(PolicyModel):
         """Posterior mean of the stick weights and an equal-tailed ``level`` credible band from draws."""
         level = _check_level(level)
         draws = self.sample_posterior(num_samples, seed=seed)["stick_weights"]
-        q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=self.dtype)
+        q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=self.dtype, device=draws.device)
         lower, upper = torch.quantile(draws, q, dim=0)
         with torch.no_grad():
             mean = self.expected_weights().detach().clone()
@@ -439,8 +439,8 @@ class DirichletProcessOMGP(PolicyModel):
         counts = (draws > threshold).sum(-1).clamp_min(1)
         probs = torch.bincount(counts, minlength=self.truncation + 1).to(self.dtype) / num_samples
         cdf = probs.cumsum(0)
-        lower = int(torch.searchsorted(cdf, torch.tensor((1 - level) / 2, dtype=self.dtype)))
-        upper = int(torch.searchsorted(cdf, torch.tensor((1 + level) / 2, dtype=self.dtype)))
+        lower = int(torch.searchsorted(cdf, cdf.new_tensor((1 - level) / 2)))
+        upper = int(torch.searchsorted(cdf, cdf.new_tensor((1 + level) / 2)))
         return EffectiveModes(count, probs, float(counts.to(self.dtype).mean()), lower,
                               min(upper, self.truncation), threshold, level)
 
