@@ -19,8 +19,9 @@ and times
   step on all parameters;
 * one sampled action: ``model.predict(one state).sample()``.
 
-It prints the medians over the rounds of each subprocess's medians over ``--repeats``, and the
-ratio of this checkout's to the other version's. Times are CPU times of the one-thread process
+It prints the medians over the rounds of each subprocess's medians over ``--repeats``, the
+ratio of this checkout's to the other version's, and the number of tensor operations (ATen
+operators reaching the dispatcher, backward pass included) of one M-step and one sampled action. Times are CPU times of the one-thread process
 (``time.process_time``: on a shared machine, wall time also counts the waits for a core). A version whose settings have
 ``native_dynamics`` (a C++ kernel on by default) is also measured with it switched off
 ("C++ off"); one with the opt-in extension :mod:`cgp_gpytorch.native` also with
@@ -68,6 +69,22 @@ def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
     return 1e3 * statistics.median(times)
 
 
+def _count_ops(fn) -> int:
+    """The ATen operators that one call of ``fn`` dispatches (its backward pass included)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Counter(TorchDispatchMode):
+        count = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            Counter.count += 1
+            return func(*args, **(kwargs or {}))
+
+    with Counter():
+        fn()
+    return Counter.count
+
+
 def _measure(shape, repeats: int) -> dict[str, float]:
     import torch
 
@@ -92,10 +109,16 @@ def _measure(shape, repeats: int) -> dict[str, float]:
         optimizer.step()
 
     step_ms = _median_ms(m_step, repeats)
+    step_ops = _count_ops(m_step)
     model.eval()
     state = x[:1]
-    sample_ms = _median_ms(lambda: model.predict(state).sample(), 3 * repeats, warmup=3)
-    return {"m_step_ms": step_ms, "sample_ms": sample_ms}
+
+    def sample():
+        model.predict(state).sample()
+
+    sample_ms = _median_ms(sample, 3 * repeats, warmup=3)
+    return {"m_step_ms": step_ms, "sample_ms": sample_ms, "m_step_ops": step_ops,
+            "sample_ops": _count_ops(sample)}
 
 
 def worker(repeats: int, only: list[str], native: bool) -> None:
@@ -180,8 +203,10 @@ def main() -> None:
                           for q in ("m_step_ms", "sample_ms")}
                 ratio = (f"   after/before: M-step {med['m_step_ms'] / before['m_step_ms']:.2f}x, "
                          f"sample {med['sample_ms'] / before['sample_ms']:.2f}x")
+            ops = runs[label][0][key]
             print(f"  {label:6s} {variant:10s} {shape:20s} M-step {med['m_step_ms']:8.2f}   "
-                  f"sampled action {med['sample_ms']:7.2f}{ratio}")
+                  f"sampled action {med['sample_ms']:7.2f}{ratio}   tensor ops: M-step "
+                  f"{ops['m_step_ops']}, sampled action {ops['sample_ops']}")
 
 
 if __name__ == "__main__":
