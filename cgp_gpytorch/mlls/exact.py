@@ -6,6 +6,7 @@ import math
 
 import torch
 
+from .. import settings
 from .._linalg import psd_cholesky, with_diagonal
 
 __all__ = ["exact_log_marginal", "rbf_log_marginal", "GaussianLogLikelihood"]
@@ -21,16 +22,35 @@ def exact_log_marginal(covariance: torch.Tensor, targets: torch.Tensor, noise: t
     :param covariance: prior covariances ``[D, N, N]`` (or ``[N, N]``, shared).
     :param targets: ``[D, N]``.
     :param noise: noise variances, ``[D]`` or a scalar.
+    :param jitter: added to the diagonal before the factorisation if > 0. With 0 (the default)
+        the matrix is factorised as it is and, where that fails, retried as GPyTorch's
+        ``psd_safe_cholesky`` does: with ``gpytorch.settings.cholesky_jitter`` (or
+        :class:`cgp_gpytorch.settings.cholesky_jitter` where set) on the diagonal, ten times
+        more at each further try.
     :return: a scalar, summed over the D outputs.
     """
     noise = noise.reshape(-1, 1) if noise.numel() > 1 else noise.reshape(1, 1)  # against [D, N]
     return GaussianLogLikelihood.apply(with_diagonal(covariance, noise), targets, jitter)
 
 
+def _cholesky(a: torch.Tensor, jitter: float) -> torch.Tensor:
+    """Lower Cholesky factor of ``a`` ``[D, N, N]``: of ``a + jitter·I`` for a ``jitter`` > 0;
+    for ``jitter`` = 0 GPyTorch's rule (``psd_safe_cholesky``): ``a`` itself, and where that
+    fails ``a`` plus :class:`cgp_gpytorch.settings.cholesky_jitter` (which defers to
+    ``gpytorch.settings.cholesky_jitter``) on the diagonal, ten times more at each further try
+    (:func:`~cgp_gpytorch._linalg.psd_cholesky`)."""
+    if jitter:
+        return psd_cholesky(a, jitter=jitter, what="K + σ²I")
+    chol, info = torch.linalg.cholesky_ex(a)
+    if not bool((info > 0).any()) and bool(torch.isfinite(chol.diagonal(dim1=-2, dim2=-1)).all()):
+        return chol
+    return psd_cholesky(a, jitter=settings.cholesky_jitter.for_dtype(a.dtype), what="K + σ²I")
+
+
 def _factor_and_value(a: torch.Tensor, y: torch.Tensor, jitter: float):
-    """Cholesky factor of ``a`` ``[D, N, N]`` (+ jitter), α = L⁻¹y ``[D, N, 1]`` and the summed
-    log density ``Σ_d log N(y_d | 0, A_d)``."""
-    chol = psd_cholesky(a, jitter=jitter, what="K + σ²I")
+    """Cholesky factor of ``a`` ``[D, N, N]`` (:func:`_cholesky`), α = L⁻¹y ``[D, N, 1]`` and the
+    summed log density ``Σ_d log N(y_d | 0, A_d)``."""
+    chol = _cholesky(a, jitter)
     alpha = torch.linalg.solve_triangular(chol, y.unsqueeze(-1), upper=False)
     log_det = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
     out = -0.5 * alpha.square().sum((-2, -1)) - log_det - 0.5 * y.shape[-1] * math.log(2 * math.pi)
@@ -61,8 +81,10 @@ class GaussianLogLikelihood(torch.autograd.Function):
     Autograd through the Cholesky factor costs two triangular solves and a product against
     N × N matrices per output (≈ 3N³ flops); the inverse from the factor (LAPACK ``potri``) costs
     ≈ 2N³/3 (``tasks/benchmarks/exact_gp_bench.py`` times both).
-    The factor gets ``jitter`` (raised on failure, :func:`~cgp_gpytorch._linalg.psd_cholesky`);
-    the gradients are those of ``A + jitter·I``.  First order only (no double backward).
+    The factor gets ``jitter`` if it is > 0; with ``jitter`` = 0 a failed factorisation is
+    retried with ``gpytorch.settings.cholesky_jitter`` (GPyTorch's rule, see
+    :func:`exact_log_marginal`). The gradients are those of the factorised ``A + jitter·I``.
+    First order only (no double backward).
     """
 
     @staticmethod
@@ -103,6 +125,7 @@ def rbf_log_marginal(x: torch.Tensor, lengthscale: torch.Tensor, outputscale: to
     :param x: inputs ``[N, Dx]`` (no gradient: use :func:`exact_log_marginal` for learned inputs).
     :param lengthscale: ``[D, 1, Dx]``; ``outputscale``: ``[D]``; ``noise``: ``[D]`` or one value.
     :param targets: ``[D, N]``.
+    :param jitter: as for :func:`exact_log_marginal`.
     :return: a scalar, summed over the D outputs.
     """
     if x.requires_grad:

@@ -38,7 +38,7 @@ class ExactGPMarginalLogLikelihood(ExactMarginalLogLikelihood):
                             f"model in training mode), got {type(function_dist).__name__}.")
         gaussian = self.gaussian_likelihood()
         y_std = gaussian.output_transform(target)
-        value = self.model.gp.log_marginal(y_std, prior=function_dist)
+        value = self.model.log_marginal(y_std, prior=function_dist)
         return value / y_std.shape[0]
 
 

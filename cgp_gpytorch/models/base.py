@@ -32,6 +32,15 @@ class PolicyModel(GP):
     mode; :func:`cgp_gpytorch.fit` leaves them in evaluation mode; :meth:`predict` evaluates in
     evaluation mode whatever the mode.
 
+    GPyTorch's settings: ``gpytorch.settings.cholesky_jitter`` sets the inducing-point jitter of
+    the OMGP-based models (see :class:`cgp_gpytorch.settings.cholesky_jitter`) and the retry
+    jitter of the exact GPs' factorisations. ``gpytorch.settings.fast_pred_var`` applies to the
+    exact GPs (``ExactGPPolicy``, NGGP's base): their predictive variances come from GPyTorch's
+    LOVE cache (:class:`~cgp_gpytorch.models._exact_core.ExactGPMethods`). It does not apply to
+    ``SparseOMGP`` and ``CGPFlow``: their predictive variances are the sparse posterior's closed
+    form from the test-independent factors that the strategy caches in evaluation mode, with no
+    solve against the N training points to approximate.
+
     :param train_x: states ``[N, Dx]``.
     :param train_y: actions ``[N, D]`` (``[N]`` means D = 1).
     :param standardize: standardise inputs and outputs inside the model (recommended).
@@ -96,12 +105,12 @@ class PolicyModel(GP):
 
     @property
     def train_inputs(self) -> torch.Tensor:
-        """Standardised training inputs ``[N, Dx]``."""
+        """Standardised training inputs ``[N, Dx]`` (``ExactGPPolicy``: ``ExactGP``'s, see there)."""
         return self.x_transform(self.train_x)
 
     @property
     def train_targets(self) -> torch.Tensor:
-        """Standardised training targets ``[N, D]``."""
+        """Standardised training targets ``[N, D]`` (``ExactGPPolicy``: ``ExactGP``'s ``[D, N]``)."""
         return self.y_transform(self.train_y)
 
     def _remember(self, **kwargs) -> None:

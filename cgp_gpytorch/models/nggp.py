@@ -5,11 +5,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+from gpytorch.distributions import MultivariateNormal
 
 from .._validation import check_positive_float
 from ..likelihoods import FlowLikelihood, PolicyGaussianLikelihood
 from ..presets import PAPER_FLOW, PAPER_NGGP_SCHEDULE, USER_FLOW
-from ._exact_core import ExactCoreAccess, ExactGPCore
+from ._exact_core import ExactGPCore
 from ._flow_head import FlowHead, flow_arguments
 from ._kernels import checked_kernel
 from .base import PolicyModel
@@ -17,7 +18,7 @@ from .base import PolicyModel
 __all__ = ["NGGP"]
 
 
-class NGGP(ExactCoreAccess, PolicyModel):
+class NGGP(PolicyModel):
     r"""NGGP policy: latents :math:`\mathbf L = \phi^{-1}(\mathbf Y; h(\mathbf X))` follow an exact GP.
 
     Trained by Adam on the exact log-likelihood of the data (paper, Eq. 8)
@@ -89,6 +90,26 @@ class NGGP(ExactCoreAccess, PolicyModel):
         self.head.to(device=self.device)
         self.register_buffer("train_latents", torch.zeros_like(self.train_y))
         self._cache_latents()  # an untrained model predicts too
+
+    @property
+    def covar_module(self):
+        """The latent GP's kernel (batch ``[D]``, or ``[]`` when shared), on standardised inputs."""
+        return self.gp.covar_module
+
+    def forward(self, x: torch.Tensor) -> MultivariateNormal:
+        """The latent GP's prior p(f(x)) at standardised inputs ``[n, Dx]``: batch ``[D]``, event
+        ``[n]``."""
+        return self.gp.forward(x)
+
+    def latent(self, x: torch.Tensor) -> MultivariateNormal:
+        """At standardised inputs, batch ``[D]``, event ``[n]``: in evaluation mode the posterior
+        given the training latents, in training mode the prior (GPyTorch's ``ExactGP``)."""
+        if self.training:
+            return self.forward(x)
+        return self.gp.posterior(x)
+
+    def _training_output(self, x: torch.Tensor) -> MultivariateNormal:
+        return self.forward(self.x_transform(x))  # the prior, whatever the mode
 
     def _make_mll(self):
         from ..mlls import NGGPMarginalLogLikelihood

@@ -56,12 +56,13 @@ def test_gaussian_marginal_and_forward_are_gpytorchs():
         assert isinstance(ours, gpytorch.distributions.MultivariateNormal)
         for d in range(2):
             ref = _gpytorch_gaussian(lik.noise[d]).marginal(
-                gpytorch.distributions.MultivariateNormal(q.mean[d], q.covariance_matrix[d]))
+                gpytorch.distributions.MultivariateNormal(q.mean[d], q.lazy_covariance_matrix[d]))
             assert torch.allclose(ours.covariance_matrix[d], ref.covariance_matrix, rtol=1e-12)
         f = q.mean
-        assert torch.allclose(lik(f).log_prob(model.train_targets.mT),
+        targets = model.train_targets  # [D, N], standardised
+        assert torch.allclose(lik(f).log_prob(targets),
                               torch.distributions.Normal(f, lik.noise.sqrt().unsqueeze(-1))
-                              .log_prob(model.train_targets.mT))
+                              .log_prob(targets))
 
 
 @pytest.mark.parametrize("cls", [cg.SparseOMGP, cg.CGPFlow, cg.ExactGPPolicy, cg.NGGP],
@@ -81,10 +82,11 @@ def test_marginal_is_the_predictive_in_standardised_units(cls):
         standard = model.likelihood.marginal(model(x), **extra)
         y_std = model.y_transform(y)
         jacobian = model.y_transform.scale.log().sum()
-        if cls is cg.ExactGPPolicy:  # GPyTorch's marginal: the joint over the states, per output
-            # (the posterior's covariance is diagonal: the joint density is the product)
-            ours = standard.log_prob(y_std.mT).sum() - y.shape[0] * jacobian
-            assert float(ours) == pytest.approx(float(model.predict(x).log_prob(y).sum()), rel=1e-10)
+        if cls is cg.ExactGPPolicy:  # GPyTorch's marginal: the joint over the states, per output;
+            # the predictive is its marginal at each state
+            each = torch.distributions.Normal(standard.mean, standard.variance.sqrt())
+            ours = each.log_prob(y_std.mT).sum(0) - jacobian
+            assert torch.allclose(ours, model.predict(x).log_prob(y), rtol=1e-9, atol=1e-9)
         else:
             assert torch.allclose(standard.log_prob(y_std) - jacobian, model.predict(x).log_prob(y),
                                   rtol=1e-9, atol=1e-9)

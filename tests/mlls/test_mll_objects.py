@@ -48,10 +48,9 @@ def _hand_written_loop(model, x, y, opts):
         periods = [(r, opts["decay_every"]) for r in range(opts["steps"] // opts["decay_every"])]
     values = []
     model.train()
-    if isinstance(model, cg.ExactGPPolicy):  # GPyTorch's loop on the model's ExactGP
-        gp = model.gp
-        assert isinstance(gp, gpytorch.models.ExactGP) and gp.likelihood is model.likelihood
-        mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)
+    if isinstance(model, cg.ExactGPPolicy):  # GPyTorch's loop: the model is an ExactGP
+        assert isinstance(model, gpytorch.models.ExactGP)
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
     for index, steps in periods:
         if isinstance(model, (cg.SparseOMGP, cg.CGPFlow)):
             model.e_step()
@@ -60,8 +59,8 @@ def _hand_written_loop(model, x, y, opts):
         for _ in range(steps):
             optimizer.zero_grad()
             if isinstance(model, cg.ExactGPPolicy):
-                output = gp(*gp.train_inputs)
-                loss = -mll(output, gp.train_targets).sum()
+                output = model(*model.train_inputs)
+                loss = -mll(output, model.train_targets).sum()
             else:
                 loss = -mll(model(x), y)
             loss.backward()
@@ -144,33 +143,42 @@ def test_gpytorch_variational_elbo_with_the_assignment_kl_is_the_uncollapsed_bou
 
 @pytest.mark.parametrize("d", [1, 2])
 def test_gpytorch_exact_marginal_log_likelihood_agrees(d):
-    """ExactGPPolicy's GPs are a gpytorch ExactGP: GPyTorch's ExactMarginalLogLikelihood on it
-    (batch [D]) gives the model's objective, both on the fused and on GPyTorch's path, and
-    model.gp's posterior in evaluation mode is the closed-form Cholesky predictive."""
+    """ExactGPPolicy is a gpytorch ExactGP: GPyTorch's ExactMarginalLogLikelihood on it
+    (batch [D]) gives the model's objective and its gradients, both on the fused and on
+    GPyTorch's path, and its posterior in evaluation mode is the closed-form Cholesky
+    predictive."""
     x, y = _data(d=d)
     model = cg.ExactGPPolicy(x, y)
-    gp = model.gp
-    assert isinstance(gp, gpytorch.models.ExactGP)
-    assert gp.train_inputs[0].shape == (x.shape[0], x.shape[1]) and gp.train_targets.shape == (d, x.shape[0])
-    assert torch.equal(gp.train_inputs[0], model.train_inputs)
-    assert torch.equal(gp.train_targets, model.train_targets.mT)
-    model.train()
     with torch.no_grad():
-        theirs = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, gp)(
-            gp(*gp.train_inputs), gp.train_targets).sum()
-        for fused in (True, False):
-            with cg.settings.fused_exact_gp(fused):
-                assert float(model.mll(model(x), y)) == pytest.approx(float(theirs), rel=1e-10)
+        model.covar_module.base_kernel.lengthscale = torch.linspace(0.3, 0.6, d).reshape(d, 1, 1)
+    assert isinstance(model, gpytorch.models.ExactGP)
+    assert model.train_inputs[0].shape == (x.shape[0], x.shape[1])
+    assert model.train_targets.shape == (d, x.shape[0])
+    assert torch.equal(model.train_inputs[0], x)
+    assert torch.equal(model.train_targets, model.y_transform(y).mT)
+    model.train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
+    theirs = mll(model(*model.train_inputs), model.train_targets).sum() * x.shape[0]
+    g_theirs = torch.autograd.grad(theirs, params)
+    for fused in (True, False):
+        with cg.settings.fused_exact_gp(fused):
+            assert float(model.mll(model(x), y).detach()) * x.shape[0] == pytest.approx(float(theirs.detach()), rel=1e-10)
+            ours = model.objective()  # what cg.fit maximises
+            assert float(ours.detach()) == pytest.approx(float(theirs.detach()), rel=1e-8)
+            for a, b in zip(torch.autograd.grad(ours, params), g_theirs, strict=True):
+                assert torch.allclose(a, b, rtol=1e-8, atol=1e-10)
+    with torch.no_grad():
         # the posterior against the closed form  K_*ᵀ(K + σ²I)⁻¹y,  k_** - K_*ᵀ(K + σ²I)⁻¹K_*
         model.eval()
         xs = torch.linspace(-1.0, 1.0, 7, dtype=x.dtype).unsqueeze(-1).expand(7, x.shape[1])
         post = model(xs)
-        xt, xq = model.train_inputs, model.x_transform(xs)
+        xt, xq = model.x_transform(x), model.x_transform(xs)
         k = model.covar_module(xt.expand(d, *xt.shape)).to_dense()
         k_s = model.covar_module(xt.expand(d, *xt.shape), xq.expand(d, *xq.shape)).to_dense()
         k_ss = model.covar_module(xq.expand(d, *xq.shape), diag=True)
         a = k + model.likelihood.noise.reshape(-1, 1, 1) * torch.eye(x.shape[0], dtype=x.dtype)
-        mean = (k_s.mT @ torch.linalg.solve(a, gp.train_targets.unsqueeze(-1))).squeeze(-1)
+        mean = (k_s.mT @ torch.linalg.solve(a, model.train_targets.unsqueeze(-1))).squeeze(-1)
         var = k_ss - (k_s * torch.linalg.solve(a, k_s)).sum(-2)
     assert torch.allclose(post.mean, mean, rtol=1e-8, atol=1e-10)
     assert torch.allclose(post.variance, var, rtol=1e-8, atol=1e-10)
@@ -188,7 +196,7 @@ def test_exact_gp_predictions_use_cholesky_above_max_cholesky_size():
         objective = float(model.objective())
         pred = model.predict(xs)
         with gpytorch.settings.max_cholesky_size(10_000):
-            model.gp.clear_cache()
+            model.clear_cache()
             assert float(model.objective()) == pytest.approx(objective, rel=1e-12)
             again = model.predict(xs)
     assert torch.allclose(pred.mean, again.mean, rtol=1e-12, atol=1e-12)
