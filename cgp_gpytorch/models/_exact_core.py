@@ -86,11 +86,14 @@ class ExactGPMethods:
             return self.likelihood(prior).log_prob(targets.mT).sum()
 
     def _default_kernel(self) -> bool:
-        """Whether the kernel is still the default scaled RBF on every input dimension."""
+        """Whether the kernel is still the default scaled RBF on every input dimension (batch
+        ``[D]``: for a ``ScaleKernel`` of an ``RBFKernel`` GPyTorch's ``batch_shape`` is the
+        broadcast of the two kernels' own ``_batch_shape``, read here without its module walk)."""
         kernel = self.covar_module
+        if type(kernel) is not ScaleKernel or type(kernel.base_kernel) is not RBFKernel:
+            return False
         batch = torch.Size([self.num_outputs])
-        return (type(kernel) is ScaleKernel and type(kernel.base_kernel) is RBFKernel
-                and kernel.batch_shape == batch and kernel.base_kernel.batch_shape == batch
+        return (kernel._batch_shape == batch and kernel.base_kernel._batch_shape == batch
                 and kernel.active_dims is None and kernel.base_kernel.active_dims is None)
 
     def clear_cache(self) -> None:

@@ -6,6 +6,7 @@ import torch
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.models import ExactGP
 
+from .. import settings
 from .._validation import check_positive_float
 from ..likelihoods import PolicyGaussianLikelihood
 from ..presets import PAPER_EXACT_GP_SCHEDULE
@@ -144,6 +145,16 @@ class ExactGPPolicy(PolicyModel, ExactGPMethods, ExactGP):
         return self.forward(x)  # the prior, whatever the mode
 
     # ------------------------------------------------------------ training and state
+    def objective(self, batch: torch.Tensor | None = None) -> torch.Tensor:
+        """N · ``mll(model(train_x), train_y)``, the value :func:`cgp_gpytorch.fit` maximises
+        (see :meth:`~cgp_gpytorch.models.base.PolicyModel.objective`). On the fused path of the
+        default kernel (``cg.settings.fused_exact_gp`` on), which does not read the prior
+        ``model(train_x)``, the value is :meth:`log_marginal` of the standardised actions without
+        building that prior first: the same function, value and gradients."""
+        if batch is None and settings.fused_exact_gp.value() and self._default_kernel():
+            return self.log_marginal(self.y_transform(self.train_y))
+        return super().objective(batch)
+
     def _make_mll(self):
         from ..mlls import ExactGPMarginalLogLikelihood
 
