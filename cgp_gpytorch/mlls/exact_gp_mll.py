@@ -18,11 +18,11 @@ class ExactGPMarginalLogLikelihood(ExactMarginalLogLikelihood):
     ``[N, D]`` is in user units (standardised here; the value is that of the standardised
     targets).
 
-    It equals ``gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)(gp(*gp.train_inputs),
-    gp.train_targets).sum()`` on the model's ``gpytorch.models.ExactGP`` ``gp = model.gp``,
-    whose log-determinant and solve go through the Cholesky factor at every N (see
-    :meth:`~cgp_gpytorch.models._exact_core.ExactGPCore.log_marginal`, which also gives the
-    closed-form gradients that ``cg.settings.fused_exact_gp`` switches).
+    It equals ``gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)(
+    model(*model.train_inputs), model.train_targets).sum()`` on the model (a
+    ``gpytorch.models.ExactGP``), with the log-determinant and solve through the Cholesky factor
+    at every N (see :meth:`~cgp_gpytorch.models._exact_core.ExactGPMethods.log_marginal`, which
+    also gives the closed-form gradients that ``cg.settings.fused_exact_gp`` switches).
 
     :param likelihood: the model's :class:`~cgp_gpytorch.likelihoods.PolicyGaussianLikelihood`.
     :param model: a ``cg.ExactGPPolicy``.
