@@ -127,8 +127,12 @@ def scaled_rbf_hyperparameters(kernel) -> tuple[torch.Tensor, torch.Tensor] | No
 
     if (type(kernel) is not ScaleKernel or type(kernel.base_kernel) is not RBFKernel
             or kernel.active_dims is not None or kernel.base_kernel.active_dims is not None
-            or len(kernel.batch_shape) != 1 or kernel.base_kernel.batch_shape != kernel.batch_shape
             or not settings.fused_rbf_statistics.value()):
+        return None
+    # GPyTorch's batch_shape of a ScaleKernel(RBFKernel) is the broadcast of the two kernels' own
+    # _batch_shape (read here without its walk over the modules): it must be the RBF's, [M]
+    rbf_batch = kernel.base_kernel._batch_shape
+    if len(rbf_batch) != 1 or torch.broadcast_shapes(kernel._batch_shape, rbf_batch) != rbf_batch:
         return None
     return kernel.base_kernel.lengthscale, kernel.outputscale
 
