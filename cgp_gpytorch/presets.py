@@ -24,7 +24,8 @@ from __future__ import annotations
 from typing import Any
 
 __all__ = ["PAPER_EM_SCHEDULE", "PAPER_NGGP_SCHEDULE", "PAPER_EXACT_GP_SCHEDULE", "PAPER_FLOW",
-           "PAPER_OMGP", "PAPER_CGP_FLOW", "USER_FLOW", "USER_SCHEDULES", "SCHEDULES", "schedule_for",
+           "PAPER_OMGP", "PAPER_CGP_FLOW", "USER_FLOW", "USER_SCHEDULES", "MIN_SCHEDULE_VALIDATION_ROWS",
+           "SCHEDULES", "schedule_for",
            "paper_flow"]
 
 #: The paper's EM schedule of the OMGP-based models.
@@ -52,17 +53,26 @@ USER_FLOW: dict[str, Any] = {"hidden_dims": (64, 64, 64), "activation": "silu",
 
 #: ``cg.fit``'s default schedule per model class (looked up along the class's MRO).
 #: ``tol``/``patience`` stop a run whose objective improved by less than ``tol`` (relative)
-#: over ``patience`` consecutive rounds (EM) or decay periods (MLE).
+#: over ``patience`` consecutive rounds (EM) or decay periods (MLE). ``CGPFlow``'s first fits
+#: its OMGP base as ``SparseOMGP``'s default schedule does (``base_schedule``, the flow at the
+#: identity), holds out a tenth of the rows (``validation``; where that is at least
+#: :data:`MIN_SCHEDULE_VALIDATION_ROWS` rows) to choose between that base and the jointly
+#: trained rounds, and ends on all the rows (``refit``); see :func:`cgp_gpytorch.fit`.
 USER_SCHEDULES: dict[str, dict[str, Any]] = {
     "SparseOMGP": {"rounds": 30, "m_steps": 100, "lr": 1e-2, "lr_decay": 0.95,
                    "e_step_max_iters": 100, "e_step_tol": 1e-6, "tol": 1e-3, "patience": 2},
     "CGPFlow": {"rounds": 30, "m_steps": 50, "lr": 5e-3, "lr_decay": 0.95,
-                "e_step_max_iters": 100, "e_step_tol": 1e-6, "tol": 1e-3, "patience": 3},
+                "e_step_max_iters": 100, "e_step_tol": 1e-6, "tol": 1e-3, "patience": 2,
+                "base_schedule": "default", "validation": 0.1, "refit": True},
     "NGGP": {"steps": 2000, "lr": 5e-3, "lr_decay": 0.9, "decay_every": 100, "tol": 1e-3,
              "patience": 3},
     "ExactGPPolicy": {"steps": 500, "lr": 0.05, "lr_decay": 1.0, "decay_every": 25,
                       "tol": 1e-4, "patience": 2},
 }
+
+#: The fewest held-out rows for which a schedule's ``validation`` fraction is used (fewer: the
+#: run holds out none).
+MIN_SCHEDULE_VALIDATION_ROWS = 5
 
 #: The names ``cg.fit(schedule=...)`` accepts.
 SCHEDULES = ("default", "paper")

@@ -75,6 +75,16 @@ class FlowHead(Module):
         latent, logdet = self.flow.inverse(y_std.to(self.flow_dtype), self.context(x), **solver)
         return latent.to(y_std.dtype), logdet.to(y_std.dtype)
 
+    @torch.no_grad()
+    def reset_identity(self) -> None:
+        """Zero the last ConcatSquash layer of the dynamics net (its weights, bias and the
+        condition's shift): :math:`g_\\beta \\equiv 0`, so the flow is exactly the identity with
+        log-determinant 0, and the first gradient step reaches that layer (the others follow)."""
+        last = self.flow.odefunc.dynamics.layers[-1]
+        last.linear.weight.zero_()
+        last.linear.bias.zero_()
+        last.hyper_bias.weight.zero_()
+
     def regularization(self) -> torch.Tensor:
         """The weighted RNODE penalty of the last solve, per point (0 without RNODE)."""
         return self.flow.regularization_loss()

@@ -40,7 +40,8 @@ class CGPFlow(OMGPAssignments, PolicyModel, ApproximateGP):
         the first E-step; choosing on them (rather than after a flow warm-up) costs one DP fit,
         does not depend on a warm-up schedule, and can only over-provide modes, which the paper
         found to cut the flow's NFE rather than hurt.
-    :param noise_std: initial noise σ (paper: 0.1).
+    :param noise_std: initial noise σ (default 0.05, :class:`~cgp_gpytorch.SparseOMGP`'s, so the
+        base starts as that model does; paper: 0.1).
     :param base_lr_ratio: learning rate of the OMGP base relative to the flow's.
     :param kwargs: the OMGP options of :class:`~cgp_gpytorch.SparseOMGP` (``num_inducing``,
         ``lengthscale``, ``init``, ...) and the flow options of :class:`~cgp_gpytorch.NGGP`
@@ -53,7 +54,7 @@ class CGPFlow(OMGPAssignments, PolicyModel, ApproximateGP):
 
     def __init__(self, train_x, train_y, num_modes: int = 2, *, num_inducing: int | None = None,
                  inducing_points=None, lengthscale: float = 0.5, outputscale: float = 1.0,
-                 noise_std: float = 0.1, learn_inducing_locations: bool = True,
+                 noise_std: float = 0.05, learn_inducing_locations: bool = True,
                  learn_mixing_weights: bool = True, mixing_concentration: float = 1.0,
                  mixing: str = "constant", gate_lr_ratio: float = 0.1,
                  gate_fit_iterations: int = 0, init: str = "sequential",
@@ -122,6 +123,41 @@ class CGPFlow(OMGPAssignments, PolicyModel, ApproximateGP):
     def _end_of_training(self) -> None:
         """The gate's final fit (``gate_fit_iterations``)."""
         super()._end_of_training()
+
+    def base_model(self):
+        """A :class:`~cgp_gpytorch.SparseOMGP` on this model's training data with its base's
+        constructor arguments (M, P, kernel, initial θ and σ, mixing options, ``init``,
+        standardisation, dtype, device, seed) and the base's inducing inputs as they are now
+        (those ``SparseOMGP`` picks, on a new model; q(Z) is initialised again on others): with the flow at the
+        identity the two models have the same bound, and :meth:`set_base` takes the trained
+        OMGP's state back."""
+        from .omgp import SparseOMGP
+
+        kw = self._constructor_kwargs()
+        keys = ("lengthscale", "outputscale", "noise_std", "learn_inducing_locations",
+                "learn_mixing_weights", "mixing_concentration", "mixing", "gate_lr_ratio",
+                "gate_fit_iterations", "init", "jitter", "kernel", "standardize", "dtype", "seed")
+        omgp = SparseOMGP(self.train_x, self.train_y, kw["num_modes"],
+                          num_inducing=kw["num_inducing"], device=self.device,
+                          **{k: kw[k] for k in keys if k in kw})
+        own, new = self.base.strategy.inducing_points, omgp.base.strategy.inducing_points
+        if not torch.equal(own, new):  # inducing inputs given or moved: start from these
+            with torch.no_grad():
+                new.copy_(own)
+            omgp.base.initialize(omgp.train_inputs, omgp.train_targets, kw["init"], seed=omgp.seed)
+        return omgp
+
+    @torch.no_grad()
+    def set_base(self, omgp) -> None:
+        """Copy the OMGP state (hyperparameters, inducing inputs, q(f̄), q(Z), Π) of ``omgp``, a
+        :meth:`base_model` of this model, into the base."""
+        self.base.load_state_dict(omgp.base.state_dict())
+        self._after_state_change()
+
+    def reset_flow(self) -> None:
+        """Set the flow to the identity map (:meth:`FlowHead.reset_identity`): the latents are
+        then the standardised actions, and the objective is the OMGP bound of the base."""
+        self.head.reset_identity()
 
     def round_extras(self) -> dict:
         out = self.head.take_nfe()

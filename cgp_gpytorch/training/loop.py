@@ -16,12 +16,17 @@ from tqdm.auto import tqdm
 from .. import settings
 from .._validation import as_matrix, check_positive_float, check_positive_int, check_seed
 from ..errors import FittingError, NumericalError, SolverError
-from ..presets import schedule_for
+from ..presets import MIN_SCHEDULE_VALIDATION_ROWS, schedule_for
 from ..serialization import check_savable, save
 from . import resume as _resume
 from .history import History
 
 __all__ = ["fit"]
+
+#: ``fit(base_schedule=..., validation=...)`` ends on a trained flow only where its mean held-out
+#: log-likelihood per point beats the trained base's by more than this many standard errors of
+#: the paired per-point difference.
+SELECTION_STANDARD_ERRORS = 2.0
 
 _RECOVERABLE = (NumericalError, torch.linalg.LinAlgError)
 
@@ -41,7 +46,8 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         overwrite: bool = False, trusted: bool = False, keep_best: bool = True, callback=None,
         seed: int = 0, schedule: str = "default",
         tol: float | None = None, patience: int | None = None, max_time: float | None = None,
-        validation=None, base_rounds: int | None = None) -> History:
+        validation=None, base_schedule: str | bool | None = None,
+        refit: bool | None = None) -> History:
     """Train ``model`` in place with the named ``schedule``, overridden by the options given.
 
     EM models (``SparseOMGP``, ``CGPFlow``) run up to ``rounds`` rounds of: E-step to
@@ -81,9 +87,20 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         ``round(fraction · N)`` rows drawn by ``seed`` and **re-builds the model in place on the
         other rows** with its constructor arguments (its standardisation, inducing inputs and
         q(Z) are functions of its training data, so the model must be the one built on those
-        rows): afterwards ``model.train_x``/``train_y`` hold the training rows, any earlier
-        training of the model is discarded, and ``History.validation_rows`` lists the held-out
-        row indices of the data the model held.
+        rows): any earlier training of the model is discarded, ``History.validation_rows`` lists
+        the held-out row indices of the data the model held, and afterwards (without ``refit``)
+        ``model.train_x``/``train_y`` hold the training rows. ``None``: the schedule's (the
+        default schedule of ``CGPFlow`` holds out 0.1, see :data:`~cgp_gpytorch.presets.USER_SCHEDULES`);
+        ``False``: none.
+    :param refit: for an EM model with ``validation`` as a fraction: end on all the rows. The
+        model is re-built on all of them; if the selected state is the trained base of
+        ``base_schedule`` (``History.best_round == -1``) that base is fitted again on all the rows
+        the same way (so the model is then the ``SparseOMGP`` that ``cg.fit`` gives on them, the
+        flow the identity), else the selected state's hyperparameters, inducing inputs, flow and
+        standardisation are kept and q(Z), q(f̄) are set for all the rows (q(Z) from the selected
+        q(f̄), then E-steps to convergence). Not done with ``checkpoint`` (the model then ends on
+        the training rows, as the file does). ``None``: the schedule's (``CGPFlow``'s default
+        schedule: ``True``; else ``False``).
 
     :param batch_size: mini-batch size for the M-step / MLE steps (models with
         ``supports_minibatch``); ``None`` uses all N points (the paper).
@@ -120,13 +137,18 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         full-data objective of the state the round ended in, evaluated once more without
         gradients, so mini-batch noise does not pick the round).
     :param callback: called as ``callback(model, history)`` after every round.
-    :param base_rounds: for a flow model trained by EM (``CGPFlow``): at most this many first
-        rounds train the OMGP base alone, at the round's learning rate, with the flow held at its
-        initial identity map (so these rounds are a ``SparseOMGP`` fit of the same M); the flow
-        joins in the round after them, or earlier, once the monitored value has converged
-        (``tol``, ``patience``). With ``validation`` the base's best state is a candidate, so the
-        run ends on the flow only where it beats its trained base on the held-out rows.
-        ``None``: the schedule's (0 in the paper's), at most a third of ``rounds``.
+    :param base_schedule: for a ``CGPFlow``: before its EM rounds, the flow is set to the
+        identity (:meth:`~cgp_gpytorch.CGPFlow.reset_flow`) and the OMGP base is fitted alone as
+        ``cg.fit(model.base_model(), schedule=base_schedule)`` fits the ``SparseOMGP`` of the
+        same M and initial values (:meth:`~cgp_gpytorch.CGPFlow.base_model`; its schedule, stopping
+        rule and optimiser), on the training rows; the joint rounds start from that base. With
+        ``validation``, the state after their first E-step (that trained OMGP, the flow the
+        identity) is a candidate, and the run ends on a trained flow only where it beats that
+        OMGP base on the held-out rows significantly (its mean log-likelihood per point by more
+        than :data:`SELECTION_STANDARD_ERRORS` standard errors of the paired per-point
+        difference; not checked in a resumed run). ``None``: the schedule's (``"default"`` in ``CGPFlow``'s
+        default schedule, none in the paper's); ``False``: none. A resumed run (``resume`` with
+        a file at ``checkpoint``) does not repeat it.
     :param seed: seeds every random draw of the run: the mini-batch draws, the rows
         ``validation=fraction`` holds out and torch's random generator, which the run uses in a
         fork of the caller's (Hutchinson's trace probes, a model's Monte Carlo draws). The same
@@ -153,24 +175,25 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     unknown = [k for k, v in given.items() if v is not None and k not in opts]
     if unknown:
         raise ValueError(f"{type(model).__name__} is trained by {procedure}; it has no {unknown} option(s).")
+    em_options = {"base_schedule": base_schedule, "refit": refit}
     if procedure == "em":
-        opts.setdefault("base_rounds", None)
-        if base_rounds is not None:
-            given["base_rounds"] = base_rounds
-    elif base_rounds is not None:
-        raise ValueError(f"`base_rounds` needs an EM model; {type(model).__name__} is trained by {procedure}.")
+        opts.setdefault("base_schedule", None)
+        opts.setdefault("refit", False)
+        given.update(em_options)
+    else:
+        named = [k for k, v in em_options.items() if v is not None]
+        if named:
+            raise ValueError(f"`{named[0]}` needs an EM model; {type(model).__name__} is trained by {procedure}.")
     opts.update({k: v for k, v in given.items() if v is not None})
     _check_stopping_options(opts, max_time)
-    if opts.get("base_rounds"):
-        opts["base_rounds"] = check_positive_int("base_rounds", opts["base_rounds"], minimum=0)
-        if not hasattr(model, "head"):
-            raise ValueError(f"`base_rounds` trains the OMGP base of a flow model; {type(model).__name__} has no flow.")
-        if base_rounds is None:  # the schedule's: at most a third of the rounds asked for
-            opts["base_rounds"] = min(opts["base_rounds"], opts["rounds"] // 3)
-        elif opts["base_rounds"] > opts["rounds"]:
-            raise ValueError(f"`base_rounds` must be at most rounds={opts['rounds']}, got {opts['base_rounds']}.")
-    if "base_rounds" in opts:
-        opts["base_rounds"] = opts["base_rounds"] or None  # none: as in a schedule without it
+    schedule_validation = opts.pop("validation", None)
+    if validation is None and schedule_validation is not None:
+        if round(schedule_validation * model.num_data) >= MIN_SCHEDULE_VALIDATION_ROWS:
+            validation = schedule_validation
+    elif validation is False:
+        validation = None
+    if procedure == "em":
+        _check_base_options(model, opts)
     for key in ("rounds", "m_steps", "steps", "decay_every", "e_step_max_iters"):
         if key in opts:
             opts[key] = check_positive_int(key, opts[key], minimum=0 if key != "decay_every" else 1)
@@ -212,6 +235,11 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         return model.fit_svi(opts, progress=progress, callback=callback, checkpoint=checkpoint,
                              checkpoint_every=checkpoint_every, resume=resume, trusted=trusted)
     held_out = _validation_data(model, validation, seed)
+    extra_seconds = 0.0  # the base fit's and the refit's, added to the run's
+    if opts.get("base_schedule") and not (resume and os.path.exists(checkpoint)):
+        start = time.perf_counter()
+        _fit_base(model, opts["base_schedule"], progress, opts["seed"])
+        extra_seconds += time.perf_counter() - start
     if batch_size is not None:  # the model may have been re-built on fewer rows
         opts["batch_size"] = min(batch_size, model.num_data)
     # only the generators the run draws from are forked and seeded (torch.manual_seed would
@@ -226,7 +254,68 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         trainer.set_stopping(max_time, held_out)
         if resume:
             trainer.load(checkpoint, trusted=trusted)
-        return trainer.run()
+        history = trainer.run()
+    if opts.get("refit") and held_out is not None and held_out[2] is not None and not checkpoint:
+        start = time.perf_counter()
+        _refit(model, held_out[3], history, opts, progress)
+        extra_seconds += time.perf_counter() - start
+    history.total_seconds += extra_seconds
+    return history
+
+
+def _check_base_options(model, opts: dict) -> None:
+    """Validate ``base_schedule`` and ``refit`` in ``opts`` (``False`` becomes ``None``)."""
+    from ..presets import SCHEDULES
+
+    name = opts.get("base_schedule")
+    if name is False:
+        name = None
+    if name is not None:
+        if not isinstance(name, str) or name not in SCHEDULES:
+            raise ValueError(f"`base_schedule` must be one of {SCHEDULES}, False or None, got {name!r}.")
+        if not hasattr(model, "base_model"):
+            raise ValueError(f"`base_schedule` fits the OMGP base of a CGPFlow; "
+                             f"{type(model).__name__} has no flow.")
+    opts["base_schedule"] = name
+    if not isinstance(opts.get("refit"), bool):
+        raise TypeError(f"`refit` must be True, False or None, got {type(opts.get('refit')).__name__}.")
+
+
+def _fit_base(model, schedule: str, progress: bool, seed: int) -> None:
+    """``fit(base_schedule=...)``: the flow set to the identity, the base fitted as
+    ``model.base_model()`` would be by ``fit(schedule=schedule)``, and its state taken back."""
+    model.reset_flow()
+    omgp = model.base_model()
+    fit(omgp, schedule=schedule, progress=progress, seed=seed)
+    model.set_base(omgp)
+
+
+@torch.no_grad()
+def _refit(model, data, history: History, opts: dict, progress: bool) -> None:
+    """``fit(refit=True)``: re-build ``model`` on all the rows ``data`` and end on them (see
+    ``fit``)."""
+    x, y = data
+    state = model.snapshot()
+    type(model).__init__(model, x, y, **model._constructor_kwargs())
+    if history.best_round == -1 and opts.get("base_schedule"):
+        with torch.enable_grad():
+            _fit_base(model, opts["base_schedule"], progress, opts["seed"])
+        model.eval()
+        return
+    own = model.state_dict()
+    # every state but the per-row ones (the data, q(Z)): those are of the training rows
+    model.load_state_dict({k: v for k, v in state.items() if k in own and v.shape == own[k].shape},
+                          strict=False)
+    model._after_state_change()
+    targets = model.train_targets
+    if hasattr(model, "head"):
+        targets = model.head.inverse(targets, model.train_x)[0]
+    base = model.base
+    base.strategy.update_responsibilities(model.train_inputs, targets, base.likelihood.noise)
+    model.e_step(max_iters=opts["e_step_max_iters"], tol=opts["e_step_tol"])
+    if hasattr(model, "_end_of_training"):
+        model._end_of_training()
+    model.eval()
 
 
 def _check_checkpoint_path(path, *, resume: bool, overwrite: bool) -> None:
@@ -266,10 +355,11 @@ def _check_stopping_options(opts: dict, max_time) -> None:
 
 
 def _validation_data(model, validation, seed: int):
-    """The held-out set ``(x_val, y_val, rows)`` of ``fit(validation=...)``, or ``None``.
+    """The held-out set ``(x_val, y_val, rows, all_rows)`` of ``fit(validation=...)``, or ``None``.
 
     A fraction re-builds ``model`` in place on the rows it does not hold out (see ``fit``);
-    ``rows`` are then the held-out indices into the data the model held, else ``None``."""
+    ``rows`` are then the held-out indices into the data the model held and ``all_rows`` that
+    data ``(x, y)``, else both ``None``."""
     if validation is None:
         return None
     if isinstance(validation, (tuple, list)):
@@ -280,7 +370,7 @@ def _validation_data(model, validation, seed: int):
                           columns=model.num_outputs)
         if x_val.shape[0] != y_val.shape[0]:
             raise ValueError(f"`validation`: x has {x_val.shape[0]} rows but y has {y_val.shape[0]}.")
-        return x_val, y_val, None
+        return x_val, y_val, None, None
     if isinstance(validation, bool) or not isinstance(validation, (int, float)):
         raise TypeError(f"`validation` must be a fraction or (x_val, y_val), got {type(validation).__name__}.")
     fraction = float(validation)
@@ -296,7 +386,7 @@ def _validation_data(model, validation, seed: int):
     x, y = model.train_x.detach().clone(), model.train_y.detach().clone()
     kwargs = model._constructor_kwargs()
     type(model).__init__(model, x[keep.to(x.device)], y[keep.to(y.device)], **kwargs)
-    return x[rows.to(x.device)], y[rows.to(y.device)], rows.tolist()
+    return x[rows.to(x.device)], y[rows.to(y.device)], rows.tolist(), (x, y)
 
 
 class _Trainer:
@@ -321,20 +411,22 @@ class _Trainer:
         # run stops before its budget (None: it has not)
         self.monitor_best: float | None = None
         self.stale, self.stop_reason = 0, None
-        self.base_done = False  # the base rounds ended early (converged)
-        self.flow_params: list | None = None  # the flow's trainable weights, with base rounds
+        # held-out log-likelihoods per point: the last scored state's, the best round's, and
+        # the trained base's candidate ((score, snapshot), points) with base_schedule
+        self.last_points = self.best_points = None
+        self.base = None
 
     def set_stopping(self, max_time: float | None, held_out) -> None:
-        """Stop after ``max_time`` seconds; score and select by the held-out ``(x, y, rows)``."""
+        """Stop after ``max_time`` seconds; score and select by the held-out
+        ``(x, y, rows, all_rows)``."""
         self.max_time, self.held_out = max_time, held_out
         if held_out is not None and held_out[2] is not None:
             self.history.validation_rows = list(held_out[2])
 
     def _observe(self, value: float, index: int) -> None:
         """Convergence stopping: count the periods whose ``value`` did not beat the best by the
-        relative tolerance; after ``patience`` of them, stop with ``"converged"`` (in the
-        base rounds: end them, the flow joins in the next round). ``index``: the period (-1:
-        the state after the first E-step)."""
+        relative tolerance; after ``patience`` of them, stop with ``"converged"``. ``index``:
+        the period (-1: the state after the first E-step)."""
         tol = self.opts.get("tol")
         if not math.isfinite(value):
             return
@@ -344,18 +436,12 @@ class _Trainer:
             self.stale += 1
         if value > self.monitor_best:
             self.monitor_best = value
-        if self._in_base_rounds(index) and index + 1 >= (self.opts.get("base_rounds") or 0):
-            self.base_done, self.stale = True, 0  # the last base round: the flow gets patience
-        elif tol and self.stale >= self.opts["patience"]:
-            if self._in_base_rounds(index):
-                self.base_done, self.stale = True, 0
-            else:
-                self.stop_reason = "converged"
+        if tol and self.stale >= self.opts["patience"]:
+            self.stop_reason = "converged"
 
     def _replay_stopping(self) -> None:
         """Rebuild the convergence counters from a resumed run's history."""
         self.monitor_best, self.stale, self.stop_reason = None, 0, None
-        self.base_done = False
         if self.held_out is not None:
             values = list(enumerate(self.history.validation_log_likelihood))
             if self.history.base_validation_log_likelihood is not None:
@@ -390,11 +476,15 @@ class _Trainer:
     def _validation_score(self) -> float:
         """Mean held-out log-likelihood per point of the current state (NaN if it cannot be
         computed: the state is then no candidate)."""
-        x_val, y_val, _ = self.held_out
+        x_val, y_val = self.held_out[:2]
         model = self.model
+        self.last_points = None
         try:
             with torch.no_grad():
-                value = float(model.predict(x_val).log_prob(y_val).mean())
+                points = model.predict(x_val).log_prob(y_val)
+            value = float(points.mean())
+            if math.isfinite(value):
+                self.last_points = points
         except (SolverError, *_RECOVERABLE):
             value = float("nan")
         self.model._after_state_change()
@@ -493,8 +583,6 @@ class _Trainer:
                     totals = self._save(len(periods), 0, None, 0.0)
         finally:
             bar.close()
-            for param in self.flow_params or []:  # base rounds froze them; also after an error
-                param.requires_grad_(True)
             if totals is None:
                 totals = (self.start[4] + time.perf_counter() - self.run_start, self._cpu_seconds())
             self.history.total_seconds, self.history.total_cpu_seconds = totals
@@ -515,7 +603,7 @@ class _Trainer:
                         max_iters=opts["e_step_max_iters"], tol=opts["e_step_tol"])))
                 if index == 0 and self.held_out is not None:
                     self._base_candidate()
-        optimizer = _adam(self._parameter_groups(index, lr))
+        optimizer = _adam(model.parameter_groups(lr))
         if optimizer_state is not None:
             optimizer.load_state_dict(optimizer_state)
         last_good = model.snapshot()
@@ -545,6 +633,7 @@ class _Trainer:
             history.validation_log_likelihood.append(score)
             if math.isfinite(score) and (self.best is None or score > self.best[0]):
                 self.best = (score, model.snapshot())
+                self.best_points = self.last_points
                 history.best_round = index
         elif self.keep_best and math.isfinite(value) and (self.best is None or value > self.best[0]):
             self.best = (value, model.snapshot())
@@ -556,31 +645,33 @@ class _Trainer:
         if self.callback is not None:
             self.callback(model, history)
 
-    def _in_base_rounds(self, index: int) -> bool:
-        """Whether round ``index`` trains the base alone (``fit(base_rounds=...)``)."""
-        return index < (self.opts.get("base_rounds") or 0) and not self.base_done
-
-    def _parameter_groups(self, index: int, lr: float) -> list[dict]:
-        """The round's optimiser groups; in the base rounds the base's alone, the flow's
-        trainable weights then set to ``requires_grad=False`` (no backward pass through them)."""
-        if not self.opts.get("base_rounds"):
-            return self.model.parameter_groups(lr)
-        if self.flow_params is None:
-            self.flow_params = [p for p in self.model.head.parameters() if p.requires_grad]
-        base_only = self._in_base_rounds(index)
-        for param in self.flow_params:
-            param.requires_grad_(not base_only)
-        return self.model.base.parameter_groups(lr) if base_only else self.model.parameter_groups(lr)
-
     def _base_candidate(self) -> None:
-        """With ``validation``: the state after the first E-step (a CGP-Flow's flow is the
-        identity there, so this is its OMGP base) is scored and kept as the first candidate."""
+        """With ``validation``: the state after the first E-step (with ``base_schedule`` a
+        CGP-Flow's trained OMGP base, its flow the identity) is scored and kept as the first
+        candidate."""
         score = self._validation_score()
         self.history.base_validation_log_likelihood = score
         if math.isfinite(score) and (self.best is None or score > self.best[0]):
             self.best = (score, self.model.snapshot())
             self.history.best_round = -1
+            if self.opts.get("base_schedule"):
+                self.base = (self.best, self.last_points)
         self._observe(score, -1)
+
+    def _keep_base_unless_significant(self) -> None:
+        """With ``base_schedule`` and ``validation``: end on the trained base unless the selected
+        round's held-out log-likelihoods beat the base's significantly (paired, one-sided: the
+        mean difference per point above :data:`SELECTION_STANDARD_ERRORS` standard errors)."""
+        if self.base is None or self.history.best_round < 0:
+            return
+        base_points, best_points = self.base[1], self.best_points
+        if base_points is None or best_points is None or base_points.numel() < 2:
+            return
+        diff = best_points - base_points
+        margin = SELECTION_STANDARD_ERRORS * float(diff.std()) / math.sqrt(diff.numel())
+        if not float(diff.mean()) > margin:
+            self.best = self.base[0]
+            self.history.best_round = -1
 
     def _step(self, optimizer, last_good, index, step) -> float:
         model = self.model
@@ -644,8 +735,7 @@ class _Trainer:
 
     def _finish(self) -> None:
         model = self.model
-        for param in self.flow_params or []:
-            param.requires_grad_(True)
+        self._keep_base_unless_significant()
         if self.best is not None:
             model.restore(self.best[1])
         if model.training_procedure == "em":

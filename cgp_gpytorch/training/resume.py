@@ -28,7 +28,7 @@ __all__ = ["SCHEDULE_KEYS", "training_state", "resumable_state", "is_finished", 
 #: The ``fit`` options a resumed run must share with the run that wrote the checkpoint.
 SCHEDULE_KEYS = ("rounds", "m_steps", "steps", "lr", "lr_decay", "decay_every", "e_step_max_iters",
                  "e_step_tol", "batch_size", "full_batch_rounds", "seed", "keep_best", "tol",
-                 "patience", "base_rounds")
+                 "patience", "base_schedule", "refit")
 
 
 def _cpu(state: dict) -> dict:

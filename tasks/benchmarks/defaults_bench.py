@@ -13,8 +13,11 @@ Candidates (``NAME``: constructor, ``cg.fit`` options), each a CGP-Flow or Spars
 set's M:
 
 * ``omgp-default`` / ``omgp-paper``: ``SparseOMGP``, ``fit()`` / ``fit(schedule="paper")``;
-* ``flow-default``: ``CGPFlow`` at its constructor defaults, ``fit()``;
-* ``flow-default-val``: the same with ``fit(validation=0.1)``;
+* ``flow-default``: ``CGPFlow`` at its constructor defaults, ``fit()`` (its OMGP base fitted
+  first as ``SparseOMGP``'s default fit does, a tenth of the rows held out to choose between
+  that base and the joint rounds, then all rows);
+* ``flow-default-noval``: the same with ``fit(validation=False)`` (no rows held out: the last
+  or best-objective joint round);
 * ``flow-WxL@TOL``: a ``CGPFlow`` with L hidden layers of W units at rtol = atol = TOL, ``fit()``
   (``flow-WxL@TOL-val``: with ``fit(validation=0.1)``);
 * ``flow-paper``: ``CGPFlow.paper`` (3 × 256, 1e-5) with ``fit(schedule="paper")``, stopped
@@ -51,8 +54,8 @@ def build(name: str, x, y, num_modes: int, seed: int, max_time: float):
         return cg.SparseOMGP(x, y, num_modes, seed=seed), {"schedule": "paper"}
     if name == "flow-default":
         return cg.CGPFlow(x, y, num_modes, seed=seed), {}
-    if name == "flow-default-val":
-        return cg.CGPFlow(x, y, num_modes, seed=seed), {"validation": 0.1}
+    if name == "flow-default-noval":
+        return cg.CGPFlow(x, y, num_modes, seed=seed), {"validation": False}
     if name == "flow-paper":
         return cg.CGPFlow.paper(x, y, num_modes, seed=seed), {"schedule": "paper", "max_time": max_time}
     if name.startswith("flow-") and name.endswith("-val"):
@@ -81,7 +84,7 @@ def main() -> None:
     parser.add_argument("--sets", nargs="+", default=list(DEFAULT_SETS))
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--candidates", nargs="+",
-                        default=["omgp-default", "omgp-paper", "flow-default", "flow-default-val"])
+                        default=["omgp-default", "omgp-paper", "flow-default", "flow-default-noval"])
     parser.add_argument("--max-time", type=float, default=600.0,
                         help="seconds after which flow-paper stops")
     args = parser.parse_args()

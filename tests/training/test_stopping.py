@@ -135,23 +135,93 @@ def test_the_dirichlet_process_omgp_refuses_the_stopping_options():
         cg.fit(cg.DirichletProcessOMGP(x, y, truncation=3), max_time=10.0, progress=False)
 
 
-def test_base_rounds_train_the_base_alone_with_the_flow_at_its_start():
-    x, y, _ = crossing_lines(n=40)
-    model = cg.CGPFlow(x, y, num_modes=2, num_inducing=8, hidden_dims=(8, 8), rtol=1e-3, atol=1e-3)
-    flow_start = {k: v.clone() for k, v in model.head.state_dict().items()}
-    seen = []
+def _flow(n=40, **kwargs):
+    x, y, _ = crossing_lines(n=n)
+    return x, y, cg.CGPFlow(x, y, num_modes=2, num_inducing=8, hidden_dims=(8, 8), rtol=1e-4,
+                            atol=1e-4, **kwargs)
+
+
+def test_reset_flow_makes_the_flow_the_identity_with_zero_log_det():
+    x, y, model = _flow()
+    model.reset_flow()
+    latents, logdet = model.head.inverse(model.train_targets, model.train_x)
+    assert torch.equal(latents, model.train_targets.float().double())
+    assert torch.equal(logdet, torch.zeros_like(logdet))
+
+
+def test_base_schedule_fits_the_base_as_sparse_omgp_fits_the_same_model():
+    # no M-step after the base fit: the CGP-Flow is then its base, the SparseOMGP that
+    # cg.fit gives on the same data and initial values, the flow the identity
+    x, y, model = _flow()
+    h = cg.fit(model, base_schedule="default", validation=False, rounds=1, m_steps=0,
+               progress=False)
+    assert h.stop_reason == "budget" and model.num_data == 40
+    omgp = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    cg.fit(omgp, progress=False)
+    for _ in range(2):  # the CGP-Flow's run: its round's E-step and the final one
+        omgp.e_step()
+    grid = torch.linspace(-1, 1, 7, dtype=x.dtype).unsqueeze(-1)
+    actions = torch.linspace(-1.5, 1.5, 7, dtype=x.dtype).unsqueeze(-1)
+    torch.testing.assert_close(model.predict(grid).log_prob(actions),
+                               omgp.predict(grid).log_prob(actions), rtol=1e-5, atol=1e-5)
+    for name, value in omgp.base.state_dict().items():
+        if name != "strategy.responsibilities":  # the flow's latents are the targets in float32
+            torch.testing.assert_close(model.base.state_dict()[name], value, rtol=1e-4, atol=1e-6)
+
+
+def test_refit_ends_on_all_rows_with_the_selected_base_refitted(monkeypatch):
+    # the joint rounds score -inf on the held-out rows, so the trained base is selected: refit
+    # then fits it again on all the rows, as SparseOMGP's default fit does
+    monkeypatch.setattr(loop._Trainer, "_period_score", lambda self: float("-inf"))
+    x, y, model = _flow()
+    h = cg.fit(model, base_schedule="default", validation=0.25, refit=True, rounds=2,
+               m_steps=3, progress=False)
+    assert h.best_round == -1 and len(h.validation_rows) == 10
+    assert model.num_data == 40 and torch.equal(model.train_x, x)
+    omgp = cg.SparseOMGP(x, y, num_modes=2, num_inducing=8)
+    cg.fit(omgp, progress=False)
+    grid = torch.linspace(-1, 1, 7, dtype=x.dtype).unsqueeze(-1)
+    torch.testing.assert_close(model.predict(grid).log_prob(grid), omgp.predict(grid).log_prob(grid),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_refit_keeps_the_selected_flow_and_sets_q_of_all_rows():
+    x, y, model = _flow()
+    seen = {}
 
     def callback(m, history):
-        seen.append({k: v.clone() for k, v in m.head.state_dict().items()})
+        if history.best_round == len(history.round_seconds) - 1:
+            seen["state"] = m.snapshot()
 
-    h = cg.fit(model, rounds=3, m_steps=5, base_rounds=2, tol=0, keep_best=False,
-               callback=callback, progress=False)
-    assert h.stop_reason == "budget"
-    for state in seen[:2]:  # the base rounds leave the flow as it started
-        assert all(torch.equal(state[k], flow_start[k]) for k in flow_start)
-    assert any(not torch.equal(seen[2][k], flow_start[k]) for k in flow_start)
-    assert all(p.requires_grad for p in model.head.parameters())
-    with pytest.raises(ValueError, match="base_rounds"):
-        cg.fit(cg.SparseOMGP(x, y, num_modes=2), base_rounds=1, progress=False)
-    with pytest.raises(ValueError, match="base_rounds"):
-        cg.fit(model, rounds=2, base_rounds=3, progress=False)
+    h = cg.fit(model, base_schedule=False, validation=0.25, refit=True, rounds=2, m_steps=5,
+               lr=0.05, tol=0, callback=callback, progress=False)
+    assert model.num_data == 40 and torch.equal(model.train_y, y)
+    state = model.state_dict()
+    best = seen["state"] if h.best_round >= 0 else None
+    if best is not None:  # hyperparameters and flow are the selected round's
+        for name, value in best.items():
+            if name.startswith("head.") or "raw_lengthscale" in name or "raw_noise" in name:
+                assert torch.equal(state[name], value), name
+    assert model.base.strategy.responsibilities.shape == (40, 2)
+    bounds = model.e_step()  # q(Z), q(f̄) are already at the E-step's fixed point
+    assert abs(bounds[-1] - bounds[0]) <= 1e-4 * (1 + abs(bounds[0]))
+
+
+def test_the_default_cgp_flow_schedule_fits_the_base_holds_out_and_refits():
+    opts = presets.schedule_for(cg.CGPFlow(*crossing_lines(n=20)[:2]))
+    assert opts["base_schedule"] == "default" and opts["validation"] == 0.1 and opts["refit"]
+    paper = presets.schedule_for(cg.CGPFlow.paper(*crossing_lines(n=20)[:2]), "paper")
+    assert "base_schedule" not in paper and "validation" not in paper
+    x, y, model = _flow(n=40)  # 0.1 of 40 rows is fewer than the schedule's minimum: none
+    h = cg.fit(model, rounds=1, m_steps=2, progress=False)
+    assert h.validation_rows is None and model.num_data == 40
+
+
+def test_base_options_are_refused_where_they_do_not_apply():
+    x, y, model = _flow()
+    with pytest.raises(ValueError, match="base_schedule"):
+        cg.fit(cg.SparseOMGP(x, y, num_modes=2), base_schedule="default", progress=False)
+    with pytest.raises(ValueError, match="base_schedule"):
+        cg.fit(model, base_schedule="fast", progress=False)
+    with pytest.raises(ValueError, match="refit"):
+        cg.fit(_gp(), refit=True, progress=False)
