@@ -62,7 +62,7 @@ USER_SCHEDULES: dict[str, dict[str, Any]] = {
     "SparseOMGP": {"rounds": 30, "m_steps": 100, "lr": 1e-2, "lr_decay": 0.95,
                    "e_step_max_iters": 100, "e_step_tol": 1e-6, "tol": 1e-3, "patience": 2},
     "CGPFlow": {"rounds": 30, "m_steps": 50, "lr": 5e-3, "lr_decay": 0.95,
-                "e_step_max_iters": 100, "e_step_tol": 1e-6, "tol": 1e-3, "patience": 2,
+                "e_step_max_iters": 100, "e_step_tol": 1e-6, "tol": 1e-3, "patience": 4,
                 "base_schedule": "default", "validation": 0.1, "refit": True},
     "NGGP": {"steps": 2000, "lr": 5e-3, "lr_decay": 0.9, "decay_every": 100, "tol": 1e-3,
              "patience": 3},

@@ -3,7 +3,7 @@
 executions per seed, printing each model's success rate and training seconds.
 
 ``python experiments/ball_shooting_defaults.py [--models CGP-Flow NGGP OMGP GP] [--seeds 0 1 2]
-[--fit KEY=VALUE ...]`` (``--fit base_rounds=10`` adds a ``cg.fit`` option to every model).
+[--fit KEY=VALUE ...]`` (``--fit validation=False`` adds a ``cg.fit`` option to every model).
 """
 
 import argparse

@@ -235,7 +235,7 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         return model.fit_svi(opts, progress=progress, callback=callback, checkpoint=checkpoint,
                              checkpoint_every=checkpoint_every, resume=resume, trusted=trusted)
     held_out = _validation_data(model, validation, seed)
-    extra_seconds = 0.0  # the base fit's and the refit's, added to the run's
+    extra_seconds = 0.0  # the base fit's
     if opts.get("base_schedule") and not (resume and os.path.exists(checkpoint)):
         start = time.perf_counter()
         _fit_base(model, opts["base_schedule"], progress, opts["seed"])
@@ -252,14 +252,14 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
                 torch.cuda.manual_seed(opts["seed"])
         trainer = _Trainer(model, opts, progress, checkpoint, checkpoint_every, callback)
         trainer.set_stopping(max_time, held_out)
+        trainer.start = (*trainer.start[:4], extra_seconds)  # the base fit's, in the run's
         if resume:
             trainer.load(checkpoint, trusted=trusted)
         history = trainer.run()
     if opts.get("refit") and held_out is not None and held_out[2] is not None and not checkpoint:
         start = time.perf_counter()
         _refit(model, held_out[3], history, opts, progress)
-        extra_seconds += time.perf_counter() - start
-    history.total_seconds += extra_seconds
+        history.total_seconds += time.perf_counter() - start
     return history
 
 

@@ -104,7 +104,8 @@ def main() -> None:
                 rows[name][1].append(nll)
                 rows[name][2].append(f"{history.stop_reason}@{len(history.round_seconds)}")
                 print(f"  {spec} seed {seed} {name:18s} {seconds:8.1f} s  NLL {nll:8.4f}  "
-                      f"{history.stop_reason} after {len(history.round_seconds)} periods", flush=True)
+                      f"{history.stop_reason} after {len(history.round_seconds)} periods, best "
+                      f"{history.best_round} (-1: the base)", flush=True)
         first = args.candidates[0]
         base = statistics.median(rows["omgp-default"][1]) if "omgp-default" in rows else None
         print(f"set {spec} (M:D:Dx:N), medians over {args.seeds} seeds:")

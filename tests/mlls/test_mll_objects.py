@@ -82,8 +82,10 @@ def test_a_hand_written_gpytorch_loop_is_cg_fit(name, fused):
     opts = dict(opts)
     if name in ("SparseOMGP", "CGPFlow"):
         opts["lr_decay"] = 0.9
+    # the CGP-Flow's joint EM rounds, without the default schedule's base fit and held-out rows
+    extra = {"base_schedule": False, "validation": False} if name == "CGPFlow" else {}
     with cg.settings.fused_exact_gp(fused):
-        history = cg.fit(by_fit, progress=False, keep_best=False, **opts)
+        history = cg.fit(by_fit, progress=False, keep_best=False, **opts, **extra)
     values = _hand_written_loop(by_hand, x, y, opts)
     assert len(values) == len(history.objective)
     assert values == pytest.approx(history.objective, rel=1e-8, abs=1e-8)
