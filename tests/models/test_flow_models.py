@@ -8,6 +8,8 @@ import cgp_gpytorch as cg
 from tests.conftest import crossing_lines
 
 SMALL = {"hidden_dims": (16, 16)}
+#: the CGP-Flow's joint EM rounds alone: without the default schedule's base fit and held-out rows
+JOINT = {"base_schedule": False, "validation": False}
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +20,7 @@ def data():
 
 def test_em_bound_increases_over_rounds(data):
     model = cg.CGPFlow(*data, num_modes=2, num_inducing=12, **SMALL)
-    history = cg.fit(model, rounds=4, m_steps=25, lr=0.01, progress=False)
+    history = cg.fit(model, rounds=4, m_steps=25, lr=0.01, progress=False, **JOINT)
     first_e = [b[-1] for b in history.e_step_bounds]
     assert history.round_objective[-1] > history.round_objective[0]
     assert first_e[-1] > first_e[0]
@@ -55,13 +57,13 @@ def test_base_learning_rate_is_a_fraction_of_the_flows(data):
 def test_minibatch_m_step_runs_and_improves(data):
     model = cg.CGPFlow(*data, num_modes=2, num_inducing=12, **SMALL)
     before = float(model.objective().detach())
-    cg.fit(model, rounds=2, m_steps=30, lr=0.01, batch_size=16, progress=False)
+    cg.fit(model, rounds=2, m_steps=30, lr=0.01, batch_size=16, progress=False, **JOINT)
     assert float(model.objective().detach()) > before
 
 
 def test_prediction_tolerance_override(data):
     model = cg.CGPFlow(*data, num_modes=2, **SMALL)
-    cg.fit(model, rounds=1, m_steps=20, lr=0.02, progress=False)
+    cg.fit(model, rounds=1, m_steps=20, lr=0.02, progress=False, **JOINT)
     x = torch.zeros(5, 1, dtype=torch.float64)
     y = torch.ones(5, 1, dtype=torch.float64)
     counts = {}
@@ -81,11 +83,11 @@ def test_prediction_tolerance_override(data):
 def test_solver_failure_raises_typed_error_and_keeps_last_good_state(data):
     # a tolerance that needs more than 2 solver steps
     model = cg.CGPFlow(*data, num_modes=2, **{**SMALL, "rtol": 1e-5, "atol": 1e-5})
-    cg.fit(model, rounds=1, m_steps=5, progress=False)
+    cg.fit(model, rounds=1, m_steps=5, progress=False, **JOINT)
     good = model.snapshot()
     model.head.flow.max_num_steps = 2
     with pytest.raises(cg.SolverError, match="max_num_steps"):
-        cg.fit(model, rounds=1, m_steps=5, progress=False)
+        cg.fit(model, rounds=1, m_steps=5, progress=False, **JOINT)
     for key, value in good.items():
         assert torch.equal(model.state_dict()[key], value), key
 
@@ -107,7 +109,7 @@ def test_condition_extractors(data, condition):
         cond = cg.FunctionCondition(lambda s: torch.cat([s, s.square()], -1), out_dim=2)
     model = cg.CGPFlow(x, y, num_modes=2, condition=cond, **SMALL)
     assert model.head.flow.context_dim == cond.out_dim
-    cg.fit(model, rounds=1, m_steps=5, progress=False)
+    cg.fit(model, rounds=1, m_steps=5, progress=False, **JOINT)
     if condition == "mlp":
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in cond.parameters())
     assert model.predict(x[:3]).log_prob(y[:3]).shape == (3,)
@@ -162,7 +164,7 @@ def test_flow_models_built_alike_are_alike_and_leave_the_global_generator(data, 
 
 
 @pytest.mark.parametrize("cls, kwargs, schedule", [
-    (cg.CGPFlow, {"num_modes": 2, "num_inducing": 12}, {"rounds": 2, "m_steps": 3}),
+    (cg.CGPFlow, {"num_modes": 2, "num_inducing": 12}, {"rounds": 2, "m_steps": 3, **JOINT}),
     (cg.NGGP, {}, {"steps": 6, "decay_every": 3}),
 ])
 def test_round_nfe_records_count_every_training_evaluation(cls, kwargs, schedule, data, monkeypatch):
@@ -197,7 +199,7 @@ def test_component_samples_are_the_base_components_pushed_through_the_flow(data)
     condition), every column is the draw of its base component that the same random numbers
     give; the OMGP's ``GaussianMixture.component_sample`` draws each component."""
     model = cg.CGPFlow(*data, num_modes=2, num_inducing=12, **SMALL)
-    cg.fit(model, rounds=1, m_steps=15, lr=0.02, progress=False)
+    cg.fit(model, rounds=1, m_steps=15, lr=0.02, progress=False, **JOINT)
     x = torch.linspace(-0.9, 0.9, 5, dtype=torch.float64).unsqueeze(-1)
     policy = model.predict(x)
     torch.manual_seed(3)
