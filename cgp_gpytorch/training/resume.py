@@ -28,7 +28,7 @@ __all__ = ["SCHEDULE_KEYS", "training_state", "resumable_state", "is_finished", 
 #: The ``fit`` options a resumed run must share with the run that wrote the checkpoint.
 SCHEDULE_KEYS = ("rounds", "m_steps", "steps", "lr", "lr_decay", "decay_every", "e_step_max_iters",
                  "e_step_tol", "batch_size", "full_batch_rounds", "seed", "keep_best", "tol",
-                 "patience", "base_rounds", "optimizer")
+                 "patience", "base_schedule", "refit", "optimizer")
 
 #: What a checkpoint written before a schedule key existed ran with (the behaviour of its absence).
 _ABSENT_SCHEDULE_KEYS = {"optimizer": "adam"}

@@ -14,8 +14,11 @@ Candidates (``NAME``: constructor, ``cg.fit`` options), each a CGP-Flow or Spars
 set's M:
 
 * ``omgp-default`` / ``omgp-paper``: ``SparseOMGP``, ``fit()`` / ``fit(schedule="paper")``;
-* ``flow-default``: ``CGPFlow`` at its constructor defaults, ``fit()``;
-* ``flow-default-val``: the same with ``fit(validation=0.1)``;
+* ``flow-default``: ``CGPFlow`` at its constructor defaults, ``fit()`` (its OMGP base fitted
+  first as ``SparseOMGP``'s default fit does, a tenth of the rows held out to choose between
+  that base and the joint rounds, then all rows);
+* ``flow-default-noval``: the same with ``fit(validation=False)`` (no rows held out: the last
+  or best-objective joint round);
 * ``flow-WxL@TOL``: a ``CGPFlow`` with L hidden layers of W units at rtol = atol = TOL, ``fit()``
   (``flow-WxL@TOL-val``: with ``fit(validation=0.1)``);
 * ``flow-paper``: ``CGPFlow.paper`` (3 × 256, 1e-5) with ``fit(schedule="paper")``, stopped
@@ -67,8 +70,8 @@ def build(name: str, x, y, num_modes: int, seed: int, max_time: float):
         return cg.SparseOMGP(x, y, num_modes, seed=seed), {"schedule": "paper"}
     if name == "flow-default":
         return cg.CGPFlow(x, y, num_modes, seed=seed), {}
-    if name == "flow-default-val":
-        return cg.CGPFlow(x, y, num_modes, seed=seed), {"validation": 0.1}
+    if name == "flow-default-noval":
+        return cg.CGPFlow(x, y, num_modes, seed=seed), {"validation": False}
     if name == "flow-paper":
         return cg.CGPFlow.paper(x, y, num_modes, seed=seed), {"schedule": "paper", "max_time": max_time}
     if name.startswith("flow-") and name.endswith("-val"):
@@ -148,7 +151,7 @@ def main() -> None:
     parser.add_argument("--sets", nargs="+", default=list(DEFAULT_SETS))
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--candidates", nargs="+",
-                        default=["omgp-default", "omgp-paper", "flow-default", "flow-default-val"])
+                        default=["omgp-default", "omgp-paper", "flow-default", "flow-default-noval"])
     parser.add_argument("--max-time", type=float, default=600.0,
                         help="seconds after which flow-paper stops")
     parser.add_argument("--optimizers", nargs="*", metavar="CANDIDATE",
@@ -174,7 +177,8 @@ def main() -> None:
                 rows[name][1].append(nll)
                 rows[name][2].append(f"{history.stop_reason}@{len(history.round_seconds)}")
                 print(f"  {spec} seed {seed} {name:18s} {seconds:8.1f} s  NLL {nll:8.4f}  "
-                      f"{history.stop_reason} after {len(history.round_seconds)} periods", flush=True)
+                      f"{history.stop_reason} after {len(history.round_seconds)} periods, best "
+                      f"{history.best_round} (-1: the base)", flush=True)
         first = args.candidates[0]
         base = statistics.median(rows["omgp-default"][1]) if "omgp-default" in rows else None
         print(f"set {spec} (M:D:Dx:N), medians over {args.seeds} seeds:")
