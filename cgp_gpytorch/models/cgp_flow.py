@@ -155,7 +155,7 @@ class CGPFlow(OMGPAssignments, PolicyModel, ApproximateGP):
         self._after_state_change()
 
     def reset_flow(self) -> None:
-        """Set the flow to the identity map (:meth:`FlowHead.reset_identity`): the latents are
+        """Set the flow to the identity map (its last layer zero): the latents are
         then the standardised actions, and the objective is the OMGP bound of the base."""
         self.head.reset_identity()
 

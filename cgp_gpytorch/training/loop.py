@@ -170,7 +170,7 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         ``validation``, the state after their first E-step (that trained OMGP, the flow the
         identity) is a candidate, and the run ends on a trained flow only where it beats that
         OMGP base on the held-out rows significantly (its mean log-likelihood per point by more
-        than :data:`SELECTION_STANDARD_ERRORS` standard errors of the paired per-point
+        than two standard errors of the paired per-point
         difference; not checked in a resumed run). ``None``: the schedule's (``"default"`` in ``CGPFlow``'s
         default schedule, none in the paper's); ``False``: none. A resumed run (``resume`` with
         a file at ``checkpoint``) does not repeat it.
