@@ -171,7 +171,7 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         identity) is a candidate, and the run ends on a trained flow only where it beats that
         OMGP base on the held-out rows significantly (its mean log-likelihood per point by more
         than two standard errors of the paired per-point
-        difference; not checked in a resumed run). ``None``: the schedule's (``"default"`` in ``CGPFlow``'s
+        difference). ``None``: the schedule's (``"default"`` in ``CGPFlow``'s
         default schedule, none in the paper's); ``False``: none. A resumed run (``resume`` with
         a file at ``checkpoint``) does not repeat it.
     :param seed: seeds every random draw of the run: the mini-batch draws, the rows
@@ -561,6 +561,13 @@ class _Trainer:
         self.history.optimizer = self.opts["optimizer"]  # (the schedule check held it equal)
         best = state["best"]
         self.best = None if best is None else (best[0], best[1])
+        # the trained base and the best round's held-out points (absent from files written
+        # before they were stored): the selection against the base continues as it would have
+        device = self.model.device
+        base, best_points = state.get("base"), state.get("best_points")
+        if base is not None:
+            self.base = ((base[0], base[1]), None if base[2] is None else base[2].to(device))
+        self.best_points = None if best_points is None else best_points.to(device)
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         if "cuda_rng" in state and self.model.device.type == "cuda":
@@ -582,7 +589,8 @@ class _Trainer:
         state = _resume.training_state(
             opts=self.opts, period=period, step=step, period_seconds=period_seconds,
             total_seconds=totals[0], total_cpu_seconds=totals[1], history=self.history,
-            best=self.best, optimizer=optimizer, generator=self.generator, model=self.model)
+            best=self.best, optimizer=optimizer, generator=self.generator, model=self.model,
+            base=self.base, best_points=self.best_points)
         save(self.model, self.checkpoint, training=state)
         return totals
 

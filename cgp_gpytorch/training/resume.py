@@ -34,19 +34,26 @@ SCHEDULE_KEYS = ("rounds", "m_steps", "steps", "lr", "lr_decay", "decay_every", 
 _ABSENT_SCHEDULE_KEYS = {"optimizer": "adam"}
 
 
+def _cpu_points(points):
+    return None if points is None else points.detach().cpu()
+
+
 def _cpu(state: dict) -> dict:
     return {k: v.detach().cpu().clone() for k, v in state.items()}
 
 
 def training_state(*, opts: dict, period: int, step: int, period_seconds: float,
                    total_seconds: float, total_cpu_seconds: float, history: History, best,
-                   optimizer, generator, model) -> dict:
+                   optimizer, generator, model, base=None, best_points=None) -> dict:
     """The ``"training"`` entry of a checkpoint written before step ``step`` of period
     ``period`` (``step == 0``: the period, and an EM model's E-step, have not started).
 
     :param optimizer: the period's Adam (``None`` at a period boundary, where a new one starts;
         an L-BFGS period is one run, only checkpointed at its boundaries).
     :param best: ``(objective, snapshot)`` of the best round so far, or ``None``.
+    :param base: with ``fit(base_schedule=..., validation=...)``: ``((score, snapshot), points)``
+        of the trained base, ``points`` its held-out log-likelihoods ``[n_val]``; else ``None``.
+    :param best_points: the held-out log-likelihoods ``[n_val]`` of the best round, or ``None``.
     """
     state = {
         "schedule": {k: opts.get(k) for k in SCHEDULE_KEYS},
@@ -62,6 +69,8 @@ def training_state(*, opts: dict, period: int, step: int, period_seconds: float,
         "torch_rng": torch.get_rng_state(),
         "jitters": jitters(model),
         "counters": counters(model),
+        "base": None if base is None else (base[0][0], _cpu(base[0][1]), _cpu_points(base[1])),
+        "best_points": _cpu_points(best_points),
     }
     device = getattr(model, "device", torch.device("cpu"))
     if device.type == "cuda":

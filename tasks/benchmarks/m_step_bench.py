@@ -80,6 +80,8 @@ def child(name: str, steps: int, min_seconds: float) -> None:
     from cgp_gpytorch.training.loop import _adam, _Trainer
 
     torch.set_num_threads(1)
+    if os.environ.get("CGP_BENCH_NATIVE") == "1":  # --native: this version's opt-in C++ solver
+        cg.settings.native_solver(True).__enter__()  # for the rest of this child process
     config = CONFIGS[name]
     x, y = _data(*config["shape"])
     model = getattr(cg, config["model"])(x, y, **config["kwargs"])
@@ -88,7 +90,7 @@ def child(name: str, steps: int, min_seconds: float) -> None:
             model.e_step()
     opts = dict(model.fit_defaults)
     opts.update(batch_size=config.get("batch_size"), full_batch_rounds=0, seed=0, keep_best=False,
-                lr=config["lr"])
+                lr=config["lr"], optimizer="adam")
     trainer = _Trainer(model, opts, False, None, 600.0, None)
     model.train()
     optimizer = _adam(model.parameter_groups(config["lr"]))
@@ -113,8 +115,10 @@ def _extract(rev: str, root: str, into: str) -> None:
         tar.extractall(into, filter="data")
 
 
-def _run_child(tree: str, name: str, steps: int, min_seconds: float) -> list[float]:
-    env = dict(os.environ, PYTHONPATH=tree, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+def _run_child(tree: str, name: str, steps: int, min_seconds: float,
+               native: bool = False) -> list[float]:
+    env = dict(os.environ, PYTHONPATH=tree, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               CGP_BENCH_NATIVE="1" if native else "0")
     out = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", name,
                           "--steps", str(steps), "--min-seconds", str(min_seconds)], cwd=tree, env=env, check=True,
                          capture_output=True, text=True).stdout
@@ -131,6 +135,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=15)
     parser.add_argument("--min-seconds", type=float, default=1.0)
     parser.add_argument("--only", nargs="+", choices=sorted(CONFIGS), default=None)
+    parser.add_argument("--native", action="store_true",
+                        help="time the working tree with its opt-in C++ solver "
+                             "(cg.settings.native_solver; the [native] extra)")
     parser.add_argument("--child", choices=sorted(CONFIGS), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -148,7 +155,8 @@ def main() -> None:
             runs = {"before": [], "after": []}
             for _ in range(args.repeats):
                 runs["before"] += _run_child(before, name, args.steps, args.min_seconds)
-                runs["after"] += _run_child(root, name, args.steps, args.min_seconds)
+                runs["after"] += _run_child(root, name, args.steps, args.min_seconds,
+                                            native=args.native)
             b, a = (statistics.median(runs[k]) for k in ("before", "after"))
             print(f"{name:22s} {1e3 * b:10.2f} {1e3 * a:10.2f} {a / b:13.3f}", flush=True)
 

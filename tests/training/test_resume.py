@@ -17,6 +17,11 @@ CASES = {
                    {"rounds": 3, "m_steps": 6, "lr": 0.02, "batch_size": 16, "full_batch_rounds": 1}),
     "CGPFlow": (cg.CGPFlow, {"num_modes": 2, "num_inducing": 8, "trace": "hutchinson", **SMALL_FLOW},
                 {"rounds": 2, "m_steps": 5, "lr": 0.01, "batch_size": 16}),
+    # the default fit's parts: the base fitted first, a held-out quarter scoring the rounds
+    # against it (the base's held-out points travel in the checkpoint)
+    "CGPFlow-base-validation": (cg.CGPFlow, {"num_modes": 2, "num_inducing": 8, **SMALL_FLOW},
+                                {"rounds": 3, "m_steps": 4, "lr": 0.05, "base_schedule": "default",
+                                 "validation": 0.25, "refit": False, "tol": 0}),
     "NGGP": (cg.NGGP, SMALL_FLOW, {"steps": 9, "decay_every": 4, "lr": 0.01}),
     "ExactGPPolicy": (cg.ExactGPPolicy, {}, {"steps": 12, "decay_every": 5, "lr": 0.05}),
     # Pyro's SVI (its Adam states, Monte-Carlo particles) and Adam on the closed-form bound
@@ -65,7 +70,8 @@ def test_resumed_run_equals_the_uninterrupted_run(name, kill_at, tmp_path, monke
     with pytest.raises(KeyboardInterrupt):
         cg.fit(first, progress=False, checkpoint=path, checkpoint_every=0, **schedule)
     monkeypatch.undo()
-    assert cg.load(path).num_data == 40  # a checkpoint is a model file too
+    # a checkpoint is a model file too (of the training rows, without the held-out ones)
+    assert cg.load(path).num_data == 40 - round(40 * schedule.get("validation", 0))
     cpu_before = read(path)["training"]["total_cpu_seconds"]
 
     torch.manual_seed(99)  # the resumed run must not depend on the global RNG at the restart
