@@ -9,6 +9,7 @@ from cgp_gpytorch import presets
 from cgp_gpytorch.errors import CheckpointError
 from cgp_gpytorch.serialization import read, write
 from tests.conftest import crossing_lines
+from tests.training.test_resume import _kill_at
 
 
 def _gp():
@@ -106,17 +107,6 @@ def test_lbfgs_is_refused_for_models_with_a_flow_and_for_svi():
             cg.fit(model, optimizer="lbfgs", progress=False)
 
 
-def _kill_at(monkeypatch, cls, call: int):
-    original = cls.objective
-    count = [0]
-
-    def dying(*args, **kwargs):
-        count[0] += 1
-        if count[0] == call:
-            raise KeyboardInterrupt
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(cls, "objective", dying)
 
 
 @pytest.mark.parametrize("make, schedule", [
