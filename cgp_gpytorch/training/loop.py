@@ -907,8 +907,8 @@ def _set_parameters(model, params: list, values: list) -> None:
 def _gradients_finite(optimizer) -> bool:
     """Whether every gradient the step would apply is finite: one fused norm over all of them (a
     NaN or Inf anywhere makes it non-finite) instead of a check and a host sync per parameter
-    tensor. The optimiser's parameter list, not ``model.parameters()``: walking the modules for
-    it was 3 % of a small model's M-step."""
+    tensor. It reads the optimiser's parameter list, not ``model.parameters()`` (no walk over the
+    modules)."""
     grads = [p.grad for group in optimizer.param_groups for p in group["params"]
              if p.grad is not None]
     return not grads or bool(torch.isfinite(torch.nn.utils.get_total_norm(grads)))
@@ -916,8 +916,7 @@ def _gradients_finite(optimizer) -> bool:
 
 def _adam(groups: list[dict]) -> torch.optim.Adam:
     """Adam, fused into one kernel per step where PyTorch has one (CPU and CUDA floating
-    tensors): 2.6× faster per step than the per-tensor loop for the OMGP's four tensors, 3.1× for
-    a 3 × 256 flow (~0.7 ms saved per M-step)."""
+    tensors), else PyTorch's per-tensor loop."""
     params = [p for g in groups for p in g["params"]]
     fused = bool(params) and all(p.is_floating_point() and p.device.type in ("cpu", "cuda")
                                  for p in params)
