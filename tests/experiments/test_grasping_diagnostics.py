@@ -13,8 +13,8 @@ def test_gate_diagnostics_report_a_gated_run_and_leave_its_gate_as_trained(tmp_p
     """``python -m experiments.grasping.gate_diagnostics``: the gate's weights by number of modes and
     the held-out fits of a tiny gated run with a final gate fit; the fits start from the
     trained gate each time and put it back."""
-    from experiments.grasping import gate_diagnostics
     from cgp_gpytorch_tasks.grasping.dataset import load_dataset
+    from experiments.grasping import gate_diagnostics
 
     reproduce("tiny", out=str(tmp_path), models=["CGP-Flow (M=2)"], mixing="state",
               gate_fit_iterations=5, progress=False, figures=False)
@@ -39,9 +39,9 @@ def test_mode_diagnostics_flag_modes_at_removed_legs_and_bound_the_gate(tmp_path
     and at the leg the obstacle removes are told apart, the oracle gate switches off exactly
     the latter (and then every grasp is an expert one), and a threshold that flags nothing
     leaves the success as it was, draw for draw; the command runs on a tiny trained run."""
-    from experiments.grasping import mode_diagnostics as md
     from cgp_gpytorch_tasks.grasping.expert import candidate_grasps, modes
     from cgp_gpytorch_tasks.grasping.scene import leg_azimuths
+    from experiments.grasping import mode_diagnostics as md
 
     states = np.array([[10.0, leg_azimuths(10.0)[k]] for k in range(4)])  # obstacle at leg k
     actions = np.zeros((2, 4, 2, 4))

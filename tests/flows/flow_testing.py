@@ -46,3 +46,18 @@ def record_evaluations(flow) -> list[int]:
 
     flow.dynamics.bind = recording_bind
     return rows
+
+
+def linear_flow(a: torch.Tensor, t1: float, **kw) -> ConditionalODEFlow:
+    """A flow with g(t, l) = l A^T exactly (one ConcatSquash layer, its gate saturated at 1 and
+    its shift 0), whose map is y = expm(t1 A) l with log-det t1 tr A; ``kw``: further
+    :class:`ConditionalODEFlow` options (tolerances, regularisation)."""
+    flow = ConditionalODEFlow(a.shape[0], 0, hidden_dims=(), t1=t1, **kw).to(DT)
+    layer = flow.dynamics.layers[0]
+    with torch.no_grad():
+        layer.linear.weight.copy_(a)
+        layer.linear.bias.zero_()
+        layer.hyper_gate.weight.zero_()
+        layer.hyper_gate.bias.fill_(40.0)  # sigmoid(40) = 1 in float64
+        layer.hyper_bias.weight.zero_()
+    return flow

@@ -6,26 +6,11 @@ import math
 
 import pytest
 import torch
-from flow_testing import DT, random_flow
+from flow_testing import DT, linear_flow, random_flow
 
 from cgp_gpytorch.flows import RNODE, ConditionalODEFlow
 
 torch.set_num_threads(1)
-
-
-def scalar_linear_flow(a: float, t1: float, regularization: RNODE) -> ConditionalODEFlow:
-    """A 1-D flow with g = a l exactly (one ConcatSquash layer, gate saturated at 1, no shift):
-    l(t) = l0 e^{a t}."""
-    flow = ConditionalODEFlow(1, 0, hidden_dims=(), t1=t1, regularization=regularization,
-                              rtol=1e-10, atol=1e-10).to(DT)
-    layer = flow.dynamics.layers[0]
-    with torch.no_grad():
-        layer.linear.weight.fill_(a)
-        layer.linear.bias.zero_()
-        layer.hyper_gate.weight.zero_()
-        layer.hyper_gate.bias.fill_(40.0)  # sigmoid(40) = 1 in float64
-        layer.hyper_bias.weight.zero_()
-    return flow
 
 
 def test_rnode_arguments():
@@ -64,7 +49,9 @@ def test_regularisation_is_zero_for_zero_dynamics():
 @pytest.mark.parametrize("reverse", [False, True])
 def test_regularisers_match_analytic_integrals(reverse):
     a, t1 = 0.7, 1.3
-    flow = scalar_linear_flow(a, t1, RNODE(kinetic=2.0, jacobian=3.0))
+    # g = a l exactly: l(t) = l0 e^{a t}
+    flow = linear_flow(torch.tensor([[a]], dtype=DT), t1, regularization=RNODE(kinetic=2.0, jacobian=3.0),
+                       rtol=1e-10, atol=1e-10)
     x = torch.tensor([[0.5], [-1.2], [2.0]], dtype=DT)
     y, _ = flow.inverse(x) if reverse else flow(x)
     start = y if reverse else x  # the point at t = 0

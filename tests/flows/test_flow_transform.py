@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from flow_testing import DT, random_flow, record_evaluations
+from flow_testing import DT, linear_flow, random_flow, record_evaluations
 from torch import nn
 
 from cgp_gpytorch import settings
@@ -16,20 +16,6 @@ from cgp_gpytorch.flows import RNODE, CNFTransform, ConditionalODEFlow
 torch.set_num_threads(1)
 
 TIGHT = {"rtol": 1e-9, "atol": 1e-9}
-
-
-def linear_flow(a: torch.Tensor, t1: float) -> ConditionalODEFlow:
-    """A flow with g(t, l) = l A^T exactly (one ConcatSquash layer, its gate saturated at 1 and
-    its shift 0), whose map is y = expm(t1 A) l with log-det t1 tr A."""
-    flow = ConditionalODEFlow(a.shape[0], 0, hidden_dims=(), t1=t1, **TIGHT).to(DT)
-    layer = flow.dynamics.layers[0]
-    with torch.no_grad():
-        layer.linear.weight.copy_(a)
-        layer.linear.bias.zero_()
-        layer.hyper_gate.weight.zero_()
-        layer.hyper_gate.bias.fill_(40.0)  # sigmoid(40) = 1 in float64
-        layer.hyper_bias.weight.zero_()
-    return flow
 
 
 @pytest.mark.parametrize("dim", [1, 2, 4])
@@ -65,7 +51,7 @@ def test_logdet_equals_slogdet_of_autograd_jacobian(dim):
 
 def test_linear_dynamics_match_the_matrix_exponential():
     a = torch.tensor([[0.3, -1.0], [0.8, -0.2]], dtype=DT)
-    flow = linear_flow(a, 1.5)
+    flow = linear_flow(a, 1.5, **TIGHT)
     lat = torch.randn(5, 2, dtype=DT)
     y, logdet = flow(lat)
     torch.testing.assert_close(y, lat @ torch.linalg.matrix_exp(1.5 * a).T, rtol=0, atol=1e-7)

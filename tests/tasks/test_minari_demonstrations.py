@@ -11,7 +11,11 @@ pytest.importorskip("minari")
 
 
 def test_object_swiping_episodes_are_make_datasets_pairs(tmp_path):
-    from cgp_gpytorch_tasks.object_swiping.dataset import MINARI_ID, make_dataset, write_minari_dataset
+    from cgp_gpytorch_tasks.object_swiping.dataset import (
+        MINARI_ID,
+        make_dataset,
+        write_minari_dataset,
+    )
 
     ds = write_minari_dataset(tmp_path, 3, seed=4)
     assert ds.total_episodes == 3 and ds.total_steps == 15
@@ -26,7 +30,11 @@ def test_object_swiping_episodes_are_make_datasets_pairs(tmp_path):
 
 
 def test_ball_shooting_one_step_episodes_replay_the_demonstrations(tmp_path):
-    from cgp_gpytorch_tasks.ball_shooting.dataset import MINARI_ID, make_dataset, write_minari_dataset
+    from cgp_gpytorch_tasks.ball_shooting.dataset import (
+        MINARI_ID,
+        make_dataset,
+        write_minari_dataset,
+    )
     from cgp_gpytorch_tasks.ball_shooting.simulate import simulate_shot
 
     ds = write_minari_dataset(tmp_path, 6, seed=2)

@@ -3,7 +3,12 @@
 import numpy as np
 import pytest
 
-from cgp_gpytorch_tasks.ball_shooting.dataset import expert_branches, load_dataset, make_dataset, save_dataset
+from cgp_gpytorch_tasks.ball_shooting.dataset import (
+    expert_branches,
+    load_dataset,
+    make_dataset,
+    save_dataset,
+)
 from cgp_gpytorch_tasks.ball_shooting.expert import Expert
 from cgp_gpytorch_tasks.ball_shooting.simulate import simulate_shots
 

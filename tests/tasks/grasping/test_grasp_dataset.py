@@ -3,7 +3,12 @@
 import numpy as np
 import pytest
 
-from cgp_gpytorch_tasks.grasping.dataset import load_dataset, make_dataset, sample_states, save_dataset
+from cgp_gpytorch_tasks.grasping.dataset import (
+    load_dataset,
+    make_dataset,
+    sample_states,
+    save_dataset,
+)
 from cgp_gpytorch_tasks.grasping.expert import Expert, modes
 
 

@@ -558,7 +558,11 @@ def test_the_committed_paper_grid_is_complete_and_its_report_reads_from_its_rows
 
 def test_solver_gaps_of_the_grid_read_every_trainings_checkpoint(tiny_run, tmp_path, capsys):
     """At the trainings' own tolerance the gap is exactly zero; a missing checkpoint is named."""
-    from cgp_gpytorch_tasks.object_swiping.solver_gap import grid_solver_gaps, main, read_solver_gaps
+    from cgp_gpytorch_tasks.object_swiping.solver_gap import (
+        grid_solver_gaps,
+        main,
+        read_solver_gaps,
+    )
 
     out, report = tiny_run
     same = grid_solver_gaps(str(out), [1e-2], tol=1e-2, progress=False)

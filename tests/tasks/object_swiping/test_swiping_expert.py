@@ -3,7 +3,12 @@
 import numpy as np
 import pytest
 
-from cgp_gpytorch_tasks.object_swiping import INITIAL_POSITIONS_CM, Expert, ObjectSwipingEnv, expert_modes
+from cgp_gpytorch_tasks.object_swiping import (
+    INITIAL_POSITIONS_CM,
+    Expert,
+    ObjectSwipingEnv,
+    expert_modes,
+)
 
 P0 = np.array(INITIAL_POSITIONS_CM)
 S0 = P0.reshape(-1)
