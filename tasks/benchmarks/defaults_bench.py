@@ -24,9 +24,10 @@ set's M:
 * ``flow-paper``: ``CGPFlow.paper`` (3 × 256, 1e-5) with ``fit(schedule="paper")``, stopped
   at ``--max-time`` seconds (its held-out NLL is then that of the truncated run).
 
-Prints, per set and candidate, the medians over seeds of the fit seconds (construction
-included) and of the held-out NLL, the NLL difference to ``omgp-default`` (the CGP-Flow's OMGP
-base of the same M) and the seconds ratio to the first candidate; one torch thread.
+Prints, per set and candidate, the medians over seeds of the fit's wall and CPU seconds
+(construction included; the CPU seconds are what one core would take, whatever else runs on the
+machine) and of the held-out NLL, the NLL difference to ``omgp-default`` (the CGP-Flow's OMGP
+base of the same M) and the CPU-seconds ratio to the first candidate; one torch thread.
 
 ``--optimizers`` runs the optimiser comparison of the models without a flow instead (the
 candidates of :data:`OPTIMIZER_CANDIDATES`, on the sets and ``omgp-large``):
@@ -163,30 +164,32 @@ def main() -> None:
         sets = OPTIMIZER_SETS if args.sets == list(DEFAULT_SETS) else args.sets
         return compare_optimizers(sets, args.seeds, args.optimizers or OPTIMIZER_CANDIDATES)
     for spec in args.sets:
-        rows = {c: ([], [], []) for c in args.candidates}
+        rows = {c: ([], [], [], []) for c in args.candidates}
         for seed in range(args.seeds):
             num_modes, (x, y), (xt, yt) = data(spec, seed)
             for name in args.candidates:
-                start = time.perf_counter()
+                wall, cpu = time.perf_counter(), time.process_time()
                 model, options = build(name, x, y, num_modes, seed, args.max_time)
                 history = cg.fit(model, progress=False, seed=seed, **options)
-                seconds = time.perf_counter() - start
+                wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
                 with torch.no_grad():
                     nll = -float(model.predict(xt).log_prob(yt).mean())
-                rows[name][0].append(seconds)
-                rows[name][1].append(nll)
-                rows[name][2].append(f"{history.stop_reason}@{len(history.round_seconds)}")
-                print(f"  {spec} seed {seed} {name:18s} {seconds:8.1f} s  NLL {nll:8.4f}  "
-                      f"{history.stop_reason} after {len(history.round_seconds)} periods, best "
-                      f"{history.best_round} (-1: the base)", flush=True)
+                rows[name][0].append(wall)
+                rows[name][1].append(cpu)
+                rows[name][2].append(nll)
+                rows[name][3].append(f"{history.stop_reason}@{len(history.round_seconds)}")
+                print(f"  {spec} seed {seed} {name:18s} {wall:8.1f} s wall {cpu:8.1f} s CPU  "
+                      f"NLL {nll:8.4f}  {history.stop_reason} after {len(history.round_seconds)} "
+                      f"periods, best {history.best_round} (-1: the base)", flush=True)
         first = args.candidates[0]
-        base = statistics.median(rows["omgp-default"][1]) if "omgp-default" in rows else None
+        base = statistics.median(rows["omgp-default"][2]) if "omgp-default" in rows else None
         print(f"set {spec} (M:D:Dx:N), medians over {args.seeds} seeds:")
-        for name, (secs, nlls, stops) in rows.items():
-            s, v = statistics.median(secs), statistics.median(nlls)
+        for name, (walls, cpus, nlls, stops) in rows.items():
+            w, c, v = statistics.median(walls), statistics.median(cpus), statistics.median(nlls)
             vs_base = "" if base is None else f"  NLL - omgp-default {v - base:+.4f}"
-            print(f"  {name:18s} fit {s:8.1f} s  ({s / statistics.median(rows[first][0]):5.2f}x "
-                  f"{first})  held-out NLL {v:8.4f}{vs_base}  stops {stops}", flush=True)
+            print(f"  {name:18s} fit {w:8.1f} s wall {c:8.1f} s CPU "
+                  f"({c / statistics.median(rows[first][1]):5.2f}x {first})  held-out NLL "
+                  f"{v:8.4f}{vs_base}  stops {stops}", flush=True)
 
 
 if __name__ == "__main__":

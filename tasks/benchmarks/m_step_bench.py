@@ -2,7 +2,7 @@
 tasks' shapes, this working tree against an earlier commit, measured in one run.
 
     python tasks/benchmarks/m_step_bench.py [--before 42b09fa] [--repeats 3] [--steps 15]
-        [--min-seconds 1.0] [--only ball-OMGP ...]
+        [--min-seconds 1.0] [--only ball-OMGP ...] [--native] [--before-kernel-off]
 
 The package of the commit ``--before`` is extracted (``git archive``) into a temporary folder;
 every configuration is then timed in fresh subprocesses, alternating between that package and
@@ -82,6 +82,8 @@ def child(name: str, steps: int, min_seconds: float) -> None:
     torch.set_num_threads(1)
     if os.environ.get("CGP_BENCH_NATIVE") == "1":  # --native: this version's opt-in C++ solver
         cg.settings.native_solver(True).__enter__()  # for the rest of this child process
+    if os.environ.get("CGP_BENCH_KERNEL_OFF") == "1":  # --before-kernel-off (a version that has it)
+        cg.settings.native_dynamics(False).__enter__()
     config = CONFIGS[name]
     x, y = _data(*config["shape"])
     model = getattr(cg, config["model"])(x, y, **config["kwargs"])
@@ -116,9 +118,10 @@ def _extract(rev: str, root: str, into: str) -> None:
 
 
 def _run_child(tree: str, name: str, steps: int, min_seconds: float,
-               native: bool = False) -> list[float]:
+               native: bool = False, kernel_off: bool = False) -> list[float]:
     env = dict(os.environ, PYTHONPATH=tree, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
-               CGP_BENCH_NATIVE="1" if native else "0")
+               CGP_BENCH_NATIVE="1" if native else "0",
+               CGP_BENCH_KERNEL_OFF="1" if kernel_off else "0")
     out = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", name,
                           "--steps", str(steps), "--min-seconds", str(min_seconds)], cwd=tree, env=env, check=True,
                          capture_output=True, text=True).stdout
@@ -138,6 +141,10 @@ def main() -> None:
     parser.add_argument("--native", action="store_true",
                         help="time the working tree with its opt-in C++ solver "
                              "(cg.settings.native_solver; the [native] extra)")
+    parser.add_argument("--before-kernel-off", action="store_true",
+                        help="time the --before version with its C++ flow kernel off "
+                             "(cg.settings.native_dynamics(False), for versions that have it): "
+                             "both sides then solve the flow with tensor operations")
     parser.add_argument("--child", choices=sorted(CONFIGS), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -148,13 +155,16 @@ def main() -> None:
     names = args.only or list(CONFIGS)
     with tempfile.TemporaryDirectory() as before:
         _extract(args.before, root, before)
-        print(f"before: {args.before} (extracted), after: the working tree at {root}")
+        print(f"before: {args.before} (extracted"
+              f"{', its C++ flow kernel off' if args.before_kernel_off else ''}), "
+              f"after: the working tree at {root}{' with its opt-in C++ solver' if args.native else ''}")
         print(f"{'configuration':22s} {'before ms':>10s} {'after ms':>10s} {'after/before':>13s}"
               "   (CPU ms per step, medians)")
         for name in names:
             runs = {"before": [], "after": []}
             for _ in range(args.repeats):
-                runs["before"] += _run_child(before, name, args.steps, args.min_seconds)
+                runs["before"] += _run_child(before, name, args.steps, args.min_seconds,
+                                             kernel_off=args.before_kernel_off)
                 runs["after"] += _run_child(root, name, args.steps, args.min_seconds,
                                             native=args.native)
             b, a = (statistics.median(runs[k]) for k in ("before", "after"))
