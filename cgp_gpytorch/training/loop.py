@@ -98,8 +98,11 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         ``model.train_x``/``train_y`` hold the training rows. ``None``: the schedule's (the
         default schedule of ``CGPFlow`` holds out 0.1, see :data:`~cgp_gpytorch.presets.USER_SCHEDULES`);
         ``False``: none.
-    :param refit: for an EM model with ``validation`` as a fraction: end on all the rows. The
-        model is re-built on all of them; if the selected state is the trained base of
+    :param refit: with ``validation`` as a fraction: end on all the rows. The model is
+        re-built on all of them. An MLE model (``NGGP``, ``ExactGPPolicy``) keeps the selected
+        state's hyperparameters, flow and standardisation, and its GP then conditions on all the
+        rows (an ``NGGP`` on their latents under the kept flow). For an EM model, if the selected
+        state is the trained base of
         ``base_schedule`` (``History.best_round == -1``) that base is fitted again on all the rows
         the same way (so the model is then the ``SparseOMGP`` that ``cg.fit`` gives on them, the
         flow the identity), else the selected state's hyperparameters, inducing inputs, flow and
@@ -201,15 +204,16 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
     unknown = [k for k, v in given.items() if v is not None and k not in opts]
     if unknown:
         raise ValueError(f"{type(model).__name__} is trained by {procedure}; it has no {unknown} option(s).")
-    em_options = {"base_schedule": base_schedule, "refit": refit}
     if procedure == "em":
         opts.setdefault("base_schedule", None)
+        given["base_schedule"] = base_schedule
+    elif base_schedule is not None:
+        raise ValueError(f"`base_schedule` needs an EM model; {type(model).__name__} is trained by {procedure}.")
+    if procedure in ("em", "mle"):
         opts.setdefault("refit", False)
-        given.update(em_options)
-    else:
-        named = [k for k, v in em_options.items() if v is not None]
-        if named:
-            raise ValueError(f"`{named[0]}` needs an EM model; {type(model).__name__} is trained by {procedure}.")
+        given["refit"] = refit
+    elif refit is not None:
+        raise ValueError(f"`refit` needs an EM or MLE model; {type(model).__name__} is trained by {procedure}.")
     opts.update({k: v for k, v in given.items() if v is not None})
     opts["optimizer"] = _choose_optimizer(model, optimizer, opts.get("optimizer", "adam"),
                                           batch_size=batch_size,
@@ -223,6 +227,8 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
         validation = None
     if procedure == "em":
         _check_base_options(model, opts)
+    if procedure in ("em", "mle") and not isinstance(opts["refit"], bool):
+        raise TypeError(f"`refit` must be True, False or None, got {type(opts['refit']).__name__}.")
     for key in ("rounds", "m_steps", "steps", "decay_every", "e_step_max_iters"):
         if key in opts:
             opts[key] = check_positive_int(key, opts[key], minimum=0 if key != "decay_every" else 1)
@@ -294,7 +300,7 @@ def fit(model, *, rounds: int | None = None, m_steps: int | None = None, steps: 
 
 
 def _check_base_options(model, opts: dict) -> None:
-    """Validate ``base_schedule`` and ``refit`` in ``opts`` (``False`` becomes ``None``)."""
+    """Validate ``base_schedule`` in ``opts`` (``False`` becomes ``None``)."""
     from ..presets import SCHEDULES
 
     name = opts.get("base_schedule")
@@ -307,8 +313,6 @@ def _check_base_options(model, opts: dict) -> None:
             raise ValueError(f"`base_schedule` fits the OMGP base of a CGPFlow; "
                              f"{type(model).__name__} has no flow.")
     opts["base_schedule"] = name
-    if not isinstance(opts.get("refit"), bool):
-        raise TypeError(f"`refit` must be True, False or None, got {type(opts.get('refit')).__name__}.")
 
 
 def _fit_base(model, schedule: str, progress: bool, seed: int) -> None:
@@ -337,6 +341,11 @@ def _refit(model, data, history: History, opts: dict, progress: bool) -> None:
     model.load_state_dict({k: v for k, v in state.items() if k in own and v.shape == own[k].shape},
                           strict=False)
     model._after_state_change()
+    if model.training_procedure == "mle":  # the GP conditions on all the rows (NGGP: their latents)
+        if hasattr(model, "_end_of_training"):
+            model._end_of_training()
+        model.eval()
+        return
     targets = model.train_targets
     if hasattr(model, "head"):
         targets = model.head.inverse(targets, model.train_x)[0]

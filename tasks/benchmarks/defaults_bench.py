@@ -23,8 +23,9 @@ set's M:
   (``flow-WxL@TOL-val``: with ``fit(validation=0.1)``);
 * ``flow-paper``: ``CGPFlow.paper`` (3 × 256, 1e-5) with ``fit(schedule="paper")``, stopped
   at ``--max-time`` seconds (its held-out NLL is then that of the truncated run).
-* ``nggp-default``: ``NGGP`` at its constructor defaults, ``fit()``; ``nggp-val``: with
-  ``fit(validation=0.1)``; ``nggp-stepsK``: with ``fit(steps=K)``.
+* ``nggp-default``: ``NGGP`` at its constructor defaults, ``fit()``; parts joined by ``-``
+  add ``fit`` options: ``val`` ``validation=0.1``, ``noval`` ``validation=False``, ``refit`` /
+  ``norefit`` ``refit=True`` / ``False``, ``stepsK`` ``steps=K`` (``nggp-val-refit-steps1000``).
 
 Prints, per set and candidate, the medians over seeds of the fit's wall and CPU seconds
 (construction included; the CPU seconds are what one core would take, whatever else runs on the
@@ -77,12 +78,20 @@ def build(name: str, x, y, num_modes: int, seed: int, max_time: float):
         return cg.CGPFlow(x, y, num_modes, seed=seed), {"validation": False}
     if name == "flow-paper":
         return cg.CGPFlow.paper(x, y, num_modes, seed=seed), {"schedule": "paper", "max_time": max_time}
-    if name == "nggp-default":
-        return cg.NGGP(x, y, seed=seed), {}
-    if name == "nggp-val":
-        return cg.NGGP(x, y, seed=seed), {"validation": 0.1}
-    if name.startswith("nggp-steps"):
-        return cg.NGGP(x, y, seed=seed), {"steps": int(name[len("nggp-steps"):])}
+    if name.startswith("nggp-"):
+        options = {}
+        for part in name.split("-")[1:]:
+            if part == "val":
+                options["validation"] = 0.1
+            elif part in ("refit", "norefit"):
+                options["refit"] = part == "refit"
+            elif part == "noval":
+                options["validation"] = False
+            elif part.startswith("steps"):
+                options["steps"] = int(part[len("steps"):])
+            elif part != "default":
+                raise ValueError(f"unknown candidate {name!r}")
+        return cg.NGGP(x, y, seed=seed), options
     if name.startswith("flow-") and name.endswith("-val"):
         return (cg.CGPFlow(x, y, num_modes, seed=seed, **_flow_options(name[:-4])),
                 {"validation": 0.1})

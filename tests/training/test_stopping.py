@@ -133,6 +133,8 @@ def test_the_dirichlet_process_omgp_refuses_the_stopping_options():
     x, y, _ = crossing_lines(n=20)
     with pytest.raises(ValueError, match="max_time"):
         cg.fit(cg.DirichletProcessOMGP(x, y, truncation=3), max_time=10.0, progress=False)
+    with pytest.raises(ValueError, match="refit"):
+        cg.fit(cg.DirichletProcessOMGP(x, y, truncation=3), refit=True, progress=False)
 
 
 def _flow(n=40, **kwargs):
@@ -207,6 +209,47 @@ def test_refit_keeps_the_selected_flow_and_sets_q_of_all_rows():
     assert abs(bounds[-1] - bounds[0]) <= 1e-4 * (1 + abs(bounds[0]))
 
 
+@pytest.mark.parametrize("kind", ["NGGP", "ExactGPPolicy"])
+def test_refit_of_an_mle_model_keeps_the_selected_state_and_conditions_on_all_rows(kind):
+    x, y, _ = crossing_lines(n=40)
+    if kind == "NGGP":
+        model = cg.NGGP(x, y, hidden_dims=(8, 8), rtol=1e-4, atol=1e-4)
+    else:
+        model = cg.ExactGPPolicy(x, y)
+    seen = {}
+
+    def callback(m, history):  # the state of each period the held-out rows rate best
+        if history.best_round == len(history.round_seconds) - 1:
+            seen["state"] = m.snapshot()
+
+    h = cg.fit(model, validation=0.25, refit=True, steps=6, decay_every=2, lr=0.05, tol=0,
+               optimizer="adam", callback=callback, progress=False)
+    assert len(h.validation_rows) == 10 and h.best_round >= 0
+    assert model.num_data == 40 and torch.equal(model.train_x, x) and torch.equal(model.train_y, y)
+    # the oracle: a model built on all the rows with the selected state loaded
+    oracle = type(model)(x, y, **model._constructor_kwargs())
+    own = oracle.state_dict()
+    oracle.load_state_dict({k: v for k, v in seen["state"].items() if v.shape == own[k].shape},
+                           strict=False)
+    oracle._after_state_change()
+    if kind == "NGGP":
+        oracle._cache_latents()
+    oracle.eval()
+    for name, value in seen["state"].items():
+        if value.shape == own[name].shape:
+            assert torch.equal(model.state_dict()[name], value), name
+    grid = torch.linspace(-1, 1, 7, dtype=x.dtype).unsqueeze(-1)
+    with torch.no_grad():
+        torch.testing.assert_close(model.predict(grid).log_prob(grid),
+                                   oracle.predict(grid).log_prob(grid))
+        held = type(model)(x[:30], y[:30], **model._constructor_kwargs())  # not the 30-row GP
+        held.load_state_dict({k: v for k, v in seen["state"].items()
+                              if v.shape == held.state_dict()[k].shape}, strict=False)
+        held._after_state_change()
+        held.eval()
+        assert not torch.allclose(model.predict(grid).log_prob(grid), held.predict(grid).log_prob(grid))
+
+
 def test_the_default_cgp_flow_schedule_fits_the_base_holds_out_and_refits():
     opts = presets.schedule_for(cg.CGPFlow(*crossing_lines(n=20)[:2]))
     assert opts["base_schedule"] == "default" and opts["validation"] == 0.1 and opts["refit"]
@@ -223,5 +266,5 @@ def test_base_options_are_refused_where_they_do_not_apply():
         cg.fit(cg.SparseOMGP(x, y, num_modes=2), base_schedule="default", progress=False)
     with pytest.raises(ValueError, match="base_schedule"):
         cg.fit(model, base_schedule="fast", progress=False)
-    with pytest.raises(ValueError, match="refit"):
-        cg.fit(_gp(), refit=True, progress=False)
+    with pytest.raises(TypeError, match="refit"):
+        cg.fit(_gp(), refit="yes", progress=False)
