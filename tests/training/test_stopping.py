@@ -209,6 +209,18 @@ def test_refit_keeps_the_selected_flow_and_sets_q_of_all_rows():
     assert abs(bounds[-1] - bounds[0]) <= 1e-4 * (1 + abs(bounds[0]))
 
 
+def _built_with_state(model, x, y, state):
+    """A model of ``model``'s class and constructor arguments on ``(x, y)`` holding ``state``
+    (every entry but the per-row ones), its GP conditioned on those rows."""
+    other = type(model)(x, y, **model._constructor_kwargs())
+    own = other.state_dict()
+    other.load_state_dict({k: v for k, v in state.items() if v.shape == own[k].shape}, strict=False)
+    other._after_state_change()
+    if hasattr(other, "_cache_latents"):  # NGGP: the latents of these rows under the flow
+        other._cache_latents()
+    return other.eval()
+
+
 @pytest.mark.parametrize("kind", ["NGGP", "ExactGPPolicy"])
 def test_refit_of_an_mle_model_keeps_the_selected_state_and_conditions_on_all_rows(kind):
     x, y, _ = crossing_lines(n=40)
@@ -226,28 +238,19 @@ def test_refit_of_an_mle_model_keeps_the_selected_state_and_conditions_on_all_ro
                optimizer="adam", callback=callback, progress=False)
     assert len(h.validation_rows) == 10 and h.best_round >= 0
     assert model.num_data == 40 and torch.equal(model.train_x, x) and torch.equal(model.train_y, y)
-    # the oracle: a model built on all the rows with the selected state loaded
-    oracle = type(model)(x, y, **model._constructor_kwargs())
-    own = oracle.state_dict()
-    oracle.load_state_dict({k: v for k, v in seen["state"].items() if v.shape == own[k].shape},
-                           strict=False)
-    oracle._after_state_change()
-    if kind == "NGGP":
-        oracle._cache_latents()
-    oracle.eval()
-    for name, value in seen["state"].items():
+    own = model.state_dict()
+    for name, value in seen["state"].items():  # hyperparameters, flow, standardisation: selected
         if value.shape == own[name].shape:
-            assert torch.equal(model.state_dict()[name], value), name
+            assert torch.equal(own[name], value), name
     grid = torch.linspace(-1, 1, 7, dtype=x.dtype).unsqueeze(-1)
+    train = [i for i in range(40) if i not in set(h.validation_rows)]
     with torch.no_grad():
-        torch.testing.assert_close(model.predict(grid).log_prob(grid),
-                                   oracle.predict(grid).log_prob(grid))
-        held = type(model)(x[:30], y[:30], **model._constructor_kwargs())  # not the 30-row GP
-        held.load_state_dict({k: v for k, v in seen["state"].items()
-                              if v.shape == held.state_dict()[k].shape}, strict=False)
-        held._after_state_change()
-        held.eval()
-        assert not torch.allclose(model.predict(grid).log_prob(grid), held.predict(grid).log_prob(grid))
+        refitted = model.predict(grid).log_prob(grid)
+        torch.testing.assert_close(refitted, _built_with_state(model, x, y, seen["state"])
+                                   .predict(grid).log_prob(grid))
+        # without the refit the GP would condition on the 30 training rows only
+        on_training_rows = _built_with_state(model, x[train], y[train], seen["state"])
+        assert not torch.allclose(refitted, on_training_rows.predict(grid).log_prob(grid))
 
 
 def test_the_default_cgp_flow_schedule_fits_the_base_holds_out_and_refits():
